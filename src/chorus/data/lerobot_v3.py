@@ -335,7 +335,7 @@ class LeRobotV3Writer:
     @classmethod
     def open(cls, root: str | Path, codec: str = DEFAULT_CODEC) -> LeRobotV3Writer:
         """Reopen a dataset to append episodes; drops what a crash left half-written."""
-        ds = LeRobotV3Dataset(root, check_videos=False)
+        ds = LeRobotV3Dataset(root, check_videos=False, allow_empty=True)
         shutil.rmtree(ds.root / STAGING_DIR, ignore_errors=True)
         episodes = [dict(row) for row in ds.episodes_table.to_pylist()]
         stats = [ds.episode_stats(i) for i in range(ds.num_episodes)]
@@ -419,13 +419,34 @@ class LeRobotV3Writer:
         self._write_meta()
         return ep
 
+    def truncate(self, num_episodes: int) -> None:
+        """Drop episodes ``num_episodes`` and later (used to roll back a team episode that failed midway)."""
+        if num_episodes >= self.num_episodes:
+            return
+        for row in self.episodes[num_episodes:]:
+            paths = [self.root / DATA_PATH.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])]
+            for cam in self.cameras:
+                ck = camera_key(cam)
+                paths.append(self.root / VIDEO_PATH.format(video_key=ck, chunk_index=row[f"videos/{ck}/chunk_index"],
+                                                           file_index=row[f"videos/{ck}/file_index"]))
+            for p in paths:
+                p.unlink(missing_ok=True)
+        del self.episodes[num_episodes:]
+        del self.episode_stats[num_episodes:]
+        used = {t for row in self.episodes for t in row["tasks"]}
+        self.tasks = [t for t in self.tasks if t in used]
+        self._write_meta()
+
     def _write_meta(self) -> None:
         # The episodes table is the commit point: written after the episode's files, before info.json.
         atomic_write_parquet(self.root / TASKS_PATH, _tasks_table(self.tasks))
+        episodes_path = self.root / EPISODES_PATH.format(chunk_index=0, file_index=0)
         if self.episodes:
-            atomic_write_parquet(self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
-                                 pa.Table.from_pylist(self.episodes))
+            atomic_write_parquet(episodes_path, pa.Table.from_pylist(self.episodes))
             atomic_write_json(self.root / STATS_PATH, _stats_to_json(aggregate_stats(self.episode_stats)))
+        else:
+            episodes_path.unlink(missing_ok=True)
+            (self.root / STATS_PATH).unlink(missing_ok=True)
         n = self.num_episodes
         self.info.update(total_episodes=n, total_frames=int(sum(e["length"] for e in self.episodes)),
                          total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
@@ -465,7 +486,7 @@ class LeRobotV3Dataset:
     that) and raises :class:`DataError` naming the file and field of the first problem found.
     """
 
-    def __init__(self, root: str | Path, *, check_videos: bool = True,
+    def __init__(self, root: str | Path, *, check_videos: bool = True, allow_empty: bool = False,
                  state_key: str = STATE_KEY, action_key: str = ACTION_KEY) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
@@ -479,6 +500,12 @@ class LeRobotV3Dataset:
                         for k, v in feats.items() if v.get("dtype") == "video"}
         self.state_names = list(feats[state_key].get("names") or [])
         self.action_names = list(feats[action_key].get("names") or [])
+        self.allow_empty = allow_empty
+        if allow_empty and not (self.root / TASKS_PATH).exists():
+            self.tasks: list[str] = []
+            self.episodes_table = pa.table({c: pa.array([], pa.int64()) for c in ("episode_index",)})
+            self._episodes: list[Episode] = []
+            return
         tasks = read_parquet(self.root / TASKS_PATH, "tasks")
         if "task" not in tasks.column_names or "task_index" not in tasks.column_names:
             raise DataError(self.root / TASKS_PATH, "task", "needs columns 'task' and 'task_index'")
@@ -511,6 +538,8 @@ class LeRobotV3Dataset:
     def _read_episodes(self) -> pa.Table:
         ep_dir = self.root / "meta" / "episodes"
         files = sorted(ep_dir.glob("chunk-*/file-*.parquet"))
+        if not files and self.allow_empty:
+            return pa.table({"episode_index": pa.array([], pa.int64())})
         if not files:
             raise DataError(ep_dir, "episodes", "no episodes table; the dataset has no saved episode")
         table = pa.concat_tables([read_parquet(f, "episodes") for f in files], promote_options="permissive")
