@@ -38,6 +38,11 @@ def identity_prompt(spec: EmbodimentSpec, role: str) -> str:
     return f"{spec.token} {role.strip()}".strip()
 
 
+def team_prompt(identity: str, task: str) -> str:
+    """c_r as the model reads it: the identity prompt in front, then the task text."""
+    return f"{identity} Task: {task.strip()}"
+
+
 @dataclass(frozen=True)
 class TeamRobot:
     """One robot of an opened team: its manifest entry, embodiment, dataset and prompt."""
@@ -62,8 +67,8 @@ class TeamRobot:
 
     @property
     def prompt(self) -> str:
-        """c_r: identity token + role + task text."""
-        return f"{self.identity} {self.task}"
+        """c_r: identity token + role + task text, e.g. ``<YAM> You hold the book out. Task: hand it over``."""
+        return team_prompt(self.identity, self.task)
 
     def dataset_camera(self, camera: str) -> str:
         """The dataset's name for the spec's camera ``camera``."""

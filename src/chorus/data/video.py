@@ -6,6 +6,7 @@ decode forward) costs at most a couple of frames.
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
@@ -134,8 +135,13 @@ class VideoReader:
     def __init__(self, max_open: int = 16) -> None:
         self.max_open = max_open
         self._open: OrderedDict[Path, av.container.InputContainer] = OrderedDict()
+        self._pid = os.getpid()
 
     def _container(self, path: Path) -> av.container.InputContainer:
+        if os.getpid() != self._pid:
+            # A forked DataLoader worker: the parent's containers share file offsets with it; open our own.
+            self._open = OrderedDict()
+            self._pid = os.getpid()
         if path in self._open:
             self._open.move_to_end(path)
             return self._open[path]
@@ -187,4 +193,4 @@ class VideoReader:
 
     def __getstate__(self) -> dict:
         # Containers cannot cross process boundaries; each DataLoader worker opens its own.
-        return {"max_open": self.max_open, "_open": OrderedDict()}
+        return {"max_open": self.max_open, "_open": OrderedDict(), "_pid": -1}

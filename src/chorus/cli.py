@@ -1,0 +1,260 @@
+"""The `chorus` command line: `chorus <group> <command> [args]` (tyro).
+
+Groups and commands:
+  data info | validate | stats | team-create | synth    team datasets
+  embodiments list | show                               registered robots
+  demo                                                  the main job, end to end
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from chorus.errors import ChorusError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=err_console, transient=True)
+
+
+# ------------------------------------------------------------------------------------------------ data
+@dataclass(frozen=True)
+class DataInfo:
+    """Show a team dataset: robots, rates, episodes, frames and sampling shares."""
+
+    path: tyro.conf.Positional[Path]  # team directory (holds team.json)
+
+    def run(self) -> None:
+        from chorus.data.team import TeamDataset
+        from chorus.data.sampler import robot_shares
+
+        team = TeamDataset(self.path, check_videos=False)
+        counts = {r.name: team.num_frames(r.name) for r in team.robots}
+        uni, bal = robot_shares(counts, "uniform"), robot_shares(counts, "balanced")
+        table = Table(title=f"team '{team.name}' — {team.num_episodes} episodes — task: {team.manifest.task}")
+        for col in ("robot", "embodiment", "Hz", "frames", "seconds", "action dims", "cameras", "share uniform",
+                    "share balanced", "prompt"):
+            table.add_column(col)
+        for r in team.robots:
+            cams = ", ".join(f"{c.name} {c.height}x{c.width}" for c in r.spec.cameras)
+            table.add_row(r.name, r.spec.key, str(r.fps), str(counts[r.name]), f"{counts[r.name] / r.fps:.1f}",
+                          str(r.spec.action_dim), cams, f"{uni[r.name]:.1%}", f"{bal[r.name]:.1%}", r.prompt)
+        console.print(table)
+        stats_path = self.path / "norm_stats.json"
+        console.print(f"norm stats: {stats_path if stats_path.is_file() else 'missing (run `chorus data stats`)'}")
+        for name, n in team.uncommitted_episodes().items():
+            console.print(f"note: robot '{name}' holds {n} uncommitted trailing episode(s); they are ignored")
+
+
+@dataclass(frozen=True)
+class DataValidate:
+    """Check a team dataset end to end (manifest, metadata, numeric data, every camera stream decoded)."""
+
+    path: tyro.conf.Positional[Path]  # team directory
+    decode_videos: bool = True  # decode every camera stream (slower, catches truncated files)
+
+    def run(self) -> None:
+        from chorus.data.validate import validate_team
+
+        with _progress() as bar:
+            task = bar.add_task("decoding camera streams", total=None)
+            report = validate_team(self.path, decode_videos=self.decode_videos,
+                                   progress=lambda i, n: bar.update(task, completed=i, total=n))
+        for note in report.notes:
+            console.print(f"note: {note}")
+        parts = ", ".join(f"{k}: {v['episodes']} episodes / {v['frames']} frames at {v['fps']} Hz"
+                          for k, v in report.robots.items())
+        console.print(f"ok: team '{report.team}' is valid ({parts})")
+
+
+@dataclass(frozen=True)
+class DataStats:
+    """Compute per-robot normalisation stats and write them to <team>/norm_stats.json."""
+
+    path: tyro.conf.Positional[Path]  # team directory
+    out: Path | None = None  # where to write; default <team>/norm_stats.json
+
+    def run(self) -> None:
+        from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+        from chorus.data.team import TeamDataset
+
+        team = TeamDataset(self.path, check_videos=False)
+        with _progress() as bar:
+            task = bar.add_task("computing norm stats", total=sum(team.num_frames(r.name) for r in team.robots))
+            stats = compute_team_stats(team, progress=lambda _name, n: bar.advance(task, n))
+        out = self.out or self.path / NORM_STATS_NAME
+        save_stats(out, stats)
+        table = Table(title=f"norm stats -> {out}")
+        for col in ("robot", "quantity", "dims", "frames", "constant dims (not scaled)"):
+            table.add_column(col)
+        from chorus.transforms import MIN_SCALE
+
+        for name, s in stats.items():
+            spec = team.robot(name).spec
+            for q, a, names in (("state", s.state, spec.state_names), ("action", s.action, spec.action_names)):
+                const = [n for n, lo, hi in zip(names, a.q01, a.q99, strict=True) if (hi - lo) / 2 < MIN_SCALE]
+                table.add_row(name, q, str(a.dim), str(a.count), ", ".join(const) or "-")
+        console.print(table)
+
+
+@dataclass(frozen=True)
+class DataTeamCreate:
+    """Make a team from existing per-robot LeRobot v3.0 datasets described by a JSON spec (see docs/data.md)."""
+
+    spec: tyro.conf.Positional[Path]  # JSON: team, task, robots (name, embodiment, role, dataset), start_times
+    out: Path  # new team directory
+    link: bool = False  # reference the datasets where they are instead of copying them
+
+    def run(self) -> None:
+        from chorus.data.importer import create_team
+
+        out = create_team(self.spec, self.out, link=self.link)
+        console.print(f"ok: team written to {out}; next: `chorus data stats {out}`")
+
+
+@dataclass(frozen=True)
+class DataSynth:
+    """Write a toy team dataset (robots at different rates lifting an object together)."""
+
+    out: tyro.conf.Positional[Path]  # new team directory
+    episodes: int = 8  # team episodes
+    seconds: float = 4.0  # episode length
+    image_size: int = 64  # camera resolution (square)
+    seed: int = 0
+
+    def run(self) -> None:
+        from chorus.data.synthetic import write_synthetic_team
+
+        if self.out.exists():
+            raise ChorusError(f"{self.out}: already exists; choose a new output directory")
+        with _progress() as bar:
+            bar.add_task("recording toy team episodes", total=None)
+            write_synthetic_team(self.out, episodes=self.episodes, seconds=self.seconds, image_size=self.image_size,
+                                 seed=self.seed)
+        console.print(f"ok: toy team written to {self.out}")
+
+
+DataCommand = (
+    Annotated[DataInfo, tyro.conf.subcommand("info")]
+    | Annotated[DataValidate, tyro.conf.subcommand("validate")]
+    | Annotated[DataStats, tyro.conf.subcommand("stats")]
+    | Annotated[DataTeamCreate, tyro.conf.subcommand("team-create")]
+    | Annotated[DataSynth, tyro.conf.subcommand("synth")]
+)
+
+
+@dataclass(frozen=True)
+class Data:
+    """Team datasets: info, validate, stats, team-create, synth."""
+
+    cmd: DataCommand
+
+    def run(self) -> None:
+        self.cmd.run()
+
+
+# ----------------------------------------------------------------------------------------- embodiments
+@dataclass(frozen=True)
+class EmbodimentsList:
+    """List registered embodiments."""
+
+    def run(self) -> None:
+        from chorus.embodiments import list_embodiments
+
+        table = Table(title="embodiments")
+        for col in ("key", "token", "Hz", "action", "state", "cameras", "description"):
+            table.add_column(col)
+        for s in list_embodiments():
+            table.add_row(s.key, s.token, f"{s.control_hz:g}", str(s.action_dim), str(s.state_dim),
+                          ", ".join(s.camera_names), s.description)
+        console.print(table)
+
+
+@dataclass(frozen=True)
+class EmbodimentsShow:
+    """Show one embodiment's action layout and limits."""
+
+    key: tyro.conf.Positional[str]  # name or name/variant
+
+    def run(self) -> None:
+        from chorus.embodiments import get_embodiment
+
+        s = get_embodiment(self.key)
+        table = Table(title=f"{s.key} {s.token} {s.control_hz:g} Hz — {s.description}")
+        for col in ("#", "action dim", "group", "low", "high", "unit", "representation"):
+            table.add_column(col)
+        for i, d in enumerate(s.action):
+            table.add_row(str(i), d.name, d.group, f"{d.low:g}", f"{d.high:g}", d.unit, d.representation)
+        console.print(table)
+        console.print("cameras: " + ", ".join(f"{c.name} ({c.height}x{c.width}, slot {c.slot_name})" for c in s.cameras))
+
+
+EmbodimentsCommand = (
+    Annotated[EmbodimentsList, tyro.conf.subcommand("list")]
+    | Annotated[EmbodimentsShow, tyro.conf.subcommand("show")]
+)
+
+
+@dataclass(frozen=True)
+class Embodiments:
+    """Registered robots: list, show."""
+
+    cmd: EmbodimentsCommand
+
+    def run(self) -> None:
+        self.cmd.run()
+
+
+# ------------------------------------------------------------------------------------------------ demo
+@dataclass(frozen=True)
+class Demo:
+    """The main job, end to end: record a toy team, check it, compute stats, batch per-robot tuples, plot."""
+
+    out: Path = Path("outputs/demo")  # output directory (recreated if it holds an earlier demo)
+    episodes: int = 8  # team episodes to record
+    batch_size: int = 32
+    num_workers: int = 2  # DataLoader worker processes
+
+    def run(self) -> None:
+        from chorus.demo import run_demo
+
+        run_demo(self.out, episodes=self.episodes, batch_size=self.batch_size, num_workers=self.num_workers,
+                 console=console)
+
+
+Command = (
+    Annotated[Data, tyro.conf.subcommand("data")]
+    | Annotated[Embodiments, tyro.conf.subcommand("embodiments")]
+    | Annotated[Demo, tyro.conf.subcommand("demo")]
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    try:
+        cmd = tyro.cli(Command, args=args, prog="chorus", description=__doc__,
+                       config=(tyro.conf.OmitSubcommandPrefixes,))
+        cmd.run()
+    except ChorusError as e:
+        err_console.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)
+        return 2
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

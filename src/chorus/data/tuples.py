@@ -1,0 +1,203 @@
+"""Per-robot training tuples (o_r^t, A_r^t, c_r), pooled over all robots of a team (paper §3.1).
+
+Every tuple holds exactly one robot's data: its own cameras and state at its own frame t, its own next
+H actions at its own rate, and its own identity prompt. Nothing from a teammate is ever read.
+
+>>> import tempfile
+>>> from chorus.data.synthetic import write_synthetic_team
+>>> from chorus.data.team import TeamDataset
+>>> team = TeamDataset(write_synthetic_team(Path(tempfile.mkdtemp()) / "t", episodes=2, seconds=1.0))
+>>> ds = TeamTupleDataset(team, compute_team_stats(team), TupleConfig(horizon=8, image_hw=(32, 32)))
+>>> item = ds[0]
+>>> item["robot"], tuple(item["actions"].shape), tuple(item["images"]["top"].shape)
+('kinova', (8, 32), (32, 32, 3))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from rich.progress import Progress
+
+from chorus.data.lerobot_v3 import Episode
+from chorus.data.stats import NORM_STATS_NAME, RobotStats, compute_team_stats, load_stats
+from chorus.data.team import TeamDataset, TeamRobot
+from chorus.data.video import VideoReader, decode_all
+from chorus.errors import ChorusError, DataError
+from chorus.transforms import NormMode, RobotPipeline, team_slots
+
+FrameSource = Literal["video", "memory"]
+
+
+@dataclass(frozen=True)
+class TupleConfig:
+    """How tuples are cut and transformed."""
+
+    horizon: int = 50  # H: action chunk length, in the robot's own control steps (the paper trains with 50)
+    image_hw: tuple[int, int] | None = None  # (height, width) every image slot is resized to; None: largest camera
+    norm_mode: NormMode = "quantile"  # quantile -> [-1, 1] (π0.5) or zscore
+    frame_source: FrameSource = "video"  # decode frames from mp4 per tuple, or decode every episode once into memory
+    memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
+
+
+class _Frames:
+    """Camera frames of one robot's episode frame: decoded from video, or from an in-memory cache."""
+
+    def __init__(self, mode: FrameSource) -> None:
+        self.mode = mode
+        self.reader = VideoReader()
+        self.cache: dict[tuple[int, int, str], np.ndarray] = {}
+
+    def get(self, robot: TeamRobot, ep: Episode, k: int) -> dict[str, np.ndarray]:
+        out = {}
+        for cam in robot.spec.cameras:
+            dcam = robot.dataset_camera(cam.name)
+            key = (robot.index, ep.index, dcam)
+            if self.mode == "memory":
+                if key not in self.cache:
+                    self.cache[key] = self._decode_episode(ep, dcam)
+                out[cam.name] = self.cache[key][k]
+            else:
+                sl = ep.videos[dcam]
+                out[cam.name] = self.reader.read(sl.path, [sl.from_timestamp + ep.timestamps[k]])[0]
+        return out
+
+    @staticmethod
+    def _decode_episode(ep: Episode, cam: str) -> np.ndarray:
+        sl = ep.videos[cam]
+        frames = decode_all(sl.path, sl.from_timestamp, sl.to_timestamp)
+        if len(frames) < ep.length:
+            raise DataError(sl.path, "video", f"episode {ep.index} has {ep.length} frames but the stream only "
+                            f"{len(frames)} (truncated?)")
+        return frames[: ep.length]
+
+
+class TeamTupleDataset(torch.utils.data.Dataset):
+    """All robots' tuples of a team, as a torch Dataset. Tuples of robot r occupy ``robot_ranges[r]``.
+
+    An item: ``robot`` (name), ``robot_index``, ``episode_index``, ``frame_index``, ``time`` (shared clock, s),
+    ``prompt`` (c_r), ``identity``, ``task``, ``state`` (32,), ``state_dim_mask`` (32,), ``actions`` (H, 32),
+    ``action_dim_mask`` (32,), ``action_is_pad`` (H,), ``images`` {slot: (h, w, 3) uint8}, ``image_masks``
+    {slot: bool}. Vectors are normalised with the robot's own stats and zero-padded to 32.
+    """
+
+    def __init__(self, team: TeamDataset, stats: dict[str, RobotStats] | None = None,
+                 config: TupleConfig = TupleConfig(), *, episodes: list[int] | None = None) -> None:
+        if config.horizon < 1:
+            raise ChorusError(f"horizon must be at least 1, got {config.horizon}")
+        self.team, self.config = team, config
+        if stats is None:
+            stats = load_stats(Path(team.root) / NORM_STATS_NAME)
+        missing = [r.name for r in team.robots if r.name not in stats]
+        if missing:
+            raise ChorusError(f"norm stats have no entry for robot(s) {missing}; recompute them with "
+                              f"`chorus data stats {team.root}`")
+        self.stats = stats
+        specs = [r.spec for r in team.robots]
+        self.slots = team_slots(specs)
+        hw = config.image_hw or max(((c.height, c.width) for s in specs for c in s.cameras), key=lambda x: x[0] * x[1])
+        self.image_hw = (int(hw[0]), int(hw[1]))
+        self.pipelines = [RobotPipeline(r.spec, stats[r.name], slots=self.slots, image_hw=self.image_hw,
+                                        norm_mode=config.norm_mode) for r in team.robots]
+        self.episodes = list(range(team.num_episodes)) if episodes is None else list(episodes)
+        bad = [e for e in self.episodes if not 0 <= e < team.num_episodes]
+        if bad:
+            raise ChorusError(f"episodes {bad} are out of range (the team has {team.num_episodes})")
+        rows, self.robot_ranges = [], {}
+        for r in team.robots:
+            start = sum(len(x) for x in rows)
+            for e in self.episodes:
+                n = r.dataset.episode(e).length
+                rows.append(np.stack([np.full(n, r.index), np.full(n, e), np.arange(n)], axis=1))
+            self.robot_ranges[r.name] = (start, sum(len(x) for x in rows))
+        self._index = np.concatenate(rows).astype(np.int64)  # (N, 3): robot, episode, frame
+        self._frames = _Frames(config.frame_source)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def robot_counts(self) -> dict[str, int]:
+        return {name: b - a for name, (a, b) in self.robot_ranges.items()}
+
+    def locate(self, i: int) -> tuple[TeamRobot, Episode, int]:
+        r, e, k = (int(v) for v in self._index[i])
+        robot = self.team.robots[r]
+        return robot, robot.dataset.episode(e), k
+
+    def raw(self, i: int) -> dict[str, Any]:
+        """Tuple ``i`` before transforms: the robot's own state, H actions (edge-repeated) and camera frames."""
+        robot, ep, k = self.locate(i)
+        h = self.config.horizon
+        idx = np.arange(k, k + h)
+        is_pad = idx >= ep.length
+        idx = np.minimum(idx, ep.length - 1)  # repeat the last action past the episode end, flagged as padding
+        return {
+            "robot": robot, "episode": ep, "frame_index": k,
+            "state": ep.state[k], "actions": ep.action[idx], "action_is_pad": is_pad,
+            "images": self._frames.get(robot, ep, k),
+        }
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        raw = self.raw(i)
+        robot: TeamRobot = raw["robot"]
+        ep: Episode = raw["episode"]
+        out = self.pipelines[robot.index].inputs(raw)
+        return {
+            "robot": robot.name,
+            "robot_index": robot.index,
+            "episode_index": ep.index,
+            "frame_index": raw["frame_index"],
+            "time": float(self.team.start_time(ep.index, robot.name) + ep.timestamps[raw["frame_index"]]),
+            "prompt": robot.prompt,
+            "identity": robot.identity,
+            "task": robot.task,
+            "state": torch.from_numpy(out["state"]),
+            "state_dim_mask": torch.from_numpy(out["state_dim_mask"]),
+            "actions": torch.from_numpy(out["actions"]),
+            "action_dim_mask": torch.from_numpy(out["action_dim_mask"]),
+            "action_is_pad": torch.from_numpy(raw["action_is_pad"]),
+            "images": {s: torch.from_numpy(v) for s, v in out["images"].items()},
+            "image_masks": {s: torch.tensor(v) for s, v in out["image_masks"].items()},
+        }
+
+    def cache_bytes(self) -> int:
+        """Memory the in-memory frame cache needs for these episodes (all cameras, uint8)."""
+        total = 0
+        for r in self.team.robots:
+            per_frame = sum(c.height * c.width * 3 for c in r.spec.cameras)
+            total += per_frame * sum(r.dataset.episode(e).length for e in self.episodes)
+        return total
+
+    def preload(self, *, show_progress: bool = True) -> None:
+        """Decode every episode's frames into memory (before DataLoader workers fork, so they share it)."""
+        need = self.cache_bytes()
+        if need > self.config.memory_budget_gb * 2**30:
+            raise ChorusError(f"caching frames needs {need / 2**30:.1f} GiB, above memory_budget_gb="
+                              f"{self.config.memory_budget_gb}; use frame_source='video' or raise the budget")
+        self._frames.mode = "memory"
+        jobs = [(r, e, c) for r in self.team.robots for e in self.episodes for c in r.spec.cameras]
+        with Progress(disable=not show_progress, transient=True) as bar:
+            task = bar.add_task("decoding frames", total=len(jobs))
+            for r, e, c in jobs:
+                ep = r.dataset.episode(e)
+                dcam = r.dataset_camera(c.name)
+                key = (r.index, e, dcam)
+                if key not in self._frames.cache:
+                    self._frames.cache[key] = _Frames._decode_episode(ep, dcam)
+                bar.advance(task)
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Hold out whole team episodes (never frames of a seen episode) for validation."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(num_episodes)
+    n_val = round(num_episodes * val_fraction) if num_episodes > 1 else 0
+    n_val = min(max(n_val, 1 if val_fraction > 0 and num_episodes > 1 else 0), num_episodes - 1)
+    return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+__all__ = ["TeamTupleDataset", "TupleConfig", "compute_team_stats", "split_episodes"]

@@ -1,0 +1,147 @@
+"""The per-robot transform pipeline shared by training and serving.
+
+Inputs go ``repack (cameras -> image slots) -> normalise -> pad to 32``; outputs go back
+``unpad -> unnormalise -> clip to the embodiment's limits``. The model only ever sees the padded,
+normalised, slot-keyed form; nothing robot-specific crosses into it.
+
+>>> import numpy as np
+>>> from chorus.data.stats import ArrayStats, RobotStats
+>>> from chorus.embodiments import get_embodiment
+>>> spec = get_embodiment("kinova/arm")
+>>> x = np.random.default_rng(0).normal(size=(100, 8))
+>>> p = RobotPipeline(spec, RobotStats(ArrayStats.compute(x), ArrayStats.compute(x)), slots=("top", "wrist"),
+...                   image_hw=(16, 16))
+>>> out = p.inputs({"state": x[0], "actions": x[:4], "images": {}})
+>>> out["state"].shape, out["actions"].shape, int(out["action_dim_mask"].sum())
+((32,), (4, 32), 8)
+>>> bool(np.allclose(p.outputs(out["actions"], clip=False), x[:4], atol=1e-5))
+True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from chorus.data.stats import ArrayStats, RobotStats
+from chorus.embodiments import MAX_DIM, EmbodimentSpec
+from chorus.errors import ChorusError
+
+NormMode = Literal["quantile", "zscore"]
+#: Below this spread (half the q01..q99 range, or the std) a dimension counts as constant and is only
+#: shifted, never scaled: dividing by ~0 is what blows up constant grippers in quantile normalisation.
+MIN_SCALE = 1e-4
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Maps a robot's raw vectors to ~[-1, 1] (quantile, π0.5's convention) or to z-scores, and back.
+
+    quantile: y = 2 (x - q01) / (q99 - q01) - 1; zscore: y = (x - mean) / std. Constant dimensions are
+    shifted by their centre and left unscaled, so they stay finite and invertible.
+    """
+
+    center: np.ndarray  # (D,) float64
+    scale: np.ndarray  # (D,) float64, never below MIN_SCALE
+
+    @classmethod
+    def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile") -> Normalizer:
+        if mode == "quantile":
+            center, scale = (stats.q99 + stats.q01) / 2.0, (stats.q99 - stats.q01) / 2.0
+        elif mode == "zscore":
+            center, scale = stats.mean.copy(), stats.std.copy()
+        else:
+            raise ChorusError(f"unknown normalisation mode '{mode}' (use 'quantile' or 'zscore')")
+        scale = np.where(scale < MIN_SCALE, 1.0, scale)
+        return cls(center.astype(np.float64), scale.astype(np.float64))
+
+    @property
+    def dim(self) -> int:
+        return len(self.center)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return ((np.asarray(x, np.float64) - self.center) / self.scale).astype(np.float32)
+
+    def unnormalize(self, y: np.ndarray) -> np.ndarray:
+        return (np.asarray(y, np.float64) * self.scale + self.center).astype(np.float32)
+
+
+def pad_dims(x: np.ndarray, width: int = MAX_DIM) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-pad the last axis to ``width``; returns (padded, dim_mask (width,) bool: True = real dim)."""
+    x = np.asarray(x, np.float32)
+    d = x.shape[-1]
+    if d > width:
+        raise ChorusError(f"vector has {d} dims, more than the {width} the model takes")
+    out = np.zeros((*x.shape[:-1], width), np.float32)
+    out[..., :d] = x
+    mask = np.zeros(width, bool)
+    mask[:d] = True
+    return out, mask
+
+
+def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (h, w, 3) uint8, antialiased bilinear; a no-op when sizes match."""
+    if img.shape[:2] == tuple(hw):
+        return img
+    t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float()  # (1, 3, H, W)
+    t = F.interpolate(t, size=hw, mode="bilinear", antialias=True, align_corners=False)
+    return t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def team_slots(specs: list[EmbodimentSpec]) -> tuple[str, ...]:
+    """Image slots of a team: every robot's camera slots, in order of first appearance."""
+    slots: list[str] = []
+    for s in specs:
+        for c in s.cameras:
+            if c.slot_name not in slots:
+                slots.append(c.slot_name)
+    return tuple(slots)
+
+
+class RobotPipeline:
+    """One robot's transforms, built identically for training (from the dataset) and serving (from a checkpoint)."""
+
+    def __init__(self, spec: EmbodimentSpec, stats: RobotStats, *, slots: tuple[str, ...],
+                 image_hw: tuple[int, int], norm_mode: NormMode = "quantile") -> None:
+        if stats.state.dim != spec.state_dim or stats.action.dim != spec.action_dim:
+            raise ChorusError(f"norm stats for '{spec.key}' have state/action dims {stats.state.dim}/"
+                              f"{stats.action.dim}, the embodiment has {spec.state_dim}/{spec.action_dim}; "
+                              "recompute them with `chorus data stats`")
+        missing = [c.slot_name for c in spec.cameras if c.slot_name not in slots]
+        if missing:
+            raise ChorusError(f"'{spec.key}' cameras fill slots {missing} that are not among {list(slots)}")
+        self.spec = spec
+        self.slots = tuple(slots)
+        self.image_hw = tuple(image_hw)
+        self.state_norm = Normalizer.from_stats(stats.state, norm_mode)
+        self.action_norm = Normalizer.from_stats(stats.action, norm_mode)
+        self._slot_of = {c.name: c.slot_name for c in spec.cameras}
+
+    def inputs(self, raw: dict[str, Any]) -> dict[str, Any]:
+        """raw: ``state`` (state_dim,), ``images`` {camera: (H, W, 3) uint8}, optional ``actions`` (H, action_dim)."""
+        out: dict[str, Any] = {}
+        out["state"], out["state_dim_mask"] = pad_dims(self.state_norm.normalize(raw["state"]))
+        if "actions" in raw:
+            out["actions"], out["action_dim_mask"] = pad_dims(self.action_norm.normalize(raw["actions"]))
+        else:
+            out["action_dim_mask"] = pad_dims(np.zeros(self.spec.action_dim))[1]
+        h, w = self.image_hw
+        images, masks = {}, {}
+        for slot in self.slots:
+            images[slot] = np.zeros((h, w, 3), np.uint8)
+            masks[slot] = False
+        for cam, img in raw["images"].items():
+            slot = self._slot_of[cam]
+            images[slot] = resize_image(img, (h, w))
+            masks[slot] = True
+        out["images"], out["image_masks"] = images, masks
+        return out
+
+    def outputs(self, actions: np.ndarray, *, clip: bool = True) -> np.ndarray:
+        """Model actions (..., 32) normalised -> (..., action_dim) in the robot's own units (clipped to limits)."""
+        a = self.action_norm.unnormalize(np.asarray(actions)[..., : self.spec.action_dim])
+        return self.spec.clip_action(a).astype(np.float32) if clip else a
