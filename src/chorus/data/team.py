@@ -85,6 +85,8 @@ class TeamDataset:
                             "`chorus data team-create`)")
         self.manifest = load_manifest(self.root)
         mpath = self.root / MANIFEST_NAME
+        if not self.manifest.episodes:
+            raise DataError(mpath, "episodes", "the team has no episodes yet")
         self.robots: list[TeamRobot] = []
         for i, entry in enumerate(self.manifest.robots):
             spec = resolve_robot_spec(entry, mpath)
@@ -97,8 +99,6 @@ class TeamDataset:
                 raise DataError(ds_root / INFO_PATH, "total_episodes", f"robot '{entry.name}' has {ds.num_episodes}"
                                 f" episodes but the team manifest lists {len(self.manifest.episodes)}")
             self.robots.append(TeamRobot(i, entry, spec, ds, self.manifest.task))
-        if not self.manifest.episodes:
-            raise DataError(mpath, "episodes", "the team has no episodes")
 
     def robot_root(self, entry: RobotEntry) -> Path:
         p = Path(entry.dataset)

@@ -95,6 +95,12 @@ def _open(path: Path) -> av.container.InputContainer:
     return container
 
 
+def _to_rgb(frame: av.VideoFrame) -> np.ndarray:
+    # One scaling thread: swscale's automatic thread pool deadlocks in processes forked after it started
+    # (DataLoader workers forked from a process that has already decoded frames).
+    return frame.reformat(format="rgb24", threads=1).to_ndarray()
+
+
 def _frame_time(frame: av.VideoFrame) -> float:
     return float(frame.pts * frame.time_base)
 
@@ -115,7 +121,7 @@ def decode_all(path: str | Path, from_ts: float = 0.0, to_ts: float = float("inf
                 continue
             if t >= to_ts - eps:
                 break
-            frames.append(frame.to_ndarray(format="rgb24"))
+            frames.append(_to_rgb(frame))
     except av.error.FFmpegError as e:
         raise DataError(path, "video", f"cannot be decoded (truncated?): {e}") from None
     finally:
@@ -168,7 +174,7 @@ class VideoReader:
                 while i < len(wanted) and t > wanted[i] + half:
                     i += 1  # requested time fell between frames: reported below
                 while i < len(wanted) and abs(t - wanted[i]) <= half:
-                    out[i] = frame.to_ndarray(format="rgb24")
+                    out[i] = _to_rgb(frame)
                     i += 1
                 if i >= len(wanted):
                     break

@@ -1,0 +1,55 @@
+"""Small team datasets written by the tests themselves."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chorus.data.synthetic import small_camera_spec, write_synthetic_team
+from chorus.data.team import TeamWriter
+from chorus.embodiments import EmbodimentSpec
+
+#: Pure colours per robot position, far apart even after lossy video coding.
+SIGNATURE_COLORS = ((255, 0, 0), (0, 0, 255), (0, 255, 0))
+
+
+def write_signature_team(root: Path, robots: list[tuple[str, EmbodimentSpec, str]], lengths: list[dict[str, int]],
+                         *, start_times: list[dict[str, float]] | None = None,
+                         salt: float = 0.0) -> Path:
+    """A team whose every value says which robot it belongs to.
+
+    Robot i's state is ``1000 (i + 1) + frame + salt``, its action ``-(1000 (i + 1) + frame + salt)``
+    in every dim, and its camera frames are filled with SIGNATURE_COLORS[i].
+    """
+    w = TeamWriter.create(root, team="sig", task="prove isolation", robots=robots)
+    for e, lens in enumerate(lengths):
+        ep = w.start_episode()
+        for i, (name, spec, _) in enumerate(robots):
+            for k in range(lens[name]):
+                v = 1000.0 * (i + 1) + k + salt
+                images = {c.name: np.full((c.height, c.width, 3), SIGNATURE_COLORS[i], np.uint8) for c in spec.cameras}
+                ep[name].add_frame(state=np.full(spec.state_dim, v), action=np.full(spec.action_dim, -v), images=images)
+        w.save_episode(ep, start_time=None if start_times is None else start_times[e])
+    return root
+
+
+@pytest.fixture(scope="session")
+def toy_team_master(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_synthetic_team(tmp_path_factory.mktemp("toy") / "team", episodes=3, seconds=1.0, image_size=16)
+
+
+@pytest.fixture
+def toy_team(toy_team_master: Path, tmp_path: Path) -> Path:
+    """A fresh copy of a 3-episode toy team (Kinova 15 Hz + YAM 30 Hz, 16 px cameras) that a test may damage."""
+    dst = tmp_path / "team"
+    shutil.copytree(toy_team_master, dst)
+    return dst
+
+
+@pytest.fixture
+def spec16() -> Callable[[str], EmbodimentSpec]:
+    return lambda key: small_camera_spec(key, 16)

@@ -1,0 +1,97 @@
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from chorus.data.sampler import RobotSampler, describe_shares, make_dataloader, robot_shares
+from chorus.data.stats import compute_team_stats
+from chorus.data.team import TeamDataset
+from chorus.data.tuples import TeamTupleDataset, TupleConfig
+from chorus.errors import ChorusError
+
+from .conftest import write_signature_team
+
+
+@pytest.fixture(scope="module")
+def three_robot(tmp_path_factory):
+    from chorus.data.synthetic import small_camera_spec
+
+    robots = [("kinova", small_camera_spec("kinova/mobile", 8), "Open the door."),
+              ("yam_1", small_camera_spec("yam/mobile", 8), "Left side."),
+              ("yam_2", small_camera_spec("yam/mobile", 8), "Right side.")]
+    team = TeamDataset(write_signature_team(tmp_path_factory.mktemp("s") / "t", robots,
+                                            [{"kinova": 10, "yam_1": 20, "yam_2": 20}] * 2))
+    return TeamTupleDataset(team, compute_team_stats(team), TupleConfig(horizon=2, image_hw=(8, 8)))
+
+
+def test_shares_for_each_weighting():
+    counts = {"kinova": 100, "yam_1": 200, "yam_2": 200}
+    assert robot_shares(counts, "uniform") == {"kinova": 0.2, "yam_1": 0.4, "yam_2": 0.4}
+    assert robot_shares(counts, "balanced") == pytest.approx({"kinova": 1 / 3, "yam_1": 1 / 3, "yam_2": 1 / 3})
+    # The paper's three-robot team: Kinova tuples x2.
+    assert robot_shares(counts, {"kinova": 2.0}) == pytest.approx({"kinova": 1 / 3, "yam_1": 1 / 3, "yam_2": 1 / 3})
+    assert robot_shares(counts, {"kinova": 2.0, "yam_1": 0.5}) == pytest.approx(
+        {"kinova": 200 / 500, "yam_1": 100 / 500, "yam_2": 200 / 500})
+
+
+@pytest.mark.parametrize(("weighting", "msg"), [
+    ("balancd", "did you mean 'balanced'"),
+    ({"kinnova": 2.0}, "unknown robot"),
+    ({"kinova": -1.0}, "non-negative"),
+    ({"kinova": 0.0, "yam_1": 0.0, "yam_2": 0.0}, "nothing to sample"),
+])
+def test_bad_weightings_are_explained(weighting, msg):
+    with pytest.raises(ChorusError, match=msg):
+        robot_shares({"kinova": 1, "yam_1": 1, "yam_2": 1}, weighting)
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "balanced", {"kinova": 2.0}])
+def test_drawn_shares_match_reported_shares(three_robot, weighting):
+    sampler = RobotSampler(three_robot, weighting, num_samples=20000, seed=3)
+    idx = np.fromiter(iter(sampler), dtype=np.int64)
+    drawn = Counter()
+    for name, (a, b) in three_robot.robot_ranges.items():
+        drawn[name] = int(((idx >= a) & (idx < b)).sum())
+    for name, share in sampler.shares().items():
+        assert drawn[name] / len(idx) == pytest.approx(share, abs=0.015)
+    # Within a robot, tuples are drawn uniformly: every one of them shows up.
+    a, b = three_robot.robot_ranges["kinova"]
+    assert set(idx[(idx >= a) & (idx < b)].tolist()) == set(range(a, b))
+
+
+def test_sampler_is_deterministic_per_seed_and_epoch(three_robot):
+    s = RobotSampler(three_robot, "balanced", num_samples=50, seed=7)
+    first = list(s)
+    assert list(s) == first
+    s.set_epoch(1)
+    assert list(s) != first
+    assert list(RobotSampler(three_robot, "balanced", num_samples=50, seed=8)) != first
+    ranks = [list(RobotSampler(three_robot, "uniform", num_samples=50, seed=7, rank=r, world_size=2)) for r in (0, 1)]
+    assert ranks[0] != ranks[1]
+
+
+def test_dataloader_with_workers_gives_the_same_batches(three_robot):
+    def batches(workers):
+        loader = make_dataloader(three_robot, batch_size=8, weighting={"kinova": 2.0}, num_samples=32,
+                                 num_workers=workers, seed=1)
+        return [(b["robot"], b["state"]) for b in loader]
+
+    serial, parallel = batches(0), batches(2)
+    assert len(serial) == 4
+    for (ra, sa), (rb, sb) in zip(serial, parallel, strict=True):
+        assert ra == rb
+        assert torch.equal(sa, sb)
+    b = next(iter(make_dataloader(three_robot, batch_size=4, num_samples=4)))
+    assert b["actions"].shape == (4, 2, 32)
+    assert b["images"]["top"].shape == (4, 8, 8, 3)
+    assert len(b["prompt"]) == 4
+
+
+def test_describe_shares_reports_weights(three_robot):
+    s = RobotSampler(three_robot, {"kinova": 2.0})
+    rows = {r["robot"]: r for r in describe_shares(s, three_robot)}
+    assert rows["kinova"]["weight"] == 2.0
+    assert rows["yam_1"]["weight"] == 1.0
+    assert sum(r["share"] for r in rows.values()) == pytest.approx(1.0)
+    assert rows["kinova"]["share"] == pytest.approx(40 / 120)

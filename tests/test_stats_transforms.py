@@ -1,0 +1,121 @@
+import numpy as np
+import pytest
+
+from chorus.data.stats import ArrayStats, RobotStats, compute_team_stats, load_stats, save_stats
+from chorus.data.team import TeamDataset
+from chorus.embodiments import get_embodiment
+from chorus.errors import ChorusError, DataError
+from chorus.transforms import MIN_SCALE, Normalizer, RobotPipeline, pad_dims, resize_image, team_slots
+
+
+def _x(n=500, d=5, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, d)) * [1, 10, 0.1, 3, 1] + [0, 5, -2, 0, 1]
+    x[:, 4] = 1.0  # a constant gripper
+    return x
+
+
+def test_stats_are_exact():
+    x = _x()
+    s = ArrayStats.compute(x)
+    assert np.array_equal(s.mean, x.mean(0))
+    assert np.array_equal(s.q01, np.quantile(x, 0.01, axis=0))
+    assert s.count == 500
+
+
+def test_stats_json_round_trip_is_bit_exact(tmp_path):
+    stats = {"r": RobotStats(ArrayStats.compute(_x()), ArrayStats.compute(_x(seed=1)))}
+    save_stats(tmp_path / "s.json", stats)
+    back = load_stats(tmp_path / "s.json")
+    assert back["r"] == stats["r"]
+    assert back["r"].state.q99.tobytes() == stats["r"].state.q99.tobytes()
+
+
+@pytest.mark.parametrize("mode", ["quantile", "zscore"])
+def test_normalise_round_trip(mode):
+    x = _x()
+    n = Normalizer.from_stats(ArrayStats.compute(x), mode)
+    y = n.normalize(x)
+    assert np.allclose(n.unnormalize(y), x, rtol=1e-6, atol=1e-5)
+    assert np.all(np.isfinite(y))
+
+
+def test_quantile_normalisation_maps_q01_q99_to_minus_one_one():
+    x = _x()
+    s = ArrayStats.compute(x)
+    n = Normalizer.from_stats(s, "quantile")
+    assert np.allclose(n.normalize(s.q01)[:4], -1, atol=1e-6)
+    assert np.allclose(n.normalize(s.q99)[:4], 1, atol=1e-6)
+    inside = n.normalize(x)[:, :4]
+    assert np.mean(np.abs(inside) <= 1.0) > 0.97
+
+
+@pytest.mark.parametrize("mode", ["quantile", "zscore"])
+def test_constant_dimensions_do_not_blow_up(mode):
+    x = _x()
+    n = Normalizer.from_stats(ArrayStats.compute(x), mode)
+    assert n.scale[4] == 1.0
+    # A value a hair off the constant (what a real gripper reports) stays a hair off, not ~1e6.
+    probe = x[0].copy()
+    probe[4] = 1.0 + 1e-3
+    assert abs(n.normalize(probe)[4]) < 1e-2
+    assert n.unnormalize(n.normalize(probe))[4] == pytest.approx(1.0 + 1e-3, abs=1e-6)
+    assert np.all(n.scale >= MIN_SCALE)
+
+
+def test_pad_and_unpad():
+    x = np.arange(14, dtype=np.float32).reshape(2, 7)
+    p, m = pad_dims(x)
+    assert p.shape == (2, 32)
+    assert np.array_equal(p[:, :7], x)
+    assert m.sum() == 7
+    with pytest.raises(ChorusError, match="more than the 32"):
+        pad_dims(np.zeros(33))
+
+
+def test_pipeline_outputs_clip_to_limits_and_fill_absent_slots():
+    spec = get_embodiment("kinova/arm")
+    x = np.random.default_rng(0).normal(size=(200, 8))
+    stats = RobotStats(ArrayStats.compute(x), ArrayStats.compute(x))
+    p = RobotPipeline(spec, stats, slots=("top", "wrist", "rear"), image_hw=(8, 8))
+    out = p.inputs({"state": x[0], "actions": x[:3], "images": {"top": np.full((16, 16, 3), 200, np.uint8)}})
+    assert out["image_masks"] == {"top": True, "wrist": False, "rear": False}
+    assert out["images"]["top"].shape == (8, 8, 3)
+    assert np.all(out["images"]["rear"] == 0)
+    huge = np.full((1, 32), 1e3, np.float32)
+    clipped = p.outputs(huge)
+    assert np.all(clipped <= spec.action_high)
+
+
+def test_pipeline_rejects_stats_of_another_layout():
+    x = np.zeros((10, 7))
+    with pytest.raises(ChorusError, match="recompute them"):
+        RobotPipeline(get_embodiment("kinova/arm"), RobotStats(ArrayStats.compute(x), ArrayStats.compute(x)),
+                      slots=("top", "wrist"), image_hw=(8, 8))
+
+
+def test_resize_keeps_uint8_and_colour():
+    img = np.zeros((32, 32, 3), np.uint8)
+    img[..., 2] = 255
+    small = resize_image(img, (8, 8))
+    assert small.dtype == np.uint8
+    assert small.shape == (8, 8, 3)
+    assert np.all(small[..., 2] == 255)
+
+
+def test_team_slots_union_in_order():
+    specs = [get_embodiment("kinova/mobile"), get_embodiment("yam/arm")]
+    assert team_slots(specs) == ("top", "wrist")
+
+
+def test_team_stats_are_per_robot(toy_team):
+    team = TeamDataset(toy_team)
+    stats = compute_team_stats(team)
+    assert stats["kinova"].action.dim == 11
+    assert stats["yam"].action.dim == 7
+    assert stats["yam"].action.count == team.num_frames("yam")
+
+
+def test_missing_stats_file_names_the_command(tmp_path):
+    with pytest.raises(DataError, match="chorus data stats"):
+        load_stats(tmp_path / "nope.json")
