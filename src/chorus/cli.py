@@ -21,7 +21,17 @@ from rich.table import Table
 from chorus.errors import ChorusError
 
 console = Console()
+if not console.is_terminal:
+    console.width = 160  # piped or captured output: wide enough that table cells stay whole
 err_console = Console(stderr=True)
+
+
+def _table(title: str, *columns: str) -> Table:
+    """A table whose cells wrap rather than truncate (output is often piped or read in narrow terminals)."""
+    table = Table(title=title)
+    for col in columns:
+        table.add_column(col, overflow="fold")
+    return table
 
 
 def _progress() -> Progress:
@@ -43,10 +53,9 @@ class DataInfo:
         team = TeamDataset(self.path, check_videos=False)
         counts = {r.name: team.num_frames(r.name) for r in team.robots}
         uni, bal = robot_shares(counts, "uniform"), robot_shares(counts, "balanced")
-        table = Table(title=f"team '{team.name}' — {team.num_episodes} episodes — task: {team.manifest.task}")
-        for col in ("robot", "embodiment", "Hz", "frames", "seconds", "action dims", "cameras", "share uniform",
-                    "share balanced", "prompt"):
-            table.add_column(col)
+        table = _table(f"team '{team.name}' — {team.num_episodes} episodes — task: {team.manifest.task}",
+                       "robot", "embodiment", "Hz", "frames", "seconds", "action dims", "cameras", "share uniform",
+                       "share balanced", "prompt")
         for r in team.robots:
             cams = ", ".join(f"{c.name} {c.height}x{c.width}" for c in r.spec.cameras)
             table.add_row(r.name, r.spec.key, str(r.fps), str(counts[r.name]), f"{counts[r.name] / r.fps:.1f}",
@@ -90,15 +99,13 @@ class DataStats:
         from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
         from chorus.data.team import TeamDataset
 
-        team = TeamDataset(self.path, check_videos=False)
+        team = TeamDataset(self.path)
         with _progress() as bar:
             task = bar.add_task("computing norm stats", total=sum(team.num_frames(r.name) for r in team.robots))
             stats = compute_team_stats(team, progress=lambda _name, n: bar.advance(task, n))
         out = self.out or self.path / NORM_STATS_NAME
         save_stats(out, stats)
-        table = Table(title=f"norm stats -> {out}")
-        for col in ("robot", "quantity", "dims", "frames", "constant dims (not scaled)"):
-            table.add_column(col)
+        table = _table(f"norm stats -> {out}", "robot", "quantity", "dims", "frames", "constant dims (not scaled)")
         from chorus.transforms import MIN_SCALE
 
         for name, s in stats.items():
@@ -173,9 +180,7 @@ class EmbodimentsList:
     def run(self) -> None:
         from chorus.embodiments import list_embodiments
 
-        table = Table(title="embodiments")
-        for col in ("key", "token", "Hz", "action", "state", "cameras", "description"):
-            table.add_column(col)
+        table = _table("embodiments", "key", "token", "Hz", "action", "state", "cameras", "description")
         for s in list_embodiments():
             table.add_row(s.key, s.token, f"{s.control_hz:g}", str(s.action_dim), str(s.state_dim),
                           ", ".join(s.camera_names), s.description)
@@ -192,9 +197,8 @@ class EmbodimentsShow:
         from chorus.embodiments import get_embodiment
 
         s = get_embodiment(self.key)
-        table = Table(title=f"{s.key} {s.token} {s.control_hz:g} Hz — {s.description}")
-        for col in ("#", "action dim", "group", "low", "high", "unit", "representation"):
-            table.add_column(col)
+        table = _table(f"{s.key} {s.token} {s.control_hz:g} Hz — {s.description}", "#", "action dim", "group", "low",
+                       "high", "unit", "representation")
         for i, d in enumerate(s.action):
             table.add_row(str(i), d.name, d.group, f"{d.low:g}", f"{d.high:g}", d.unit, d.representation)
         console.print(table)

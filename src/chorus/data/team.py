@@ -142,15 +142,13 @@ def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, 
     if abs(spec.control_hz - entry.fps) > 1e-6:
         raise DataError(mpath, f"robots.{entry.name}.fps", f"is {entry.fps} but embodiment '{spec.key}' runs at "
                         f"{spec.control_hz:g} Hz")
-    for key, names, dim in ((ACTION_KEY, ds.action_names, spec.action_dim), (STATE_KEY, ds.state_names, spec.state_dim)):
+    # Dimension names may differ (a real recording names motors); counts and order are what must agree.
+    for key, dim in ((ACTION_KEY, spec.action_dim), (STATE_KEY, spec.state_dim)):
         n = int(ds.info["features"][key]["shape"][0])
         if n > MAX_DIM:
             raise DataError(info, f"features.{key}.shape", f"{n} dims is more than the {MAX_DIM} the model takes")
         if n != dim:
             raise DataError(info, f"features.{key}.shape", f"{n} dims but embodiment '{spec.key}' has {dim}")
-        expected = spec.action_names if key == ACTION_KEY else spec.state_names
-        if names and entry.spec is not None and list(names) != expected:
-            raise DataError(info, f"features.{key}.names", f"{names} differ from embodiment '{spec.key}': {expected}")
     for cam in spec.cameras:
         dcam = entry.cameras.get(cam.name, cam.name)
         if dcam not in ds.cameras:
