@@ -17,12 +17,17 @@ from chorus.embodiments import EmbodimentSpec
 SIGNATURE_COLORS = ((255, 0, 0), (0, 0, 255), (0, 255, 0))
 
 
-def write_signature_team(root: Path, robots: list[tuple[str, EmbodimentSpec, str]], lengths: list[dict[str, int]],
-                         *, start_times: list[dict[str, float]] | None = None,
-                         salt: float = 0.0) -> Path:
+def write_signature_team(
+    root: Path,
+    robots: list[tuple[str, EmbodimentSpec, str]],
+    lengths: list[dict[str, int]],
+    *,
+    start_times: list[dict[str, float]] | None = None,
+    salt: dict[str, float] | None = None,
+) -> Path:
     """A team whose every value says which robot it belongs to.
 
-    Robot i's state is ``1000 (i + 1) + frame + salt``, its action ``-(1000 (i + 1) + frame + salt)``
+    Robot i's state is ``1000 (i + 1) + frame + salt[name]``, its action ``-(1000 (i + 1) + frame + salt)``
     in every dim, and its camera frames are filled with SIGNATURE_COLORS[i].
     """
     w = TeamWriter.create(root, team="sig", task="prove isolation", robots=robots)
@@ -30,7 +35,7 @@ def write_signature_team(root: Path, robots: list[tuple[str, EmbodimentSpec, str
         ep = w.start_episode()
         for i, (name, spec, _) in enumerate(robots):
             for k in range(lens[name]):
-                v = 1000.0 * (i + 1) + k + salt
+                v = 1000.0 * (i + 1) + k + (salt or {}).get(name, 0.0)
                 images = {c.name: np.full((c.height, c.width, 3), SIGNATURE_COLORS[i], np.uint8) for c in spec.cameras}
                 ep[name].add_frame(state=np.full(spec.state_dim, v), action=np.full(spec.action_dim, -v), images=images)
         w.save_episode(ep, start_time=None if start_times is None else start_times[e])

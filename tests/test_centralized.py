@@ -20,16 +20,20 @@ def _ramp_team(root, spec16, *, kinova_start=0.0, yam_start=0.0, seconds=1.0):
             t = k / spec.control_hz
             a = np.full(spec.action_dim, t, np.float32)
             a[g] = 1.0 if t >= 0.5 else 0.0
-            ep[name].add_frame(state=np.full(spec.state_dim, t), action=a,
-                               images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras})
+            ep[name].add_frame(
+                state=np.full(spec.state_dim, t),
+                action=a,
+                images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras},
+            )
     w.save_episode(ep, start_time={"kinova": kinova_start, "yam": yam_start})
     return TeamDataset(root)
 
 
 def test_downsample_runs_at_the_slow_rate_and_subsamples_the_fast_robot(tmp_path, spec16):
     team = _ramp_team(tmp_path / "t", spec16)
-    ds = CentralizedTeamDataset(team, compute_team_stats(team), CentralizedConfig(rate="downsample", horizon=4,
-                                                                                   image_hw=(16, 16)))
+    ds = CentralizedTeamDataset(
+        team, compute_team_stats(team), CentralizedConfig(rate="downsample", horizon=4, image_hw=(16, 16))
+    )
     assert ds.rate == 15.0
     assert len(ds) == 15  # both streams cover 0 .. 14/15 s
     joint, pad = ds.joint_actions(0, 2)
@@ -48,9 +52,11 @@ def test_downsample_runs_at_the_slow_rate_and_subsamples_the_fast_robot(tmp_path
 @pytest.mark.parametrize("interp", ["hold", "linear"])
 def test_upsample_holds_or_interpolates_the_slow_robot(tmp_path, spec16, interp):
     team = _ramp_team(tmp_path / "t", spec16)
-    ds = CentralizedTeamDataset(team, compute_team_stats(team), CentralizedConfig(rate="upsample", horizon=6,
-                                                                                   interpolation=interp,
-                                                                                   image_hw=(16, 16)))
+    ds = CentralizedTeamDataset(
+        team,
+        compute_team_stats(team),
+        CentralizedConfig(rate="upsample", horizon=6, interpolation=interp, image_hw=(16, 16)),
+    )
     assert ds.rate == 30.0
     assert len(ds) == 29  # the Kinova's last frame is at 14/15 s = tick 28
     joint, _ = ds.joint_actions(0, 0)
@@ -64,9 +70,11 @@ def test_upsample_holds_or_interpolates_the_slow_robot(tmp_path, spec16, interp)
 
 def test_gripper_dims_take_the_nearest_step_never_a_blend(tmp_path, spec16):
     team = _ramp_team(tmp_path / "t", spec16)
-    ds = CentralizedTeamDataset(team, compute_team_stats(team), CentralizedConfig(rate="upsample", horizon=29,
-                                                                                   interpolation="linear",
-                                                                                   image_hw=(16, 16)))
+    ds = CentralizedTeamDataset(
+        team,
+        compute_team_stats(team),
+        CentralizedConfig(rate="upsample", horizon=29, interpolation="linear", image_hw=(16, 16)),
+    )
     joint, _ = ds.joint_actions(0, 0)
     g = ds.layout["kinova"][0] + team.robot("kinova").spec.action_names.index("gripper")
     assert set(np.unique(joint[:, g]).tolist()) == {0.0, 1.0}
@@ -86,8 +94,9 @@ def test_resample_actions_hold_linear_nearest():
 
 def test_start_times_align_the_streams(tmp_path, spec16):
     team = _ramp_team(tmp_path / "t", spec16, kinova_start=0.0, yam_start=0.2)
-    ds = CentralizedTeamDataset(team, compute_team_stats(team), CentralizedConfig(rate="downsample", horizon=2,
-                                                                                   image_hw=(16, 16)))
+    ds = CentralizedTeamDataset(
+        team, compute_team_stats(team), CentralizedConfig(rate="downsample", horizon=2, image_hw=(16, 16))
+    )
     joint, _ = ds.joint_actions(0, 0)
     # The window opens when the YAM starts (0.2 s shared): Kinova's own time is 0.2 s, the YAM's 0.
     assert joint[0, ds.layout["kinova"][0]] == pytest.approx(0.2, abs=1e-6)
@@ -107,8 +116,11 @@ def test_joint_action_beyond_32_dims_is_refused(tmp_path, spec16):
     w = TeamWriter.create(tmp_path / "t", team="big", task="t", robots=robots)
     ep = w.start_episode()
     for name, spec, _ in robots:
-        ep[name].add_frame(state=np.zeros(11), action=np.zeros(11),
-                           images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras})
+        ep[name].add_frame(
+            state=np.zeros(11),
+            action=np.zeros(11),
+            images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras},
+        )
     w.save_episode(ep)
     team = TeamDataset(tmp_path / "t")
     with pytest.raises(ChorusError, match="33/33 dims"):

@@ -127,26 +127,48 @@ BAD = {
     # case: (damage, file expected in the message, field expected in the message)
     "missing robot dataset": (lambda t: shutil.rmtree(t / "robots" / "yam"), "robots/yam", "robots.yam.dataset"),
     "episode counts differ": (
-        lambda t: LeRobotV3Writer.open(t / "robots" / "yam").truncate(2), "robots/yam/meta/info.json", "total_episodes"),
+        lambda t: LeRobotV3Writer.open(t / "robots" / "yam").truncate(2),
+        "robots/yam/meta/info.json",
+        "total_episodes",
+    ),
     "empty episode": (lambda t: _rewrite_data(t, "yam", lambda tb: tb.slice(0, 0)), "robots/yam/data", "episode"),
-    "non-monotonic timestamps": (lambda t: _rewrite_data(t, "kinova", _swap_timestamps), "robots/kinova/data",
-                                 "timestamp"),
-    "fps differs from manifest": (lambda t: _edit_json(t / "robots/yam/meta/info.json", lambda i: i.update(fps=15)),
-                                  "robots/yam/meta/info.json", "fps"),
+    "non-monotonic timestamps": (
+        lambda t: _rewrite_data(t, "kinova", _swap_timestamps),
+        "robots/kinova/data",
+        "timestamp",
+    ),
+    "fps differs from manifest": (
+        lambda t: _edit_json(t / "robots/yam/meta/info.json", lambda i: i.update(fps=15)),
+        "robots/yam/meta/info.json",
+        "fps",
+    ),
     "NaN in action": (lambda t: _rewrite_data(t, "yam", _nan_action), "robots/yam/data", "action"),
-    "more than 32 action dims": (lambda t: _edit_json(t / "robots/kinova/meta/info.json", _more_than_32),
-                                 "robots/kinova/meta/info.json", "features.action.shape"),
+    "more than 32 action dims": (
+        lambda t: _edit_json(t / "robots/kinova/meta/info.json", _more_than_32),
+        "robots/kinova/meta/info.json",
+        "features.action.shape",
+    ),
     "unknown embodiment": (lambda t: _manifest(t, _unknown_embodiment), "team.json", "robots.yam.embodiment"),
-    "missing camera feature": (lambda t: _edit_json(t / "robots/kinova/meta/info.json", _drop_camera_feature),
-                               "robots/kinova/meta/info.json", "features.observation.images.wrist"),
+    "missing camera feature": (
+        lambda t: _edit_json(t / "robots/kinova/meta/info.json", _drop_camera_feature),
+        "robots/kinova/meta/info.json",
+        "features.observation.images.wrist",
+    ),
     "missing camera stream file": (
         lambda t: (t / "robots/yam/videos/observation.images.top/chunk-000/file-001.mp4").unlink(),
-        "observation.images.top/chunk-000/file-001.mp4", "observation.images.top"),
+        "observation.images.top/chunk-000/file-001.mp4",
+        "observation.images.top",
+    ),
     "corrupted parquet": (
         lambda t: (t / "robots/kinova" / lr.DATA_PATH.format(chunk_index=0, file_index=0)).write_bytes(b"PAR1garbage"),
-        "robots/kinova/data/chunk-000/file-000.parquet", "data"),
-    "truncated mp4": (lambda t: _truncate(t / "robots/kinova/videos/observation.images.wrist/chunk-000/file-002.mp4"),
-                      "observation.images.wrist/chunk-000/file-002.mp4", "video"),
+        "robots/kinova/data/chunk-000/file-000.parquet",
+        "data",
+    ),
+    "truncated mp4": (
+        lambda t: _truncate(t / "robots/kinova/videos/observation.images.wrist/chunk-000/file-002.mp4"),
+        "observation.images.wrist/chunk-000/file-002.mp4",
+        "video",
+    ),
 }
 
 
@@ -191,14 +213,21 @@ def test_truncated_mp4_also_fails_when_decoding_a_tuple(toy_team):
 
 # ------------------------------------------------------------------------------------------ team-create
 def _standalone(root: Path, episodes: int, fps: int = 30, action_dims: int = 7, cams=("top", "wrist")) -> Path:
-    w = LeRobotV3Writer.create(root, fps=fps, state_names=[f"s{i}" for i in range(7)],
-                               action_names=[f"a{i}" for i in range(action_dims)],
-                               cameras={c: (16, 16) for c in cams})
+    w = LeRobotV3Writer.create(
+        root,
+        fps=fps,
+        state_names=[f"s{i}" for i in range(7)],
+        action_names=[f"a{i}" for i in range(action_dims)],
+        cameras=dict.fromkeys(cams, (16, 16)),
+    )
     for e in range(episodes):
         ep = w.start_episode("hand over")
         for _ in range(3 + e):
-            ep.add_frame(state=np.zeros(7), action=np.zeros(action_dims),
-                         images={c: np.zeros((16, 16, 3), np.uint8) for c in cams})
+            ep.add_frame(
+                state=np.zeros(7),
+                action=np.zeros(action_dims),
+                images={c: np.zeros((16, 16, 3), np.uint8) for c in cams},
+            )
         w.save_episode(ep)
     return root
 
@@ -212,12 +241,21 @@ def _spec_file(tmp_path: Path, robots: list[dict], **extra) -> Path:
 def test_team_create_imports_existing_recordings(capsys, tmp_path):
     _standalone(tmp_path / "yam_rec", 2)
     _standalone(tmp_path / "arx_rec", 2, fps=10, cams=("head", "hand"))
-    spec = _spec_file(tmp_path, [
-        {"name": "yam", "embodiment": "yam/arm", "role": "You hold it.", "dataset": "yam_rec"},
-        {"name": "arx", "embodiment": "arx/arm", "role": "You take it.", "dataset": str(tmp_path / "arx_rec"),
-         "cameras": {"top": "head", "wrist": "hand"}},
-    ], start_times=[{"yam": 0.0, "arx": 0.1}, {"yam": 5.0, "arx": 5.0}])
-    code, out, err = run(capsys, "data", "team-create", spec, "--out", tmp_path / "team")
+    spec = _spec_file(
+        tmp_path,
+        [
+            {"name": "yam", "embodiment": "yam/arm", "role": "You hold it.", "dataset": "yam_rec"},
+            {
+                "name": "arx",
+                "embodiment": "arx/arm",
+                "role": "You take it.",
+                "dataset": str(tmp_path / "arx_rec"),
+                "cameras": {"top": "head", "wrist": "hand"},
+            },
+        ],
+        start_times=[{"yam": 0.0, "arx": 0.1}, {"yam": 5.0, "arx": 5.0}],
+    )
+    code, _, err = run(capsys, "data", "team-create", spec, "--out", tmp_path / "team")
     assert code == 0, err
     assert (tmp_path / "team" / "robots" / "arx" / "meta" / "info.json").is_file()
     from chorus.data.team import TeamDataset
@@ -225,27 +263,37 @@ def test_team_create_imports_existing_recordings(capsys, tmp_path):
     team = TeamDataset(tmp_path / "team")
     assert team.start_time(0, "arx") == 0.1
     assert team.robot("arx").dataset_camera("top") == "head"
-    code, out, _ = run(capsys, "data", "validate", tmp_path / "team")
+    code, _out, _ = run(capsys, "data", "validate", tmp_path / "team")
     assert code == 0
     code, _, _ = run(capsys, "data", "team-create", spec, "--out", tmp_path / "linked", "--link")
     assert code == 0
     assert not (tmp_path / "linked" / "robots").exists()
 
 
-@pytest.mark.parametrize(("case", "msg"), [
-    ("episode counts", "episode counts differ"),
-    ("unknown embodiment", "did you mean"),
-    ("missing dataset", "robot dataset is missing"),
-    ("too many dims", "more than the 32"),
-    ("fps", "runs at 30 Hz"),
-    ("missing camera", "camera stream of 'yam' is missing"),
-])
+@pytest.mark.parametrize(
+    ("case", "msg"),
+    [
+        ("episode counts", "episode counts differ"),
+        ("unknown embodiment", "did you mean"),
+        ("missing dataset", "robot dataset is missing"),
+        ("too many dims", "more than the 32"),
+        ("fps", "runs at 30 Hz"),
+        ("missing camera", "camera stream of 'yam' is missing"),
+    ],
+)
 def test_team_create_rejects_bad_input_and_writes_nothing(capsys, tmp_path, case, msg):
     _standalone(tmp_path / "a", 2)
-    _standalone(tmp_path / "b", 3 if case == "episode counts" else 2, action_dims=33 if case == "too many dims" else 7,
-                fps=15 if case == "fps" else 30, cams=("top",) if case == "missing camera" else ("top", "wrist"))
-    robots = [{"name": "kinova", "embodiment": "yam/arm", "role": "x", "dataset": "a"},
-              {"name": "yam", "embodiment": "yam/arm", "role": "y", "dataset": "b"}]
+    _standalone(
+        tmp_path / "b",
+        3 if case == "episode counts" else 2,
+        action_dims=33 if case == "too many dims" else 7,
+        fps=15 if case == "fps" else 30,
+        cams=("top",) if case == "missing camera" else ("top", "wrist"),
+    )
+    robots = [
+        {"name": "kinova", "embodiment": "yam/arm", "role": "x", "dataset": "a"},
+        {"name": "yam", "embodiment": "yam/arm", "role": "y", "dataset": "b"},
+    ]
     if case == "unknown embodiment":
         robots[1]["embodiment"] = "yamm/arm"
     if case == "missing dataset":

@@ -17,9 +17,12 @@ from chorus.errors import EmbodimentError
 
 def test_shipped_robots_mirror_the_paper():
     expected = {  # Appendix B: layouts and control rates per task variant
-        "kinova/mobile": (11, 15.0), "kinova/arm": (8, 10.0),
-        "arx/mobile": (10, 10.0), "arx/arm": (7, 10.0),
-        "yam/mobile": (10, 30.0), "yam/arm": (7, 30.0),
+        "kinova/mobile": (11, 15.0),
+        "kinova/arm": (8, 10.0),
+        "arx/mobile": (10, 10.0),
+        "arx/arm": (7, 10.0),
+        "yam/mobile": (10, 30.0),
+        "yam/arm": (7, 30.0),
     }
     got = {s.key: (s.action_dim, s.control_hz) for s in list_embodiments() if s.key in expected}
     assert got == expected
@@ -44,9 +47,15 @@ def test_clip_action_uses_limits():
 
 
 def _toy(n_action=2, **kw):
-    base = dict(name="toy", variant="v", token="<Toy>", control_hz=20.0,
-                action=tuple(Dim(f"a{i}", "joint", -1, 1) for i in range(n_action)),
-                state=(Dim("s", "joint"),), cameras=(Camera("top", 8, 8),))
+    base = {
+        "name": "toy",
+        "variant": "v",
+        "token": "<Toy>",
+        "control_hz": 20.0,
+        "action": tuple(Dim(f"a{i}", "joint", -1, 1) for i in range(n_action)),
+        "state": (Dim("s", "joint"),),
+        "cameras": (Camera("top", 8, 8),),
+    }
     base.update(kw)
     return EmbodimentSpec(**base)
 
@@ -66,13 +75,16 @@ def test_registering_a_different_layout_under_a_taken_key_is_refused():
         register_embodiment(_toy(variant="taken", control_hz=5.0))
 
 
-@pytest.mark.parametrize(("kw", "msg"), [
-    ({"n_action": MAX_DIM + 1}, "more than the 32"),
-    ({"token": "Toy"}, "token"),
-    ({"control_hz": 0.0}, "control_hz"),
-    ({"cameras": ()}, "camera"),
-    ({"name": "a/b"}, "no '/'"),
-])
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"n_action": MAX_DIM + 1}, "more than the 32"),
+        ({"token": "Toy"}, "token"),
+        ({"control_hz": 0.0}, "control_hz"),
+        ({"cameras": ()}, "camera"),
+        ({"name": "a/b"}, "no '/'"),
+    ],
+)
 def test_invalid_specs_are_rejected(kw, msg):
     with pytest.raises(EmbodimentError, match=msg):
         _toy(**kw)

@@ -1,7 +1,6 @@
 """The writer produces LeRobot's v3.0 layout field by field, and survives crashes."""
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +22,9 @@ def _frame(t: int, cams=CAMS) -> dict:
 
 
 def _write(root: Path, lengths=(12, 7), tasks=("reach", "reach")) -> LeRobotV3Writer:
-    w = LeRobotV3Writer.create(root, fps=15, state_names=["x", "y"], action_names=["x", "g"], cameras=CAMS,
-                               robot_type="toy/arm")
+    w = LeRobotV3Writer.create(
+        root, fps=15, state_names=["x", "y"], action_names=["x", "g"], cameras=CAMS, robot_type="toy/arm"
+    )
     for n, task in zip(lengths, tasks, strict=True):
         ep = w.start_episode(task)
         for t in range(n):
@@ -37,8 +37,14 @@ def test_info_json_matches_the_published_layout(tmp_path):
     _write(tmp_path / "ds")
     info = json.loads((tmp_path / "ds" / REF["stats_path"].replace("stats", "info")).read_text())
     assert list(info) == REF["info_keys"]
-    for key in ("codebase_version", "chunks_size", "data_files_size_in_mb", "video_files_size_in_mb", "data_path",
-                "video_path"):
+    for key in (
+        "codebase_version",
+        "chunks_size",
+        "data_files_size_in_mb",
+        "video_files_size_in_mb",
+        "data_path",
+        "video_path",
+    ):
         assert info[key] == REF[key], key
     assert info["fps"] == 15
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, 19, 1)
@@ -211,4 +217,4 @@ def test_writer_refuses_bad_frames_and_empty_episodes(tmp_path):
     with pytest.raises(DataError, match="not empty"):
         LeRobotV3Writer.create(tmp_path / "ds", fps=10, state_names=["x"], action_names=["x"], cameras={})
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "ds").rglob("*"))
-    assert os.listdir(tmp_path / "ds" / "meta") == ["info.json"]
+    assert [p.name for p in (tmp_path / "ds" / "meta").iterdir()] == ["info.json"]

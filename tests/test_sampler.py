@@ -17,11 +17,14 @@ from .conftest import write_signature_team
 def three_robot(tmp_path_factory):
     from chorus.data.synthetic import small_camera_spec
 
-    robots = [("kinova", small_camera_spec("kinova/mobile", 8), "Open the door."),
-              ("yam_1", small_camera_spec("yam/mobile", 8), "Left side."),
-              ("yam_2", small_camera_spec("yam/mobile", 8), "Right side.")]
-    team = TeamDataset(write_signature_team(tmp_path_factory.mktemp("s") / "t", robots,
-                                            [{"kinova": 10, "yam_1": 20, "yam_2": 20}] * 2))
+    robots = [
+        ("kinova", small_camera_spec("kinova/mobile", 8), "Open the door."),
+        ("yam_1", small_camera_spec("yam/mobile", 8), "Left side."),
+        ("yam_2", small_camera_spec("yam/mobile", 8), "Right side."),
+    ]
+    team = TeamDataset(
+        write_signature_team(tmp_path_factory.mktemp("s") / "t", robots, [{"kinova": 10, "yam_1": 20, "yam_2": 20}] * 2)
+    )
     return TeamTupleDataset(team, compute_team_stats(team), TupleConfig(horizon=2, image_hw=(8, 8)))
 
 
@@ -32,15 +35,19 @@ def test_shares_for_each_weighting():
     # The paper's three-robot team: Kinova tuples x2.
     assert robot_shares(counts, {"kinova": 2.0}) == pytest.approx({"kinova": 1 / 3, "yam_1": 1 / 3, "yam_2": 1 / 3})
     assert robot_shares(counts, {"kinova": 2.0, "yam_1": 0.5}) == pytest.approx(
-        {"kinova": 200 / 500, "yam_1": 100 / 500, "yam_2": 200 / 500})
+        {"kinova": 200 / 500, "yam_1": 100 / 500, "yam_2": 200 / 500}
+    )
 
 
-@pytest.mark.parametrize(("weighting", "msg"), [
-    ("balancd", "did you mean 'balanced'"),
-    ({"kinnova": 2.0}, "unknown robot"),
-    ({"kinova": -1.0}, "non-negative"),
-    ({"kinova": 0.0, "yam_1": 0.0, "yam_2": 0.0}, "nothing to sample"),
-])
+@pytest.mark.parametrize(
+    ("weighting", "msg"),
+    [
+        ("balancd", "did you mean 'balanced'"),
+        ({"kinnova": 2.0}, "unknown robot"),
+        ({"kinova": -1.0}, "non-negative"),
+        ({"kinova": 0.0, "yam_1": 0.0, "yam_2": 0.0}, "nothing to sample"),
+    ],
+)
 def test_bad_weightings_are_explained(weighting, msg):
     with pytest.raises(ChorusError, match=msg):
         robot_shares({"kinova": 1, "yam_1": 1, "yam_2": 1}, weighting)
@@ -73,8 +80,9 @@ def test_sampler_is_deterministic_per_seed_and_epoch(three_robot):
 
 def test_dataloader_with_workers_gives_the_same_batches(three_robot):
     def batches(workers):
-        loader = make_dataloader(three_robot, batch_size=8, weighting={"kinova": 2.0}, num_samples=32,
-                                 num_workers=workers, seed=1)
+        loader = make_dataloader(
+            three_robot, batch_size=8, weighting={"kinova": 2.0}, num_samples=32, num_workers=workers, seed=1
+        )
         return [(b["robot"], b["state"]) for b in loader]
 
     serial, parallel = batches(0), batches(2)

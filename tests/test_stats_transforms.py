@@ -90,8 +90,12 @@ def test_pipeline_outputs_clip_to_limits_and_fill_absent_slots():
 def test_pipeline_rejects_stats_of_another_layout():
     x = np.zeros((10, 7))
     with pytest.raises(ChorusError, match="recompute them"):
-        RobotPipeline(get_embodiment("kinova/arm"), RobotStats(ArrayStats.compute(x), ArrayStats.compute(x)),
-                      slots=("top", "wrist"), image_hw=(8, 8))
+        RobotPipeline(
+            get_embodiment("kinova/arm"),
+            RobotStats(ArrayStats.compute(x), ArrayStats.compute(x)),
+            slots=("top", "wrist"),
+            image_hw=(8, 8),
+        )
 
 
 def test_resize_keeps_uint8_and_colour():

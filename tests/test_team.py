@@ -16,8 +16,12 @@ def _robots(spec16):
 
 
 def test_each_robot_is_a_lerobot_dataset_at_its_own_rate(tmp_path, spec16):
-    root = write_signature_team(tmp_path / "t", _robots(spec16), [{"kinova": 6, "yam": 12}, {"kinova": 3, "yam": 5}],
-                                start_times=[{"kinova": 10.0, "yam": 10.02}, {"kinova": 20.0, "yam": 19.9}])
+    root = write_signature_team(
+        tmp_path / "t",
+        _robots(spec16),
+        [{"kinova": 6, "yam": 12}, {"kinova": 3, "yam": 5}],
+        start_times=[{"kinova": 10.0, "yam": 10.02}, {"kinova": 20.0, "yam": 19.9}],
+    )
     for name, fps, frames in (("kinova", 15, 9), ("yam", 30, 17)):
         ds = LeRobotV3Dataset(root / "robots" / name)
         assert (ds.fps, ds.num_episodes, ds.num_frames) == (fps, 2, frames)
@@ -43,8 +47,11 @@ def test_failed_team_commit_rolls_back_every_robot(tmp_path, spec16, monkeypatch
     ep = w.start_episode()
     for name, spec, _ in _robots(spec16):
         for _ in range(2):
-            ep[name].add_frame(state=np.zeros(spec.state_dim), action=np.zeros(spec.action_dim),
-                               images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras})
+            ep[name].add_frame(
+                state=np.zeros(spec.state_dim),
+                action=np.zeros(spec.action_dim),
+                images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras},
+            )
     real = type(w.writers["yam"]).save_episode
 
     def fail_for_yam(self, buffer):
@@ -67,8 +74,11 @@ def test_crash_between_robot_commits_keeps_the_team_readable(tmp_path, spec16):
     w = TeamWriter.open(root)
     ep = w.start_episode()
     spec = robots[0][1]
-    ep["kinova"].add_frame(state=np.zeros(spec.state_dim), action=np.zeros(spec.action_dim),
-                           images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras})
+    ep["kinova"].add_frame(
+        state=np.zeros(spec.state_dim),
+        action=np.zeros(spec.action_dim),
+        images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras},
+    )
     w.writers["kinova"].save_episode(ep["kinova"])
     ep["yam"].discard()
     team = TeamDataset(root)
@@ -83,8 +93,11 @@ def test_team_writer_refuses_empty_robot_streams(tmp_path, spec16):
     w = TeamWriter.create(tmp_path / "t", team="x", task="y", robots=_robots(spec16))
     ep = w.start_episode()
     spec = _robots(spec16)[0][1]
-    ep["kinova"].add_frame(state=np.zeros(spec.state_dim), action=np.zeros(spec.action_dim),
-                           images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras})
+    ep["kinova"].add_frame(
+        state=np.zeros(spec.state_dim),
+        action=np.zeros(spec.action_dim),
+        images={c.name: np.zeros((16, 16, 3), np.uint8) for c in spec.cameras},
+    )
     with pytest.raises(DataError, match=r"\['yam'\] recorded no frames"):
         w.save_episode(ep)
     with pytest.raises(DataError, match="no episodes"):

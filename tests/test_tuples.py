@@ -15,8 +15,11 @@ LENGTHS = [{"kinova": 6, "yam": 12, "arx": 4}, {"kinova": 5, "yam": 9, "arx": 7}
 
 
 def _robots(spec16):
-    return [("kinova", spec16("kinova/mobile"), "You take it."), ("yam", spec16("yam/arm"), "You give it."),
-            ("arx", spec16("arx/arm"), "You watch.")]
+    return [
+        ("kinova", spec16("kinova/mobile"), "You take it."),
+        ("yam", spec16("yam/arm"), "You give it."),
+        ("arx", spec16("arx/arm"), "You watch."),
+    ]
 
 
 @pytest.fixture
@@ -58,8 +61,9 @@ def test_a_robots_tuples_do_not_change_when_a_teammates_data_does(tmp_path, spec
     a = TeamDataset(write_signature_team(tmp_path / "a", robots, LENGTHS))
     # Same team except the YAM's data: other values, other episode lengths.
     other = [dict(lens, yam=lens["yam"] + 3) for lens in LENGTHS]
-    w = write_signature_team(tmp_path / "b", robots[:1] + [("yam", robots[1][1], "Something else.")] + robots[2:],
-                             other, salt=0.0)
+    w = write_signature_team(
+        tmp_path / "b", [robots[0], ("yam", robots[1][1], "Something else."), robots[2]], other, salt={"yam": 500.0}
+    )
     b = TeamDataset(w)
     stats_a, stats_b = compute_team_stats(a), compute_team_stats(b)
     assert stats_a["kinova"] == stats_b["kinova"]
@@ -113,8 +117,9 @@ def test_cached_and_decoded_frames_agree(sig_team):
 
 
 def test_preload_refuses_beyond_its_memory_budget(sig_team):
-    ds = TeamTupleDataset(sig_team, compute_team_stats(sig_team),
-                          TupleConfig(horizon=2, image_hw=(16, 16), memory_budget_gb=1e-6))
+    ds = TeamTupleDataset(
+        sig_team, compute_team_stats(sig_team), TupleConfig(horizon=2, image_hw=(16, 16), memory_budget_gb=1e-6)
+    )
     with pytest.raises(ChorusError, match="memory_budget_gb"):
         ds.preload(show_progress=False)
 

@@ -35,8 +35,14 @@ def _table(title: str, *columns: str) -> Table:
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err_console, transient=True)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=True,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -47,19 +53,39 @@ class DataInfo:
     path: tyro.conf.Positional[Path]  # team directory (holds team.json)
 
     def run(self) -> None:
-        from chorus.data.team import TeamDataset
         from chorus.data.sampler import robot_shares
+        from chorus.data.team import TeamDataset
 
         team = TeamDataset(self.path, check_videos=False)
         counts = {r.name: team.num_frames(r.name) for r in team.robots}
         uni, bal = robot_shares(counts, "uniform"), robot_shares(counts, "balanced")
-        table = _table(f"team '{team.name}' — {team.num_episodes} episodes — task: {team.manifest.task}",
-                       "robot", "embodiment", "Hz", "frames", "seconds", "action dims", "cameras", "share uniform",
-                       "share balanced", "prompt")
+        table = _table(
+            f"team '{team.name}' — {team.num_episodes} episodes — task: {team.manifest.task}",
+            "robot",
+            "embodiment",
+            "Hz",
+            "frames",
+            "seconds",
+            "action dims",
+            "cameras",
+            "share uniform",
+            "share balanced",
+            "prompt",
+        )
         for r in team.robots:
             cams = ", ".join(f"{c.name} {c.height}x{c.width}" for c in r.spec.cameras)
-            table.add_row(r.name, r.spec.key, str(r.fps), str(counts[r.name]), f"{counts[r.name] / r.fps:.1f}",
-                          str(r.spec.action_dim), cams, f"{uni[r.name]:.1%}", f"{bal[r.name]:.1%}", r.prompt)
+            table.add_row(
+                r.name,
+                r.spec.key,
+                str(r.fps),
+                str(counts[r.name]),
+                f"{counts[r.name] / r.fps:.1f}",
+                str(r.spec.action_dim),
+                cams,
+                f"{uni[r.name]:.1%}",
+                f"{bal[r.name]:.1%}",
+                r.prompt,
+            )
         console.print(table)
         stats_path = self.path / "norm_stats.json"
         console.print(f"norm stats: {stats_path if stats_path.is_file() else 'missing (run `chorus data stats`)'}")
@@ -79,12 +105,16 @@ class DataValidate:
 
         with _progress() as bar:
             task = bar.add_task("decoding camera streams", total=None)
-            report = validate_team(self.path, decode_videos=self.decode_videos,
-                                   progress=lambda i, n: bar.update(task, completed=i, total=n))
+            report = validate_team(
+                self.path,
+                decode_videos=self.decode_videos,
+                progress=lambda i, n: bar.update(task, completed=i, total=n),
+            )
         for note in report.notes:
             console.print(f"note: {note}")
-        parts = ", ".join(f"{k}: {v['episodes']} episodes / {v['frames']} frames at {v['fps']} Hz"
-                          for k, v in report.robots.items())
+        parts = ", ".join(
+            f"{k}: {v['episodes']} episodes / {v['frames']} frames at {v['fps']} Hz" for k, v in report.robots.items()
+        )
         console.print(f"ok: team '{report.team}' is valid ({parts})")
 
 
@@ -148,8 +178,9 @@ class DataSynth:
             raise ChorusError(f"{self.out}: already exists; choose a new output directory")
         with _progress() as bar:
             bar.add_task("recording toy team episodes", total=None)
-            write_synthetic_team(self.out, episodes=self.episodes, seconds=self.seconds, image_size=self.image_size,
-                                 seed=self.seed)
+            write_synthetic_team(
+                self.out, episodes=self.episodes, seconds=self.seconds, image_size=self.image_size, seed=self.seed
+            )
         console.print(f"ok: toy team written to {self.out}")
 
 
@@ -182,8 +213,15 @@ class EmbodimentsList:
 
         table = _table("embodiments", "key", "token", "Hz", "action", "state", "cameras", "description")
         for s in list_embodiments():
-            table.add_row(s.key, s.token, f"{s.control_hz:g}", str(s.action_dim), str(s.state_dim),
-                          ", ".join(s.camera_names), s.description)
+            table.add_row(
+                s.key,
+                s.token,
+                f"{s.control_hz:g}",
+                str(s.action_dim),
+                str(s.state_dim),
+                ", ".join(s.camera_names),
+                s.description,
+            )
         console.print(table)
 
 
@@ -197,17 +235,26 @@ class EmbodimentsShow:
         from chorus.embodiments import get_embodiment
 
         s = get_embodiment(self.key)
-        table = _table(f"{s.key} {s.token} {s.control_hz:g} Hz — {s.description}", "#", "action dim", "group", "low",
-                       "high", "unit", "representation")
+        table = _table(
+            f"{s.key} {s.token} {s.control_hz:g} Hz — {s.description}",
+            "#",
+            "action dim",
+            "group",
+            "low",
+            "high",
+            "unit",
+            "representation",
+        )
         for i, d in enumerate(s.action):
             table.add_row(str(i), d.name, d.group, f"{d.low:g}", f"{d.high:g}", d.unit, d.representation)
         console.print(table)
-        console.print("cameras: " + ", ".join(f"{c.name} ({c.height}x{c.width}, slot {c.slot_name})" for c in s.cameras))
+        console.print(
+            "cameras: " + ", ".join(f"{c.name} ({c.height}x{c.width}, slot {c.slot_name})" for c in s.cameras)
+        )
 
 
 EmbodimentsCommand = (
-    Annotated[EmbodimentsList, tyro.conf.subcommand("list")]
-    | Annotated[EmbodimentsShow, tyro.conf.subcommand("show")]
+    Annotated[EmbodimentsList, tyro.conf.subcommand("list")] | Annotated[EmbodimentsShow, tyro.conf.subcommand("show")]
 )
 
 
@@ -234,8 +281,9 @@ class Demo:
     def run(self) -> None:
         from chorus.demo import run_demo
 
-        run_demo(self.out, episodes=self.episodes, batch_size=self.batch_size, num_workers=self.num_workers,
-                 console=console)
+        run_demo(
+            self.out, episodes=self.episodes, batch_size=self.batch_size, num_workers=self.num_workers, console=console
+        )
 
 
 Command = (
@@ -248,8 +296,9 @@ Command = (
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     try:
-        cmd = tyro.cli(Command, args=args, prog="chorus", description=__doc__,
-                       config=(tyro.conf.OmitSubcommandPrefixes,))
+        cmd = tyro.cli(
+            Command, args=args, prog="chorus", description=__doc__, config=(tyro.conf.OmitSubcommandPrefixes,)
+        )
         cmd.run()
     except ChorusError as e:
         err_console.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)

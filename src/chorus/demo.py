@@ -65,8 +65,9 @@ def plot_batch(batch: dict, path: Path, max_items: int = 6) -> None:
             ax.legend(fontsize=6, loc="lower left")
         ax.set_ylim(-1.6, 1.6)
         ax.set_title(f"A_r: {int(real.sum())} of 32 dims, H={len(acts)}", fontsize=8)
-        axes[i, 0].set_ylabel(f"{batch['robot'][i]}\nep {int(batch['episode_index'][i])} t={int(batch['frame_index'][i])}",
-                              fontsize=8)
+        axes[i, 0].set_ylabel(
+            f"{batch['robot'][i]}\nep {int(batch['episode_index'][i])} t={int(batch['frame_index'][i])}", fontsize=8
+        )
     fig.suptitle("one batch of single-robot tuples (each row: one robot's own views and action chunk)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -92,15 +93,17 @@ def plot_timeline(team: TeamDataset, episode: int, path: Path) -> None:
     ax1.set_ylabel("ee_x command (m)")
     ax1.set_xlabel("shared clock (s)")
     ax0.legend(fontsize=8)
-    ax0.set_title(f"team episode {episode}: each robot's own stream, aligned by the manifest's start times",
-                  fontsize=10)
+    ax0.set_title(
+        f"team episode {episode}: each robot's own stream, aligned by the manifest's start times", fontsize=10
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
-def run_demo(out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers: int = 2,
-             console: Console | None = None) -> dict:
+def run_demo(
+    out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers: int = 2, console: Console | None = None
+) -> dict:
     console = console or Console()
     out = Path(out)
     _prepare(out)
@@ -114,8 +117,10 @@ def run_demo(out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers:
     t = time.perf_counter()
     report = validate_team(root)
     timings["validate_s"] = time.perf_counter() - t
-    console.print(f"[bold]2. validated[/] every stream ({sum(v['decoded_frames'] for v in report.robots.values())} "
-                  "frames decoded)")
+    console.print(
+        f"[bold]2. validated[/] every stream ({sum(v['decoded_frames'] for v in report.robots.values())} "
+        "frames decoded)"
+    )
 
     team = TeamDataset(root)
     stats = compute_team_stats(team)
@@ -124,8 +129,9 @@ def run_demo(out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers:
 
     ds = TeamTupleDataset(team, stats, TupleConfig(horizon=50, image_hw=(64, 64)))
     ds.preload(show_progress=False)
-    loader = make_dataloader(ds, batch_size=batch_size, weighting="balanced", num_samples=batch_size * 8,
-                             num_workers=num_workers, seed=0)
+    loader = make_dataloader(
+        ds, batch_size=batch_size, weighting="balanced", num_samples=batch_size * 8, num_workers=num_workers, seed=0
+    )
     t = time.perf_counter()
     seen: Counter[str] = Counter()
     first = None
@@ -139,23 +145,39 @@ def run_demo(out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers:
     for col in ("robot", "Hz", "tuples", "expected share", "drawn share", "prompt c_r"):
         table.add_column(col)
     for r in team.robots:
-        table.add_row(r.name, str(r.fps), str(ds.robot_counts()[r.name]), f"{shares[r.name]:.1%}",
-                      f"{seen[r.name] / sum(seen.values()):.1%}", r.prompt)
+        table.add_row(
+            r.name,
+            str(r.fps),
+            str(ds.robot_counts()[r.name]),
+            f"{shares[r.name]:.1%}",
+            f"{seen[r.name] / sum(seen.values()):.1%}",
+            r.prompt,
+        )
     console.print(table)
     shapes = {k: tuple(v.shape) for k, v in first.items() if hasattr(v, "shape")}
     shapes.update({f"images.{k}": tuple(v.shape) for k, v in first["images"].items()})
     console.print("batch: " + ", ".join(f"{k} {v}" for k, v in shapes.items()))
 
-    central = {mode: len(CentralizedTeamDataset(team, stats, CentralizedConfig(rate=mode, horizon=25,
-                                                                               image_hw=(64, 64))))
-               for mode in ("downsample", "upsample")}
-    console.print(f"[bold]5. centralized view[/]: {central['downsample']} team samples at 15 Hz (downsample), "
-                  f"{central['upsample']} at 30 Hz (upsample)")
+    central = {
+        mode: len(CentralizedTeamDataset(team, stats, CentralizedConfig(rate=mode, horizon=25, image_hw=(64, 64))))
+        for mode in ("downsample", "upsample")
+    }
+    console.print(
+        f"[bold]5. centralized view[/]: {central['downsample']} team samples at 15 Hz (downsample), "
+        f"{central['upsample']} at 30 Hz (upsample)"
+    )
 
     plot_batch(first, out / "batch.png")
     plot_timeline(team, 0, out / "timeline.png")
-    summary = {"team": str(root), "tuples": len(ds), "robot_counts": ds.robot_counts(), "shares": shares,
-               "drawn": dict(seen), "centralized_samples": central, "timings_s": timings}
+    summary = {
+        "team": str(root),
+        "tuples": len(ds),
+        "robot_counts": ds.robot_counts(),
+        "shares": shares,
+        "drawn": dict(seen),
+        "centralized_samples": central,
+        "timings_s": timings,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     console.print(f"[bold]6. pictures[/]: {out / 'batch.png'}, {out / 'timeline.png'}; summary: {out / 'summary.json'}")
     return summary

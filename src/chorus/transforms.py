@@ -105,12 +105,21 @@ def team_slots(specs: list[EmbodimentSpec]) -> tuple[str, ...]:
 class RobotPipeline:
     """One robot's transforms, built identically for training (from the dataset) and serving (from a checkpoint)."""
 
-    def __init__(self, spec: EmbodimentSpec, stats: RobotStats, *, slots: tuple[str, ...],
-                 image_hw: tuple[int, int], norm_mode: NormMode = "quantile") -> None:
+    def __init__(
+        self,
+        spec: EmbodimentSpec,
+        stats: RobotStats,
+        *,
+        slots: tuple[str, ...],
+        image_hw: tuple[int, int],
+        norm_mode: NormMode = "quantile",
+    ) -> None:
         if stats.state.dim != spec.state_dim or stats.action.dim != spec.action_dim:
-            raise ChorusError(f"norm stats for '{spec.key}' have state/action dims {stats.state.dim}/"
-                              f"{stats.action.dim}, the embodiment has {spec.state_dim}/{spec.action_dim}; "
-                              "recompute them with `chorus data stats`")
+            raise ChorusError(
+                f"norm stats for '{spec.key}' have state/action dims {stats.state.dim}/"
+                f"{stats.action.dim}, the embodiment has {spec.state_dim}/{spec.action_dim}; "
+                "recompute them with `chorus data stats`"
+            )
         missing = [c.slot_name for c in spec.cameras if c.slot_name not in slots]
         if missing:
             raise ChorusError(f"'{spec.key}' cameras fill slots {missing} that are not among {list(slots)}")

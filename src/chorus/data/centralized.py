@@ -25,7 +25,7 @@ from chorus.data.team import TeamDataset
 from chorus.data.tuples import _Frames
 from chorus.embodiments import MAX_DIM
 from chorus.errors import ChorusError
-from chorus.transforms import NormMode, Normalizer, pad_dims, resize_image
+from chorus.transforms import Normalizer, NormMode, pad_dims, resize_image
 
 RateMode = Literal["downsample", "upsample"]
 Interp = Literal["hold", "linear"]
@@ -72,8 +72,14 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
     ``layout`` says which slice of the joint vectors belongs to which robot.
     """
 
-    def __init__(self, team: TeamDataset, stats: dict[str, RobotStats], config: CentralizedConfig = CentralizedConfig(),
-                 *, episodes: list[int] | None = None) -> None:
+    def __init__(
+        self,
+        team: TeamDataset,
+        stats: dict[str, RobotStats],
+        config: CentralizedConfig = CentralizedConfig(),
+        *,
+        episodes: list[int] | None = None,
+    ) -> None:
         self.team, self.config = team, config
         rates = [r.fps for r in team.robots]
         if config.rate not in ("downsample", "upsample"):
@@ -88,8 +94,10 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
             a0 += r.spec.action_dim
             s0 += r.spec.state_dim
         if a0 > MAX_DIM or s0 > MAX_DIM:
-            raise ChorusError(f"the joint team action/state has {a0}/{s0} dims, more than the {MAX_DIM} the model "
-                              "takes; a centralized policy cannot represent this team")
+            raise ChorusError(
+                f"the joint team action/state has {a0}/{s0} dims, more than the {MAX_DIM} the model "
+                "takes; a centralized policy cannot represent this team"
+            )
         self.action_norm = {r.name: Normalizer.from_stats(stats[r.name].action, config.norm_mode) for r in team.robots}
         self.state_norm = {r.name: Normalizer.from_stats(stats[r.name].state, config.norm_mode) for r in team.robots}
         self.episodes = list(range(team.num_episodes)) if episodes is None else list(episodes)
@@ -148,9 +156,15 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
         joint, action_mask = pad_dims(np.concatenate(norm_parts, axis=1))
         names = ", ".join(f"{r.spec.token} {r.entry.role}" for r in self.team.robots)
         return {
-            "episode_index": e, "tick": k, "time": float(tick[0]),
+            "episode_index": e,
+            "tick": k,
+            "time": float(tick[0]),
             "prompt": f"Team: {names} {self.team.manifest.task}",
-            "state": torch.from_numpy(state), "state_dim_mask": torch.from_numpy(state_mask),
-            "actions": torch.from_numpy(joint), "action_dim_mask": torch.from_numpy(action_mask),
-            "action_is_pad": torch.from_numpy(is_pad), "images": images, "image_masks": masks,
+            "state": torch.from_numpy(state),
+            "state_dim_mask": torch.from_numpy(state_mask),
+            "actions": torch.from_numpy(joint),
+            "action_dim_mask": torch.from_numpy(action_mask),
+            "action_is_pad": torch.from_numpy(is_pad),
+            "images": images,
+            "image_masks": masks,
         }

@@ -63,9 +63,15 @@ def create_team(spec_path: str | Path, out: str | Path, *, link: bool = False) -
         fps = int(r.get("fps", ds.fps))
         if fps != ds.fps:
             raise DataError(src / INFO_PATH, "fps", f"is {ds.fps} but the team spec says {fps}")
-        entry = RobotEntry(name=str(r["name"]), embodiment=spec.key, role=str(r["role"]),
-                           dataset=str(src) if link else f"{ROBOTS_DIR}/{r['name']}", fps=fps, spec=spec.to_json(),
-                           cameras=dict(r.get("cameras") or {}))
+        entry = RobotEntry(
+            name=str(r["name"]),
+            embodiment=spec.key,
+            role=str(r["role"]),
+            dataset=str(src) if link else f"{ROBOTS_DIR}/{r['name']}",
+            fps=fps,
+            spec=spec.to_json(),
+            cameras=dict(r.get("cameras") or {}),
+        )
         _check_robot(entry, spec, ds, spec_path)
         entries.append(entry)
         datasets.append(ds)
@@ -75,13 +81,19 @@ def create_team(spec_path: str | Path, out: str | Path, *, link: bool = False) -
     counts = {e.name: ds.num_episodes for e, ds in zip(entries, datasets, strict=True)}
     if len(set(counts.values())) != 1:
         worst = min(counts, key=counts.get)
-        raise DataError(datasets[names.index(worst)].root / INFO_PATH, "total_episodes",
-                        f"episode counts differ across robots {counts}; episode i of every robot must be the same "
-                        "team episode")
+        raise DataError(
+            datasets[names.index(worst)].root / INFO_PATH,
+            "total_episodes",
+            f"episode counts differ across robots {counts}; episode i of every robot must be the same team episode",
+        )
     n = next(iter(counts.values()))
     starts = _start_times(obj, spec_path, names, n)
-    manifest = TeamManifest(team=str(obj["team"]), task=str(obj["task"]), robots=tuple(entries),
-                            episodes=tuple(TeamEpisodeEntry(s) for s in starts))
+    manifest = TeamManifest(
+        team=str(obj["team"]),
+        task=str(obj["task"]),
+        robots=tuple(entries),
+        episodes=tuple(TeamEpisodeEntry(s) for s in starts),
+    )
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.partial")
     try:
         tmp.mkdir(parents=True)

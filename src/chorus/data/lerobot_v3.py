@@ -58,8 +58,15 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
-_EPISODE_COLUMNS = ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
-                    "dataset_from_index", "dataset_to_index")
+_EPISODE_COLUMNS = (
+    "episode_index",
+    "tasks",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
 
 
 # ----------------------------------------------------------------------------------------------- helpers
@@ -71,7 +78,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp.replace(path)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -107,7 +114,11 @@ def camera_key(camera: str) -> str:
 
 
 def make_features(
-    *, state_names: list[str], action_names: list[str], cameras: dict[str, tuple[int, int]], fps: int,
+    *,
+    state_names: list[str],
+    action_names: list[str],
+    cameras: dict[str, tuple[int, int]],
+    fps: int,
     codec: str = DEFAULT_CODEC,
 ) -> dict[str, dict[str, Any]]:
     """LeRobot feature specs for one robot: state, action, one video per camera, and the index columns."""
@@ -184,13 +195,24 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
     table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
     pandas_meta = {
         "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-                            "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.0",
@@ -234,8 +256,9 @@ class EpisodeBuffer:
     def __len__(self) -> int:
         return len(self.states)
 
-    def add_frame(self, *, state: np.ndarray, action: np.ndarray, images: dict[str, np.ndarray],
-                  timestamp: float | None = None) -> None:
+    def add_frame(
+        self, *, state: np.ndarray, action: np.ndarray, images: dict[str, np.ndarray], timestamp: float | None = None
+    ) -> None:
         """Append one control step: the robot's state, its commanded action and one frame per camera."""
         w = self.writer
         state = np.asarray(state, dtype=np.float32)
@@ -287,8 +310,15 @@ class LeRobotV3Writer:
     1
     """
 
-    def __init__(self, root: Path, info: dict[str, Any], tasks: list[str], episodes: list[dict[str, Any]],
-                 episode_stats: list[dict[str, dict[str, np.ndarray]]], codec: str) -> None:
+    def __init__(
+        self,
+        root: Path,
+        info: dict[str, Any],
+        tasks: list[str],
+        episodes: list[dict[str, Any]],
+        episode_stats: list[dict[str, dict[str, np.ndarray]]],
+        codec: str,
+    ) -> None:
         self.root = root
         self.info = info
         self.tasks = tasks
@@ -299,13 +329,22 @@ class LeRobotV3Writer:
         self.fps = int(info["fps"])
         self.state_names = list(feats[STATE_KEY]["names"])
         self.action_names = list(feats[ACTION_KEY]["names"])
-        self.cameras = {k[len(IMAGE_PREFIX):]: (v["shape"][0], v["shape"][1])
-                        for k, v in feats.items() if v["dtype"] == "video"}
+        self.cameras = {
+            k[len(IMAGE_PREFIX) :]: (v["shape"][0], v["shape"][1]) for k, v in feats.items() if v["dtype"] == "video"
+        }
 
     @classmethod
-    def create(cls, root: str | Path, *, fps: int, state_names: list[str], action_names: list[str],
-               cameras: dict[str, tuple[int, int]], robot_type: str | None = None,
-               codec: str = DEFAULT_CODEC) -> LeRobotV3Writer:
+    def create(
+        cls,
+        root: str | Path,
+        *,
+        fps: int,
+        state_names: list[str],
+        action_names: list[str],
+        cameras: dict[str, tuple[int, int]],
+        robot_type: str | None = None,
+        codec: str = DEFAULT_CODEC,
+    ) -> LeRobotV3Writer:
         """Start a new, empty dataset at ``root`` (which must not exist or be empty)."""
         root = Path(root)
         if root.exists() and any(root.iterdir()):
@@ -325,8 +364,9 @@ class LeRobotV3Writer:
             "splits": {},
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH if cameras else None,
-            "features": make_features(state_names=state_names, action_names=action_names, cameras=cameras,
-                                      fps=int(fps), codec=codec),
+            "features": make_features(
+                state_names=state_names, action_names=action_names, cameras=cameras, fps=int(fps), codec=codec
+            ),
         }
         root.mkdir(parents=True, exist_ok=True)
         atomic_write_json(root / INFO_PATH, info)
@@ -377,35 +417,47 @@ class LeRobotV3Writer:
         frame_index = np.arange(length, dtype=np.int64)
         index = start + frame_index
         columns = {
-            "index": pa.array(index), "episode_index": pa.array(np.full(length, ep, np.int64)),
-            "frame_index": pa.array(frame_index), "timestamp": pa.array(ts),
+            "index": pa.array(index),
+            "episode_index": pa.array(np.full(length, ep, np.int64)),
+            "frame_index": pa.array(frame_index),
+            "timestamp": pa.array(ts),
             "task_index": pa.array(np.full(length, task_index, np.int64)),
             STATE_KEY: pa.FixedSizeListArray.from_arrays(pa.array(states.reshape(-1)), states.shape[1]),
             ACTION_KEY: pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), actions.shape[1]),
         }
         table = pa.table(columns).replace_schema_metadata(
-            {b"huggingface": json.dumps(_hf_features(self.info["features"])).encode()})
+            {b"huggingface": json.dumps(_hf_features(self.info["features"])).encode()}
+        )
 
         videos = buffer._finish()
         row: dict[str, Any] = {
-            "episode_index": ep, "tasks": [buffer.task], "length": length,
-            "data/chunk_index": chunk, "data/file_index": file,
-            "dataset_from_index": int(start), "dataset_to_index": int(start + length),
+            "episode_index": ep,
+            "tasks": [buffer.task],
+            "length": length,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": int(start),
+            "dataset_to_index": int(start + length),
         }
         for cam, tmp in videos.items():
             dst = self.root / VIDEO_PATH.format(video_key=camera_key(cam), chunk_index=chunk, file_index=file)
             dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp, dst)
+            tmp.replace(dst)
             row[f"videos/{camera_key(cam)}/chunk_index"] = chunk
             row[f"videos/{camera_key(cam)}/file_index"] = file
             row[f"videos/{camera_key(cam)}/from_timestamp"] = 0.0
             row[f"videos/{camera_key(cam)}/to_timestamp"] = length / self.fps
         atomic_write_parquet(self.root / DATA_PATH.format(chunk_index=chunk, file_index=file), table)
 
-        stats = {STATE_KEY: _array_stats(states), ACTION_KEY: _array_stats(actions),
-                 "timestamp": _array_stats(ts[:, None]), "frame_index": _array_stats(frame_index[:, None]),
-                 "episode_index": _array_stats(np.full((length, 1), ep)), "index": _array_stats(index[:, None]),
-                 "task_index": _array_stats(np.full((length, 1), task_index))}
+        stats = {
+            STATE_KEY: _array_stats(states),
+            ACTION_KEY: _array_stats(actions),
+            "timestamp": _array_stats(ts[:, None]),
+            "frame_index": _array_stats(frame_index[:, None]),
+            "episode_index": _array_stats(np.full((length, 1), ep)),
+            "index": _array_stats(index[:, None]),
+            "task_index": _array_stats(np.full((length, 1), task_index)),
+        }
         for cam, samples in buffer._image_samples.items():
             stats[camera_key(cam)] = _image_stats(np.stack(samples))
         for key, d in stats.items():
@@ -424,11 +476,19 @@ class LeRobotV3Writer:
         if num_episodes >= self.num_episodes:
             return
         for row in self.episodes[num_episodes:]:
-            paths = [self.root / DATA_PATH.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])]
+            paths = [
+                self.root / DATA_PATH.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+            ]
             for cam in self.cameras:
                 ck = camera_key(cam)
-                paths.append(self.root / VIDEO_PATH.format(video_key=ck, chunk_index=row[f"videos/{ck}/chunk_index"],
-                                                           file_index=row[f"videos/{ck}/file_index"]))
+                paths.append(
+                    self.root
+                    / VIDEO_PATH.format(
+                        video_key=ck,
+                        chunk_index=row[f"videos/{ck}/chunk_index"],
+                        file_index=row[f"videos/{ck}/file_index"],
+                    )
+                )
             for p in paths:
                 p.unlink(missing_ok=True)
         del self.episodes[num_episodes:]
@@ -448,8 +508,12 @@ class LeRobotV3Writer:
             episodes_path.unlink(missing_ok=True)
             (self.root / STATS_PATH).unlink(missing_ok=True)
         n = self.num_episodes
-        self.info.update(total_episodes=n, total_frames=int(sum(e["length"] for e in self.episodes)),
-                         total_tasks=len(self.tasks), splits={"train": f"0:{n}"} if n else {})
+        self.info.update(
+            total_episodes=n,
+            total_frames=int(sum(e["length"] for e in self.episodes)),
+            total_tasks=len(self.tasks),
+            splits={"train": f"0:{n}"} if n else {},
+        )
         atomic_write_json(self.root / INFO_PATH, self.info)
 
 
@@ -486,8 +550,15 @@ class LeRobotV3Dataset:
     that) and raises :class:`DataError` naming the file and field of the first problem found.
     """
 
-    def __init__(self, root: str | Path, *, check_videos: bool = True, allow_empty: bool = False,
-                 state_key: str = STATE_KEY, action_key: str = ACTION_KEY) -> None:
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        check_videos: bool = True,
+        allow_empty: bool = False,
+        state_key: str = STATE_KEY,
+        action_key: str = ACTION_KEY,
+    ) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(self.root, None, "dataset directory is missing")
@@ -496,8 +567,11 @@ class LeRobotV3Dataset:
         self._check_info()
         self.fps = int(self.info["fps"])
         feats = self.info["features"]
-        self.cameras = {k[len(IMAGE_PREFIX):]: (int(v["shape"][0]), int(v["shape"][1]))
-                        for k, v in feats.items() if v.get("dtype") == "video"}
+        self.cameras = {
+            k[len(IMAGE_PREFIX) :]: (int(v["shape"][0]), int(v["shape"][1]))
+            for k, v in feats.items()
+            if v.get("dtype") == "video"
+        }
         self.state_names = list(feats[state_key].get("names") or [])
         self.action_names = list(feats[action_key].get("names") or [])
         self.allow_empty = allow_empty
@@ -527,8 +601,12 @@ class LeRobotV3Dataset:
             if key not in info:
                 raise DataError(path, key, "required field is missing")
         if info["codebase_version"] != CODEBASE_VERSION:
-            raise DataError(path, "codebase_version", f"is '{info['codebase_version']}', only '{CODEBASE_VERSION}'"
-                            " is supported (convert with LeRobot's v2.1 -> v3.0 script)")
+            raise DataError(
+                path,
+                "codebase_version",
+                f"is '{info['codebase_version']}', only '{CODEBASE_VERSION}'"
+                " is supported (convert with LeRobot's v2.1 -> v3.0 script)",
+            )
         for key in (self.state_key, self.action_key):
             if key not in info["features"]:
                 raise DataError(path, f"features.{key}", "feature is missing")
@@ -573,8 +651,9 @@ class LeRobotV3Dataset:
             if length == 0:
                 raise DataError(path, "episode_index", f"episode {ep} has no frames (empty episode)")
             if length != row["length"]:
-                raise DataError(path, "length", f"episode {ep} has {length} rows but the episodes table says "
-                                f"{row['length']}")
+                raise DataError(
+                    path, "length", f"episode {ep} has {length} rows but the episodes table says {row['length']}"
+                )
             ts = sel.column("timestamp").to_numpy().astype(np.float64)
             if np.any(np.diff(ts) <= 0):
                 bad = int(np.argmax(np.diff(ts) <= 0)) + 1
@@ -586,13 +665,19 @@ class LeRobotV3Dataset:
                 ck = camera_key(cam)
                 try:
                     vpath = self.root / self.info["video_path"].format(
-                        video_key=ck, chunk_index=row[f"videos/{ck}/chunk_index"],
-                        file_index=row[f"videos/{ck}/file_index"])
-                    videos[cam] = VideoSlice(vpath, float(row[f"videos/{ck}/from_timestamp"]),
-                                             float(row[f"videos/{ck}/to_timestamp"]))
+                        video_key=ck,
+                        chunk_index=row[f"videos/{ck}/chunk_index"],
+                        file_index=row[f"videos/{ck}/file_index"],
+                    )
+                    videos[cam] = VideoSlice(
+                        vpath, float(row[f"videos/{ck}/from_timestamp"]), float(row[f"videos/{ck}/to_timestamp"])
+                    )
                 except KeyError as e:
-                    raise DataError(self.root / EPISODES_PATH.format(chunk_index=0, file_index=0), str(e.args[0]),
-                                    f"episode {ep}: video location column is missing") from None
+                    raise DataError(
+                        self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
+                        str(e.args[0]),
+                        f"episode {ep}: video location column is missing",
+                    ) from None
             task_idx = int(sel.column("task_index")[0].as_py()) if "task_index" in sel.column_names else 0
             task = self.tasks[task_idx] if task_idx < len(self.tasks) else (row["tasks"] or [""])[0]
             episodes.append(Episode(ep, task, ts, state, action, videos))
@@ -618,7 +703,7 @@ class LeRobotV3Dataset:
         stats: dict[str, dict[str, np.ndarray]] = {}
         for col, value in row.items():
             if col.startswith("stats/"):
-                key, stat = col[len("stats/"):].rsplit("/", 1)
+                key, stat = col[len("stats/") :].rsplit("/", 1)
                 stats.setdefault(key, {})[stat] = np.asarray(value)
         return stats
 

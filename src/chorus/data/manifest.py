@@ -102,9 +102,17 @@ def load_manifest(root: str | Path) -> TeamManifest:
         for key in ("name", "embodiment", "role", "dataset", "fps"):
             if key not in r:
                 raise DataError(path, f"robots[{i}].{key}", "required field is missing")
-        robots.append(RobotEntry(name=str(r["name"]), embodiment=str(r["embodiment"]), role=str(r["role"]),
-                                 dataset=str(r["dataset"]), fps=int(r["fps"]), spec=r.get("spec"),
-                                 cameras=dict(r.get("cameras") or {})))
+        robots.append(
+            RobotEntry(
+                name=str(r["name"]),
+                embodiment=str(r["embodiment"]),
+                role=str(r["role"]),
+                dataset=str(r["dataset"]),
+                fps=int(r["fps"]),
+                spec=r.get("spec"),
+                cameras=dict(r.get("cameras") or {}),
+            )
+        )
     if not robots:
         raise DataError(path, "robots", "a team needs at least one robot")
     names = [r.name for r in robots]

@@ -43,8 +43,10 @@ def robot_shares(counts: Mapping[str, int], weighting: Weighting) -> dict[str, f
         elif weighting == "balanced":
             w = {r: 1.0 if n > 0 else 0.0 for r, n in counts.items()}
         else:
-            raise ChorusError(f"unknown weighting '{weighting}'{did_you_mean(weighting, ['uniform', 'balanced'])};"
-                              " use 'uniform', 'balanced' or a {robot: weight} mapping")
+            raise ChorusError(
+                f"unknown weighting '{weighting}'{did_you_mean(weighting, ['uniform', 'balanced'])};"
+                " use 'uniform', 'balanced' or a {robot: weight} mapping"
+            )
     else:
         unknown = [r for r in weighting if r not in counts]
         if unknown:
@@ -66,8 +68,16 @@ class RobotSampler(Sampler[int]):
     ``rank``/``world_size`` give each data-parallel process its own disjoint stream.
     """
 
-    def __init__(self, dataset: TeamTupleDataset, weighting: Weighting = "uniform", *,
-                 num_samples: int | None = None, seed: int = 0, rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self,
+        dataset: TeamTupleDataset,
+        weighting: Weighting = "uniform",
+        *,
+        num_samples: int | None = None,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         self.ranges = dict(dataset.robot_ranges)
         self.weighting = weighting
         self._shares = robot_shares(dataset.robot_counts(), weighting)
@@ -97,19 +107,35 @@ class RobotSampler(Sampler[int]):
 
 
 def _seed_worker(worker_id: int) -> None:
-    seed = torch.initial_seed() % 2**32
-    np.random.seed(seed)
+    # Give numpy's global RNG (used by user augmentations) a per-worker seed derived from torch's.
+    np.random.seed(torch.initial_seed() % 2**32)  # noqa: NPY002
 
 
-def make_dataloader(dataset: TeamTupleDataset, *, batch_size: int, weighting: Weighting = "uniform",
-                    num_samples: int | None = None, num_workers: int = 0, seed: int = 0,
-                    rank: int = 0, world_size: int = 1, **kwargs: Any) -> DataLoader:
+def make_dataloader(
+    dataset: TeamTupleDataset,
+    *,
+    batch_size: int,
+    weighting: Weighting = "uniform",
+    num_samples: int | None = None,
+    num_workers: int = 0,
+    seed: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    **kwargs: Any,
+) -> DataLoader:
     """A DataLoader over ``dataset`` drawing batches with a :class:`RobotSampler`."""
     sampler = RobotSampler(dataset, weighting, num_samples=num_samples, seed=seed, rank=rank, world_size=world_size)
     generator = torch.Generator().manual_seed(seed)
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
-                      worker_init_fn=_seed_worker, generator=generator, persistent_workers=num_workers > 0,
-                      **kwargs)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        worker_init_fn=_seed_worker,
+        generator=generator,
+        persistent_workers=num_workers > 0,
+        **kwargs,
+    )
 
 
 def describe_shares(sampler: RobotSampler, dataset: TeamTupleDataset) -> list[dict[str, Any]]:
@@ -117,8 +143,11 @@ def describe_shares(sampler: RobotSampler, dataset: TeamTupleDataset) -> list[di
     counts = dataset.robot_counts()
     rows = []
     for name, share in sampler.shares().items():
-        weight = (sampler.weighting.get(name, 1.0) if isinstance(sampler.weighting, Mapping)
-                  else ("1/robot" if sampler.weighting == "balanced" else 1.0))
+        weight = (
+            sampler.weighting.get(name, 1.0)
+            if isinstance(sampler.weighting, Mapping)
+            else ("1/robot" if sampler.weighting == "balanced" else 1.0)
+        )
         rows.append({"robot": name, "tuples": counts[name], "weight": weight, "share": share})
     return rows
 

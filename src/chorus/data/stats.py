@@ -67,7 +67,8 @@ class ArrayStats:
         if not isinstance(other, ArrayStats):
             return NotImplemented
         return self.count == other.count and all(
-            np.array_equal(getattr(self, k), getattr(other, k)) for k in ("mean", "std", "min", "max", "q01", "q99"))
+            np.array_equal(getattr(self, k), getattr(other, k)) for k in ("mean", "std", "min", "max", "q01", "q99")
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -85,18 +86,23 @@ def compute_team_stats(team: Any, progress: Callable[[str, int], None] | None = 
     out = {}
     for r in team.robots:
         eps = [r.dataset.episode(i) for i in range(team.num_episodes)]
-        out[r.name] = RobotStats(ArrayStats.compute(np.concatenate([e.state for e in eps])),
-                                 ArrayStats.compute(np.concatenate([e.action for e in eps])))
+        out[r.name] = RobotStats(
+            ArrayStats.compute(np.concatenate([e.state for e in eps])),
+            ArrayStats.compute(np.concatenate([e.action for e in eps])),
+        )
         if progress is not None:
             progress(r.name, sum(e.length for e in eps))
     return out
 
 
 def save_stats(path: str | Path, stats: dict[str, RobotStats]) -> None:
-    atomic_write_json(Path(path), {
-        "format": NORM_STATS_FORMAT,
-        "robots": {name: {"state": s.state.to_json(), "action": s.action.to_json()} for name, s in stats.items()},
-    })
+    atomic_write_json(
+        Path(path),
+        {
+            "format": NORM_STATS_FORMAT,
+            "robots": {name: {"state": s.state.to_json(), "action": s.action.to_json()} for name, s in stats.items()},
+        },
+    )
 
 
 def load_stats(path: str | Path) -> dict[str, RobotStats]:
@@ -109,8 +115,10 @@ def load_stats(path: str | Path) -> dict[str, RobotStats]:
     out = {}
     for name, s in obj.get("robots", {}).items():
         try:
-            out[name] = RobotStats(ArrayStats.from_json(s["state"], f"{path}: robots.{name}.state"),
-                                   ArrayStats.from_json(s["action"], f"{path}: robots.{name}.action"))
+            out[name] = RobotStats(
+                ArrayStats.from_json(s["state"], f"{path}: robots.{name}.state"),
+                ArrayStats.from_json(s["action"], f"{path}: robots.{name}.action"),
+            )
         except KeyError as e:
             raise DataError(path, f"robots.{name}.{e.args[0]}", "missing") from None
     return out

@@ -21,8 +21,10 @@ from chorus.embodiments import Camera, Dim, EmbodimentSpec, get_embodiment
 
 #: Robot colours in the rendered views (RGB), by position in the team.
 COLORS = ((220, 40, 40), (40, 80, 230), (230, 200, 30), (200, 60, 200))
-DEFAULT_TEAM = (("kinova", "kinova/mobile", "You hold the left handle of the object."),
-                ("yam", "yam/arm", "You hold the right handle of the object."))
+DEFAULT_TEAM = (
+    ("kinova", "kinova/mobile", "You hold the left handle of the object."),
+    ("yam", "yam/arm", "You hold the right handle of the object."),
+)
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,16 @@ def small_camera_spec(key: str, size: int = 32) -> EmbodimentSpec:
     return spec.with_cameras(*(Camera(c.name, size, size, c.slot) for c in spec.cameras))
 
 
-def _render(center: np.ndarray, scale: float, size: int, obj: np.ndarray, obj_lift: float,
-            ees: list[np.ndarray], grips: list[float], self_index: int) -> np.ndarray:
+def _render(
+    center: np.ndarray,
+    scale: float,
+    size: int,
+    obj: np.ndarray,
+    obj_lift: float,
+    ees: list[np.ndarray],
+    grips: list[float],
+    self_index: int,
+) -> np.ndarray:
     """A (size, size, 3) uint8 top-down view centred on ``center`` showing ``scale`` metres across."""
     ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
     wx = center[0] + (xs / size - 0.5) * scale
@@ -93,8 +103,9 @@ def write_synthetic_team(
     root = Path(root)
     rng = np.random.default_rng(seed)
     specs = [small_camera_spec(key, image_size) for _, key, _ in robots]
-    writer = TeamWriter.create(root, team=team, task=task,
-                               robots=[(n, s, role) for (n, _, role), s in zip(robots, specs, strict=True)])
+    writer = TeamWriter.create(
+        root, team=team, task=task, robots=[(n, s, role) for (n, _, role), s in zip(robots, specs, strict=True)]
+    )
     n = len(robots)
     for _ in range(episodes):
         obj = rng.uniform(-0.05, 0.05, size=2)
@@ -102,12 +113,20 @@ def write_synthetic_team(
         for i in range(n):
             ang = math.pi + 2 * math.pi * i / n  # robots spread around the object
             direction = np.array([math.cos(ang), math.sin(ang)])
-            plans.append(_Plan(base=obj + 0.55 * direction, handle=obj + 0.14 * direction,
-                               delay=float(rng.uniform(0.0, 0.6)), reach_time=float(rng.uniform(0.8, 1.2))))
+            plans.append(
+                _Plan(
+                    base=obj + 0.55 * direction,
+                    handle=obj + 0.14 * direction,
+                    delay=float(rng.uniform(0.0, 0.6)),
+                    reach_time=float(rng.uniform(0.8, 1.2)),
+                )
+            )
         grasp_at = [p.delay + p.reach_time + 0.2 for p in plans]
         lift_at = max(grasp_at) + 0.3  # nobody lifts before everyone holds
 
-        def ee_at(i: int, t: float, plans: list[_Plan] = plans) -> tuple[np.ndarray, float, float]:
+        def ee_at(
+            i: int, t: float, plans: list[_Plan] = plans, grasp_at: list[float] = grasp_at, lift_at: float = lift_at
+        ) -> tuple[np.ndarray, float, float]:
             p = plans[i]
             s = np.clip((t - p.delay) / p.reach_time, 0.0, 1.0)
             s = 0.5 - 0.5 * math.cos(math.pi * s)

@@ -14,8 +14,6 @@ import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from chorus.data.lerobot_v3 import (
     ACTION_KEY,
     INFO_PATH,
@@ -81,8 +79,9 @@ class TeamDataset:
     def __init__(self, root: str | Path, *, check_videos: bool = True) -> None:
         self.root = Path(root)
         if not (self.root / MANIFEST_NAME).is_file():
-            raise DataError(self.root / MANIFEST_NAME, None, "team manifest is missing (create one with "
-                            "`chorus data team-create`)")
+            raise DataError(
+                self.root / MANIFEST_NAME, None, "team manifest is missing (create one with `chorus data team-create`)"
+            )
         self.manifest = load_manifest(self.root)
         mpath = self.root / MANIFEST_NAME
         if not self.manifest.episodes:
@@ -96,8 +95,12 @@ class TeamDataset:
             ds = LeRobotV3Dataset(ds_root, check_videos=check_videos)
             _check_robot(entry, spec, ds, mpath)
             if ds.num_episodes < len(self.manifest.episodes):
-                raise DataError(ds_root / INFO_PATH, "total_episodes", f"robot '{entry.name}' has {ds.num_episodes}"
-                                f" episodes but the team manifest lists {len(self.manifest.episodes)}")
+                raise DataError(
+                    ds_root / INFO_PATH,
+                    "total_episodes",
+                    f"robot '{entry.name}' has {ds.num_episodes}"
+                    f" episodes but the team manifest lists {len(self.manifest.episodes)}",
+                )
             self.robots.append(TeamRobot(i, entry, spec, ds, self.manifest.task))
 
     def robot_root(self, entry: RobotEntry) -> Path:
@@ -131,8 +134,11 @@ class TeamDataset:
 
     def uncommitted_episodes(self) -> dict[str, int]:
         """Trailing robot episodes beyond the manifest (left by a crash between robots' saves)."""
-        return {r.name: r.dataset.num_episodes - self.num_episodes for r in self.robots
-                if r.dataset.num_episodes > self.num_episodes}
+        return {
+            r.name: r.dataset.num_episodes - self.num_episodes
+            for r in self.robots
+            if r.dataset.num_episodes > self.num_episodes
+        }
 
 
 def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, mpath: Path) -> None:
@@ -140,8 +146,11 @@ def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, 
     if ds.fps != entry.fps:
         raise DataError(info, "fps", f"is {ds.fps} but the team manifest says {entry.fps} for '{entry.name}'")
     if abs(spec.control_hz - entry.fps) > 1e-6:
-        raise DataError(mpath, f"robots.{entry.name}.fps", f"is {entry.fps} but embodiment '{spec.key}' runs at "
-                        f"{spec.control_hz:g} Hz")
+        raise DataError(
+            mpath,
+            f"robots.{entry.name}.fps",
+            f"is {entry.fps} but embodiment '{spec.key}' runs at {spec.control_hz:g} Hz",
+        )
     # Dimension names may differ (a real recording names motors); counts and order are what must agree.
     for key, dim in ((ACTION_KEY, spec.action_dim), (STATE_KEY, spec.state_dim)):
         n = int(ds.info["features"][key]["shape"][0])
@@ -152,8 +161,11 @@ def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, 
     for cam in spec.cameras:
         dcam = entry.cameras.get(cam.name, cam.name)
         if dcam not in ds.cameras:
-            raise DataError(info, f"features.{camera_key(dcam)}", f"camera stream of '{entry.name}' is missing "
-                            f"(dataset has {sorted(ds.cameras) or 'none'})")
+            raise DataError(
+                info,
+                f"features.{camera_key(dcam)}",
+                f"camera stream of '{entry.name}' is missing (dataset has {sorted(ds.cameras) or 'none'})",
+            )
 
 
 # ------------------------------------------------------------------------------------------------ writer
@@ -175,6 +187,7 @@ class TeamWriter:
     """Records team episodes: one LeRobot writer per robot and the manifest as the commit record.
 
     >>> import tempfile
+    >>> import numpy as np
     >>> from chorus.embodiments import Camera, get_embodiment
     >>> spec = get_embodiment("kinova/arm").with_cameras(Camera("top", 16, 16), Camera("wrist", 16, 16))
     >>> w = TeamWriter.create(Path(tempfile.mkdtemp()) / "t", team="solo", task="wave",
@@ -190,8 +203,15 @@ class TeamWriter:
         self.root, self.manifest, self.writers = root, manifest, writers
 
     @classmethod
-    def create(cls, root: str | Path, *, team: str, task: str, robots: list[tuple[str, EmbodimentSpec, str]],
-               codec: str = DEFAULT_CODEC) -> TeamWriter:
+    def create(
+        cls,
+        root: str | Path,
+        *,
+        team: str,
+        task: str,
+        robots: list[tuple[str, EmbodimentSpec, str]],
+        codec: str = DEFAULT_CODEC,
+    ) -> TeamWriter:
         """``robots``: (name, embodiment spec, role) per robot."""
         root = Path(root)
         if (root / MANIFEST_NAME).exists():
@@ -202,10 +222,24 @@ class TeamWriter:
                 raise DataError(None, f"{spec.key}.control_hz", "LeRobot datasets need an integer rate")
             rel = f"{ROBOTS_DIR}/{name}"
             writers[name] = LeRobotV3Writer.create(
-                root / rel, fps=int(spec.control_hz), state_names=spec.state_names, action_names=spec.action_names,
-                cameras={c.name: (c.height, c.width) for c in spec.cameras}, robot_type=spec.key, codec=codec)
-            entries.append(RobotEntry(name=name, embodiment=spec.key, role=role, dataset=rel,
-                                      fps=int(spec.control_hz), spec=spec.to_json()))
+                root / rel,
+                fps=int(spec.control_hz),
+                state_names=spec.state_names,
+                action_names=spec.action_names,
+                cameras={c.name: (c.height, c.width) for c in spec.cameras},
+                robot_type=spec.key,
+                codec=codec,
+            )
+            entries.append(
+                RobotEntry(
+                    name=name,
+                    embodiment=spec.key,
+                    role=role,
+                    dataset=rel,
+                    fps=int(spec.control_hz),
+                    spec=spec.to_json(),
+                )
+            )
         manifest = TeamManifest(team=team, task=task, robots=tuple(entries))
         manifest.save(root)
         return cls(root, manifest, writers)

@@ -71,8 +71,11 @@ class _Frames:
         sl = ep.videos[cam]
         frames = decode_all(sl.path, sl.from_timestamp, sl.to_timestamp)
         if len(frames) < ep.length:
-            raise DataError(sl.path, "video", f"episode {ep.index} has {ep.length} frames but the stream only "
-                            f"{len(frames)} (truncated?)")
+            raise DataError(
+                sl.path,
+                "video",
+                f"episode {ep.index} has {ep.length} frames but the stream only {len(frames)} (truncated?)",
+            )
         return frames[: ep.length]
 
 
@@ -85,8 +88,14 @@ class TeamTupleDataset(torch.utils.data.Dataset):
     {slot: bool}. Vectors are normalised with the robot's own stats and zero-padded to 32.
     """
 
-    def __init__(self, team: TeamDataset, stats: dict[str, RobotStats] | None = None,
-                 config: TupleConfig = TupleConfig(), *, episodes: list[int] | None = None) -> None:
+    def __init__(
+        self,
+        team: TeamDataset,
+        stats: dict[str, RobotStats] | None = None,
+        config: TupleConfig = TupleConfig(),
+        *,
+        episodes: list[int] | None = None,
+    ) -> None:
         if config.horizon < 1:
             raise ChorusError(f"horizon must be at least 1, got {config.horizon}")
         self.team, self.config = team, config
@@ -94,15 +103,18 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             stats = load_stats(Path(team.root) / NORM_STATS_NAME)
         missing = [r.name for r in team.robots if r.name not in stats]
         if missing:
-            raise ChorusError(f"norm stats have no entry for robot(s) {missing}; recompute them with "
-                              f"`chorus data stats {team.root}`")
+            raise ChorusError(
+                f"norm stats have no entry for robot(s) {missing}; recompute them with `chorus data stats {team.root}`"
+            )
         self.stats = stats
         specs = [r.spec for r in team.robots]
         self.slots = team_slots(specs)
         hw = config.image_hw or max(((c.height, c.width) for s in specs for c in s.cameras), key=lambda x: x[0] * x[1])
         self.image_hw = (int(hw[0]), int(hw[1]))
-        self.pipelines = [RobotPipeline(r.spec, stats[r.name], slots=self.slots, image_hw=self.image_hw,
-                                        norm_mode=config.norm_mode) for r in team.robots]
+        self.pipelines = [
+            RobotPipeline(r.spec, stats[r.name], slots=self.slots, image_hw=self.image_hw, norm_mode=config.norm_mode)
+            for r in team.robots
+        ]
         self.episodes = list(range(team.num_episodes)) if episodes is None else list(episodes)
         bad = [e for e in self.episodes if not 0 <= e < team.num_episodes]
         if bad:
@@ -136,8 +148,12 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         is_pad = idx >= ep.length
         idx = np.minimum(idx, ep.length - 1)  # repeat the last action past the episode end, flagged as padding
         return {
-            "robot": robot, "episode": ep, "frame_index": k,
-            "state": ep.state[k], "actions": ep.action[idx], "action_is_pad": is_pad,
+            "robot": robot,
+            "episode": ep,
+            "frame_index": k,
+            "state": ep.state[k],
+            "actions": ep.action[idx],
+            "action_is_pad": is_pad,
             "images": self._frames.get(robot, ep, k),
         }
 
@@ -176,8 +192,10 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         """Decode every episode's frames into memory (before DataLoader workers fork, so they share it)."""
         need = self.cache_bytes()
         if need > self.config.memory_budget_gb * 2**30:
-            raise ChorusError(f"caching frames needs {need / 2**30:.1f} GiB, above memory_budget_gb="
-                              f"{self.config.memory_budget_gb}; use frame_source='video' or raise the budget")
+            raise ChorusError(
+                f"caching frames needs {need / 2**30:.1f} GiB, above memory_budget_gb="
+                f"{self.config.memory_budget_gb}; use frame_source='video' or raise the budget"
+            )
         self._frames.mode = "memory"
         jobs = [(r, e, c) for r in self.team.robots for e in self.episodes for c in r.spec.cameras]
         with Progress(disable=not show_progress, transient=True) as bar:

@@ -17,8 +17,9 @@ class ValidationReport:
     notes: list[str] = field(default_factory=list)  # things worth knowing that are not errors
 
 
-def validate_team(root: str | Path, *, decode_videos: bool = True,
-                  progress: Callable[[int, int], None] | None = None) -> ValidationReport:
+def validate_team(
+    root: str | Path, *, decode_videos: bool = True, progress: Callable[[int, int], None] | None = None
+) -> ValidationReport:
     """Open the team with every check and decode each camera stream; raises DataError on the first problem."""
     team = TeamDataset(root, check_videos=True)
     robots: dict[str, dict[str, int]] = {}
@@ -30,8 +31,15 @@ def validate_team(root: str | Path, *, decode_videos: bool = True,
         if progress is not None:
             progress(i + 1, len(jobs))
     for r in team.robots:
-        robots[r.name] = {"episodes": team.num_episodes, "frames": team.num_frames(r.name), "fps": r.fps,
-                          "decoded_frames": decoded[r.name]}
-    notes = [f"robot '{name}' holds {n} uncommitted trailing episode(s) (a crash while saving); they are ignored"
-             " and removed when the team is reopened for writing" for name, n in team.uncommitted_episodes().items()]
+        robots[r.name] = {
+            "episodes": team.num_episodes,
+            "frames": team.num_frames(r.name),
+            "fps": r.fps,
+            "decoded_frames": decoded[r.name],
+        }
+    notes = [
+        f"robot '{name}' holds {n} uncommitted trailing episode(s) (a crash while saving); they are ignored"
+        " and removed when the team is reopened for writing"
+        for name, n in team.uncommitted_episodes().items()
+    ]
     return ValidationReport(team.name, robots, notes)

@@ -6,6 +6,7 @@ decode forward) costs at most a couple of frames.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections import OrderedDict
 from fractions import Fraction
@@ -55,8 +56,11 @@ class VideoEncoder:
 
     def add(self, frame: np.ndarray) -> None:
         if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
-            raise DataError(self.path, "video", f"frame must be uint8 {(self.height, self.width, 3)}, got "
-                            f"{frame.dtype} {frame.shape}")
+            raise DataError(
+                self.path,
+                "video",
+                f"frame must be uint8 {(self.height, self.width, 3)}, got {frame.dtype} {frame.shape}",
+            )
         vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
         vf.pts = self.count
         vf.time_base = Fraction(1, self.fps)
@@ -75,10 +79,8 @@ class VideoEncoder:
     def abort(self) -> None:
         """Close without caring about the file (it is about to be deleted)."""
         if self._container is not None:
-            try:
+            with contextlib.suppress(Exception):  # the file is being discarded anyway
                 self._container.close()
-            except Exception:  # noqa: BLE001 - the file is being discarded anyway
-                pass
             self._container = None
 
 

@@ -19,7 +19,9 @@ _DEFAULT_VARIANT: dict[str, str] = {}
 def register_embodiment(spec: EmbodimentSpec, *, default: bool = False, overwrite: bool = False) -> EmbodimentSpec:
     """Add ``spec`` under ``name/variant``; the first variant of a name (or ``default=True``) is its default."""
     if spec.key in _REGISTRY and not overwrite and _REGISTRY[spec.key] != spec:
-        raise EmbodimentError(f"embodiment '{spec.key}' is already registered with another layout (pass overwrite=True)")
+        raise EmbodimentError(
+            f"embodiment '{spec.key}' is already registered with another layout (pass overwrite=True)"
+        )
     _REGISTRY[spec.key] = spec
     if default or spec.name not in _DEFAULT_VARIANT:
         _DEFAULT_VARIANT[spec.name] = spec.variant
@@ -32,7 +34,9 @@ def get_embodiment(key: str) -> EmbodimentSpec:
         key = f"{key}/{_DEFAULT_VARIANT[key]}"
     if key not in _REGISTRY:
         known = sorted(_REGISTRY) + sorted(_DEFAULT_VARIANT)
-        raise EmbodimentError(f"unknown embodiment '{key}'{did_you_mean(key, known)}; known: {', '.join(sorted(_REGISTRY))}")
+        raise EmbodimentError(
+            f"unknown embodiment '{key}'{did_you_mean(key, known)}; known: {', '.join(sorted(_REGISTRY))}"
+        )
     return _REGISTRY[key]
 
 

@@ -44,19 +44,39 @@ def _spec(name: str, variant: str, token: str, hz: float, dims: tuple[Dim, ...],
     return EmbodimentSpec(name, variant, token, hz, dims, state, _cams("top", "wrist"), description)
 
 
-KINOVA_MOBILE = _spec("kinova", "mobile", "<Kinova>", 15.0, _BASE + _EE_POS + _EE_QUAT + _GRIPPER,
-                      "Kinova Gen3 on a TidyBot++ base, 11-DoF (tape measure, handover, three-robot)")
-KINOVA_ARM = _spec("kinova", "arm", "<Kinova>", 10.0, _EE_POS + _EE_QUAT + _GRIPPER,
-                   "Kinova Gen3 arm, base fixed, 8-DoF (basket lift)")
-ARX_MOBILE = _spec("arx", "mobile", "<ARX>", 10.0, _BASE + _EE_POS + _EE_EULER + _GRIPPER,
-                   "ARX arm on a TidyBot++ base, 10-DoF")
-ARX_ARM = _spec("arx", "arm", "<ARX>", 10.0, _EE_POS + _EE_EULER + _GRIPPER,
-                "ARX arm, base fixed, 7-DoF (basket lift)")
-YAM_MOBILE = _spec("yam", "mobile", "<YAM>", 30.0, _BASE + _EE_POS + _EE_EULER + _GRIPPER,
-                   "YAM arm on a TidyBot++ base, 10-DoF (three-robot transport)")
-YAM_ARM = _spec("yam", "arm", "<YAM>", 30.0, _EE_POS + _EE_EULER + _GRIPPER,
-                "YAM arm, base fixed, 7-DoF (tape measure, handover)")
+KINOVA_MOBILE = _spec(
+    "kinova",
+    "mobile",
+    "<Kinova>",
+    15.0,
+    _BASE + _EE_POS + _EE_QUAT + _GRIPPER,
+    "Kinova Gen3 on a TidyBot++ base, 11-DoF (tape measure, handover, three-robot)",
+)
+KINOVA_ARM = _spec(
+    "kinova", "arm", "<Kinova>", 10.0, _EE_POS + _EE_QUAT + _GRIPPER, "Kinova Gen3 arm, base fixed, 8-DoF (basket lift)"
+)
+ARX_MOBILE = _spec(
+    "arx", "mobile", "<ARX>", 10.0, _BASE + _EE_POS + _EE_EULER + _GRIPPER, "ARX arm on a TidyBot++ base, 10-DoF"
+)
+ARX_ARM = _spec("arx", "arm", "<ARX>", 10.0, _EE_POS + _EE_EULER + _GRIPPER, "ARX arm, base fixed, 7-DoF (basket lift)")
+YAM_MOBILE = _spec(
+    "yam",
+    "mobile",
+    "<YAM>",
+    30.0,
+    _BASE + _EE_POS + _EE_EULER + _GRIPPER,
+    "YAM arm on a TidyBot++ base, 10-DoF (three-robot transport)",
+)
+YAM_ARM = _spec(
+    "yam", "arm", "<YAM>", 30.0, _EE_POS + _EE_EULER + _GRIPPER, "YAM arm, base fixed, 7-DoF (tape measure, handover)"
+)
 
-for _s, _default in ((KINOVA_MOBILE, True), (KINOVA_ARM, False), (ARX_MOBILE, True), (ARX_ARM, False),
-                     (YAM_MOBILE, True), (YAM_ARM, False)):
+for _s, _default in (
+    (KINOVA_MOBILE, True),
+    (KINOVA_ARM, False),
+    (ARX_MOBILE, True),
+    (ARX_ARM, False),
+    (YAM_MOBILE, True),
+    (YAM_ARM, False),
+):
     register_embodiment(_s, default=_default)

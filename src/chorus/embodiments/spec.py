@@ -181,7 +181,9 @@ class EmbodimentSpec:
                 control_hz=float(obj["control_hz"]),
                 action=tuple(dim(d) for d in obj["action"]),
                 state=tuple(dim(d) for d in obj["state"]),
-                cameras=tuple(Camera(c["name"], int(c["height"]), int(c["width"]), c.get("slot", "")) for c in obj["cameras"]),
+                cameras=tuple(
+                    Camera(c["name"], int(c["height"]), int(c["width"]), c.get("slot", "")) for c in obj["cameras"]
+                ),
                 description=obj.get("description", ""),
                 metadata=dict(obj.get("metadata", {})),
             )
