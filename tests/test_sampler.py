@@ -103,3 +103,11 @@ def test_describe_shares_reports_weights(three_robot):
     assert rows["yam_1"]["weight"] == 1.0
     assert sum(r["share"] for r in rows.values()) == pytest.approx(1.0)
     assert rows["kinova"]["share"] == pytest.approx(40 / 120)
+
+
+def test_workers_forked_after_the_main_process_decoded_frames(three_robot):
+    """Decoder threads and open containers of the parent must not hang forked workers."""
+    for i in range(0, len(three_robot), 7):
+        three_robot[i]  # the main process opens containers and starts decoder threads
+    loader = make_dataloader(three_robot, batch_size=8, num_samples=32, num_workers=2, seed=0)
+    assert sum(len(b["robot"]) for b in loader) == 32

@@ -133,6 +133,9 @@ def decode_all(path: str | Path, from_ts: float = 0.0, to_ts: float = float("inf
     return np.stack(frames)
 
 
+_INHERITED: list[av.container.InputContainer] = []  # containers a forked process must never free
+
+
 class VideoReader:
     """Random access to frames by timestamp, keeping a few containers open (one reader per worker).
 
@@ -147,7 +150,9 @@ class VideoReader:
 
     def _container(self, path: Path) -> av.container.InputContainer:
         if os.getpid() != self._pid:
-            # A forked DataLoader worker: the parent's containers share file offsets with it; open our own.
+            # A forked DataLoader worker: the parent's containers share file offsets with it, and freeing them
+            # here would wait forever on decoder threads that only exist in the parent. Keep them, unused.
+            _INHERITED.extend(self._open.values())
             self._open = OrderedDict()
             self._pid = os.getpid()
         if path in self._open:
