@@ -41,8 +41,14 @@ class Args:
 
 
 def time_loader(ds: TeamTupleDataset, args: Args, workers: int) -> float:
-    loader = make_dataloader(ds, batch_size=args.batch_size, weighting="balanced",
-                             num_samples=args.batch_size * (args.batches + 1), num_workers=workers, seed=0)
+    loader = make_dataloader(
+        ds,
+        batch_size=args.batch_size,
+        weighting="balanced",
+        num_samples=args.batch_size * (args.batches + 1),
+        num_workers=workers,
+        seed=0,
+    )
     it = iter(loader)
     next(it)  # warm-up: worker start, first container opens
     t = time.perf_counter()
@@ -56,8 +62,9 @@ def main(args: Args) -> dict:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        root = write_synthetic_team(Path(tmp) / "team", episodes=args.episodes, seconds=args.seconds,
-                                    image_size=args.image_size)
+        root = write_synthetic_team(
+            Path(tmp) / "team", episodes=args.episodes, seconds=args.seconds, image_size=args.image_size
+        )
         record_s = time.perf_counter() - t
         team = TeamDataset(root)
         stats = compute_team_stats(team)
@@ -70,8 +77,14 @@ def main(args: Args) -> dict:
                 preload_s = time.perf_counter() - t
             for w in args.workers:
                 rate = time_loader(ds, args, w)
-                rows.append({"frame_source": source, "workers": w, "tuples_per_s": rate,
-                             "preload_s": preload_s if source == "memory" else 0.0})
+                rows.append(
+                    {
+                        "frame_source": source,
+                        "workers": w,
+                        "tuples_per_s": rate,
+                        "preload_s": preload_s if source == "memory" else 0.0,
+                    }
+                )
     result = {
         "benchmark": "data_loader",
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
@@ -85,8 +98,13 @@ def main(args: Args) -> dict:
     for col in ("frames from", "workers", "tuples/s", "vs video, 0 workers", "one-off preload (s)"):
         table.add_column(col)
     for r in rows:
-        table.add_row(r["frame_source"], str(r["workers"]), f"{r['tuples_per_s']:.0f}", f"{r['tuples_per_s'] / base:.1f}x",
-                      f"{r['preload_s']:.2f}" if r["frame_source"] == "memory" else "-")
+        table.add_row(
+            r["frame_source"],
+            str(r["workers"]),
+            f"{r['tuples_per_s']:.0f}",
+            f"{r['tuples_per_s'] / base:.1f}x",
+            f"{r['preload_s']:.2f}" if r["frame_source"] == "memory" else "-",
+        )
     console.print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

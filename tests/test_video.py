@@ -4,8 +4,10 @@ import signal
 import time
 
 import numpy as np
+import pytest
 
 from chorus.data.video import VideoEncoder, VideoReader, decode_all
+from chorus.errors import DataError
 
 
 def _video(path, n=10, size=16):
@@ -45,11 +47,7 @@ def test_reader_in_a_forked_child_neither_hangs_nor_shares_containers(tmp_path):
 def test_decode_window_and_missing_frames(tmp_path):
     p = _video(tmp_path / "a.mp4")
     assert decode_all(p, 0.2, 0.5).shape[0] == 3
-    import pytest
-
-    from chorus.errors import DataError
-
-    with pytest.raises(DataError, match="no frame at t=2.000s"):
+    with pytest.raises(DataError, match=r"no frame at t=2\.000s"):
         VideoReader().read(p, [2.0])
     with pytest.raises(DataError, match="even frame sizes"):
         VideoEncoder(tmp_path / "b.mp4", height=15, width=16, fps=10)
