@@ -115,6 +115,10 @@ def _unknown_embodiment(m):
     m["robots"][1]["spec"] = None
 
 
+def _camera_size_mismatch(m):
+    m["robots"][0]["spec"]["cameras"][0]["height"] = 480
+
+
 def _drop_camera_feature(info):
     del info["features"]["observation.images.wrist"]
 
@@ -153,6 +157,11 @@ BAD = {
         lambda t: _edit_json(t / "robots/kinova/meta/info.json", _drop_camera_feature),
         "robots/kinova/meta/info.json",
         "features.observation.images.wrist",
+    ),
+    "camera size differs from the spec": (
+        lambda t: _manifest(t, _camera_size_mismatch),
+        "robots/kinova/meta/info.json",
+        "features.observation.images.top.shape",
     ),
     "missing camera stream file": (
         lambda t: (t / "robots/yam/videos/observation.images.top/chunk-000/file-001.mp4").unlink(),

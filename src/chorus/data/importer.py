@@ -29,7 +29,7 @@ from typing import Any
 from chorus.data.lerobot_v3 import INFO_PATH, STAGING_DIR, LeRobotV3Dataset, read_json
 from chorus.data.manifest import RobotEntry, TeamEpisodeEntry, TeamManifest
 from chorus.data.team import ROBOTS_DIR, TeamDataset, _check_robot
-from chorus.embodiments import resolve_embodiment
+from chorus.embodiments import Camera, resolve_embodiment
 from chorus.errors import ChorusError, DataError
 
 
@@ -60,6 +60,16 @@ def create_team(spec_path: str | Path, out: str | Path, *, link: bool = False) -
         if not src.is_dir():
             raise DataError(src, f"robots[{i}].dataset", "robot dataset is missing")
         ds = LeRobotV3Dataset(src)
+        cam_map = dict(r.get("cameras") or {})
+        # The recording's own camera resolutions are the truth; the registered spec only names the cameras.
+        spec = spec.with_cameras(
+            *(
+                Camera(c.name, *ds.cameras[cam_map.get(c.name, c.name)], c.slot)
+                if cam_map.get(c.name, c.name) in ds.cameras
+                else c
+                for c in spec.cameras
+            )
+        )
         fps = int(r.get("fps", ds.fps))
         if fps != ds.fps:
             raise DataError(src / INFO_PATH, "fps", f"is {ds.fps} but the team spec says {fps}")
@@ -70,7 +80,7 @@ def create_team(spec_path: str | Path, out: str | Path, *, link: bool = False) -
             dataset=str(src) if link else f"{ROBOTS_DIR}/{r['name']}",
             fps=fps,
             spec=spec.to_json(),
-            cameras=dict(r.get("cameras") or {}),
+            cameras=cam_map,
         )
         _check_robot(entry, spec, ds, spec_path)
         entries.append(entry)

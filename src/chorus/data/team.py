@@ -166,6 +166,13 @@ def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, 
                 f"features.{camera_key(dcam)}",
                 f"camera stream of '{entry.name}' is missing (dataset has {sorted(ds.cameras) or 'none'})",
             )
+        if ds.cameras[dcam] != (cam.height, cam.width):
+            h, w = ds.cameras[dcam]
+            raise DataError(
+                info,
+                f"features.{camera_key(dcam)}.shape",
+                f"is {h}x{w} but embodiment '{spec.key}' says {cam.height}x{cam.width}",
+            )
 
 
 # ------------------------------------------------------------------------------------------------ writer

@@ -50,13 +50,14 @@ def is_registered(key: str) -> bool:
 
 
 def resolve_embodiment(key: str, stored: dict | None = None) -> EmbodimentSpec:
-    """A registered spec, or the one stored beside the data when this process has not registered it.
+    """The spec stored beside the data (it describes the data as recorded), else the registered one.
 
-    Team manifests store each robot's spec, so a dataset recorded with a user's own robot opens on a
-    machine that never ran the user's registration code.
+    Team manifests store each robot's spec, so a dataset recorded with a user's own robot, or with a
+    simulator's camera resolution, opens on a machine that never ran the registration code.
     """
-    if is_registered(key):
-        return get_embodiment(key)
     if stored is not None:
-        return EmbodimentSpec.from_json(stored)
+        spec = EmbodimentSpec.from_json(stored)
+        if spec.key != key and get_embodiment(key).key != spec.key:
+            raise EmbodimentError(f"stored spec is '{spec.key}' but the entry names '{key}'")
+        return spec
     return get_embodiment(key)  # raises with a did-you-mean
