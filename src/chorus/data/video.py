@@ -97,10 +97,23 @@ def _open(path: Path) -> av.container.InputContainer:
     return container
 
 
+def _scaler_takes_threads() -> bool:
+    """Newer PyAV exposes swscale's thread count; older releases have no such argument (and no thread pool)."""
+    probe = av.VideoFrame(2, 2, "yuv420p")
+    try:
+        probe.reformat(format="rgb24", threads=1)
+    except TypeError:
+        return False
+    return True
+
+
+_SCALER_THREADS = {"threads": 1} if _scaler_takes_threads() else {}
+
+
 def _to_rgb(frame: av.VideoFrame) -> np.ndarray:
     # One scaling thread: swscale's automatic thread pool deadlocks in processes forked after it started
     # (DataLoader workers forked from a process that has already decoded frames).
-    return frame.reformat(format="rgb24", threads=1).to_ndarray()
+    return frame.reformat(format="rgb24", **_SCALER_THREADS).to_ndarray()
 
 
 def _frame_time(frame: av.VideoFrame) -> float:
