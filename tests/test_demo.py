@@ -25,3 +25,13 @@ def test_demo_runs_end_to_end_and_shows_its_work(tmp_path):
     (out / MARKER).unlink()
     with pytest.raises(ChorusError, match="not written by `chorus demo`"):
         run_demo(out, episodes=1, batch_size=4, num_workers=0)
+
+
+@pytest.mark.slow
+def test_make_demo_configuration_with_worker_processes(tmp_path):
+    """What `make demo` runs: 8 episodes, batches of 32 through two DataLoader workers."""
+    summary = run_demo(tmp_path / "demo", episodes=8, batch_size=32, num_workers=2)
+    assert summary["robot_counts"] == {"kinova": 480, "yam": 960}
+    drawn = summary["drawn"]
+    assert sum(drawn.values()) == 256
+    assert abs(drawn["kinova"] / 256 - 0.5) < 0.1  # balanced sampler across a 15 Hz and a 30 Hz robot

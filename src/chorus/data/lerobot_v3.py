@@ -642,11 +642,12 @@ class LeRobotV3Dataset:
                 for col in ("index", "episode_index", "frame_index", "timestamp", self.state_key, self.action_key):
                     if col not in table.column_names:
                         raise DataError(path, col, "data column is missing")
-                files[key] = table
-            table = files[key]
+                table = table.sort_by([("episode_index", "ascending"), ("frame_index", "ascending")])
+                files[key] = (table, table.column("episode_index").to_numpy())
+            table, ep_col = files[key]
             ep = row["episode_index"]
-            sel = table.filter(pc.equal(table.column("episode_index"), ep))
-            sel = sel.sort_by("frame_index")
+            lo, hi = np.searchsorted(ep_col, ep, side="left"), np.searchsorted(ep_col, ep, side="right")
+            sel = table.slice(int(lo), int(hi - lo))
             length = sel.num_rows
             if length == 0:
                 raise DataError(path, "episode_index", f"episode {ep} has no frames (empty episode)")

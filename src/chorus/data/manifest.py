@@ -57,16 +57,6 @@ class TeamManifest:
     episodes: tuple[TeamEpisodeEntry, ...] = ()
     episode_rule: str = EPISODE_RULE
 
-    def robot(self, name: str) -> RobotEntry:
-        for r in self.robots:
-            if r.name == name:
-                return r
-        raise ChorusError(f"team '{self.team}' has no robot '{name}' (robots: {', '.join(self.robot_names)})")
-
-    @property
-    def robot_names(self) -> list[str]:
-        return [r.name for r in self.robots]
-
     def with_episode(self, start_time: dict[str, float]) -> TeamManifest:
         return dataclasses.replace(self, episodes=(*self.episodes, TeamEpisodeEntry(dict(start_time))))
 
