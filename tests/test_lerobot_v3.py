@@ -170,7 +170,7 @@ def test_crash_while_committing_keeps_earlier_episodes(tmp_path, monkeypatch):
     ep = w.start_episode("reach")
     for t in range(4):
         ep.add_frame(state=[t, t], action=[t, t], images=_frame(t))
-    real_write = lr.atomic_write_bytes
+    real_write = lr.layout.atomic_write_bytes
 
     def dying_write(path, data):  # the machine dies while the episode table is being replaced
         if "episodes" in str(path):
@@ -179,10 +179,10 @@ def test_crash_while_committing_keeps_earlier_episodes(tmp_path, monkeypatch):
             raise OSError("power lost")
         real_write(path, data)
 
-    monkeypatch.setattr(lr, "atomic_write_bytes", dying_write)
+    monkeypatch.setattr(lr.layout, "atomic_write_bytes", dying_write)
     with pytest.raises(OSError, match="power lost"):
         w.save_episode(ep)
-    monkeypatch.setattr(lr, "atomic_write_bytes", real_write)
+    monkeypatch.setattr(lr.layout, "atomic_write_bytes", real_write)
     ds = LeRobotV3Dataset(root)
     assert ds.num_episodes == 2
     assert ds.episode(1).state[:, 0].tolist() == list(range(7))
