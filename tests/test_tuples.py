@@ -122,6 +122,12 @@ def test_preload_refuses_beyond_its_memory_budget(sig_team):
     )
     with pytest.raises(ChorusError, match="memory_budget_gb"):
         ds.preload(show_progress=False)
+    with pytest.raises(ChorusError, match="memory_budget_gb"):
+        TeamTupleDataset(
+            sig_team,
+            compute_team_stats(sig_team),
+            TupleConfig(horizon=2, image_hw=(16, 16), frame_source="memory", memory_budget_gb=1e-6),
+        )
 
 
 def test_missing_stats_say_which_command_computes_them(sig_team):

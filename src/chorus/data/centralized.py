@@ -22,7 +22,7 @@ import torch
 
 from chorus.data.stats import RobotStats
 from chorus.data.team import TeamDataset
-from chorus.data.tuples import _Frames
+from chorus.data.tuples import EpisodeFrames
 from chorus.embodiments import MAX_DIM
 from chorus.errors import ChorusError
 from chorus.transforms import Normalizer, NormMode, pad_dims, resize_image
@@ -113,7 +113,7 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
         if not rows:
             raise ChorusError("no team episode has a time window that every robot covers")
         self._index = np.asarray(rows, dtype=np.int64)
-        self._frames = _Frames("video")
+        self._frames = EpisodeFrames("video")
 
     def __len__(self) -> int:
         return len(self._index)

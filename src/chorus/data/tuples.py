@@ -44,7 +44,20 @@ class TupleConfig:
     memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
 
 
-class _Frames:
+def decode_episode_frames(ep: Episode, cam: str) -> np.ndarray:
+    """All frames of one camera of one episode, (T, H, W, 3) uint8; a short stream is a data error."""
+    sl = ep.videos[cam]
+    frames = decode_all(sl.path, sl.from_timestamp, sl.to_timestamp)
+    if len(frames) < ep.length:
+        raise DataError(
+            sl.path,
+            "video",
+            f"episode {ep.index} has {ep.length} frames but the stream only {len(frames)} (truncated?)",
+        )
+    return frames[: ep.length]
+
+
+class EpisodeFrames:
     """Camera frames of one robot's episode frame: decoded from video, or from an in-memory cache."""
 
     def __init__(self, mode: FrameSource) -> None:
@@ -56,27 +69,19 @@ class _Frames:
         out = {}
         for cam in robot.spec.cameras:
             dcam = robot.dataset_camera(cam.name)
-            key = (robot.index, ep.index, dcam)
             if self.mode == "memory":
-                if key not in self.cache:
-                    self.cache[key] = self._decode_episode(ep, dcam)
-                out[cam.name] = self.cache[key][k]
+                out[cam.name] = self.episode(robot, ep, dcam)[k]
             else:
                 sl = ep.videos[dcam]
                 out[cam.name] = self.reader.read(sl.path, [sl.from_timestamp + ep.timestamps[k]])[0]
         return out
 
-    @staticmethod
-    def _decode_episode(ep: Episode, cam: str) -> np.ndarray:
-        sl = ep.videos[cam]
-        frames = decode_all(sl.path, sl.from_timestamp, sl.to_timestamp)
-        if len(frames) < ep.length:
-            raise DataError(
-                sl.path,
-                "video",
-                f"episode {ep.index} has {ep.length} frames but the stream only {len(frames)} (truncated?)",
-            )
-        return frames[: ep.length]
+    def episode(self, robot: TeamRobot, ep: Episode, dcam: str) -> np.ndarray:
+        """The episode's frames of dataset camera ``dcam``, decoded once and kept."""
+        key = (robot.index, ep.index, dcam)
+        if key not in self.cache:
+            self.cache[key] = decode_episode_frames(ep, dcam)
+        return self.cache[key]
 
 
 class TeamTupleDataset(torch.utils.data.Dataset):
@@ -127,7 +132,9 @@ class TeamTupleDataset(torch.utils.data.Dataset):
                 rows.append(np.stack([np.full(n, r.index), np.full(n, e), np.arange(n)], axis=1))
             self.robot_ranges[r.name] = (start, sum(len(x) for x in rows))
         self._index = np.concatenate(rows).astype(np.int64)  # (N, 3): robot, episode, frame
-        self._frames = _Frames(config.frame_source)
+        self._frames = EpisodeFrames(config.frame_source)
+        if config.frame_source == "memory":
+            self._check_budget()
 
     def __len__(self) -> int:
         return len(self._index)
@@ -188,24 +195,23 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             total += per_frame * sum(r.dataset.episode(e).length for e in self.episodes)
         return total
 
-    def preload(self, *, show_progress: bool = True) -> None:
-        """Decode every episode's frames into memory (before DataLoader workers fork, so they share it)."""
+    def _check_budget(self) -> None:
         need = self.cache_bytes()
         if need > self.config.memory_budget_gb * 2**30:
             raise ChorusError(
                 f"caching frames needs {need / 2**30:.1f} GiB, above memory_budget_gb="
                 f"{self.config.memory_budget_gb}; use frame_source='video' or raise the budget"
             )
+
+    def preload(self, *, show_progress: bool = True) -> None:
+        """Decode every episode's frames into memory (before DataLoader workers fork, so they share it)."""
+        self._check_budget()
         self._frames.mode = "memory"
         jobs = [(r, e, c) for r in self.team.robots for e in self.episodes for c in r.spec.cameras]
         with Progress(disable=not show_progress, transient=True) as bar:
             task = bar.add_task("decoding frames", total=len(jobs))
             for r, e, c in jobs:
-                ep = r.dataset.episode(e)
-                dcam = r.dataset_camera(c.name)
-                key = (r.index, e, dcam)
-                if key not in self._frames.cache:
-                    self._frames.cache[key] = _Frames._decode_episode(ep, dcam)
+                self._frames.episode(r, r.dataset.episode(e), r.dataset_camera(c.name))
                 bar.advance(task)
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from chorus.data.team import TeamDataset
-from chorus.data.tuples import _Frames
+from chorus.data.tuples import decode_episode_frames
 
 
 @dataclass
@@ -27,7 +27,7 @@ def validate_team(
     decoded: dict[str, int] = {r.name: 0 for r in team.robots}
     for i, (r, e, cam) in enumerate(jobs if decode_videos else []):
         ep = r.dataset.episode(e)
-        decoded[r.name] += len(_Frames._decode_episode(ep, r.dataset_camera(cam.name)))
+        decoded[r.name] += len(decode_episode_frames(ep, r.dataset_camera(cam.name)))
         if progress is not None:
             progress(i + 1, len(jobs))
     for r in team.robots:
