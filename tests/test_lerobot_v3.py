@@ -112,6 +112,19 @@ def test_stats_json_has_every_lerobot_stat(tmp_path):
     assert np.asarray(stats["observation.images.top"]["mean"]).shape == (3, 1, 1)
 
 
+def test_finalize_writes_exact_global_stats(tmp_path):
+    w = _write(tmp_path / "ds", lengths=(12, 7, 30), tasks=("reach",) * 3)
+    ds = w.finalize()
+    stats = json.loads((tmp_path / "ds" / REF["stats_path"]).read_text())
+    x = np.concatenate([np.arange(12), np.arange(7), np.arange(30)]).astype(np.float64)
+    for name, q in (("q01", 0.01), ("q10", 0.1), ("q50", 0.5), ("q90", 0.9), ("q99", 0.99)):
+        assert stats["observation.state"][name][0] == pytest.approx(np.quantile(x, q)), name
+    assert sorted(stats["observation.state"]) == sorted(REF["stats_names"])
+    assert ds.num_episodes == 3
+    with pytest.raises(DataError, match="nothing to finalize"):
+        LeRobotV3Writer.create(tmp_path / "empty", fps=10, state_names=["x"], action_names=["x"], cameras={}).finalize()
+
+
 def test_reader_round_trips_values_and_frames(tmp_path):
     _write(tmp_path / "ds")
     ds = LeRobotV3Dataset(tmp_path / "ds")

@@ -32,6 +32,7 @@ def test_each_robot_is_a_lerobot_dataset_at_its_own_rate(tmp_path, spec16):
     assert m["episode_rule"] == "index"
     assert m["robots"][0]["spec"]["token"] == "<Kinova>"
     assert team.robot("yam").prompt == "<YAM> You hold it out. Task: prove isolation"
+    assert TeamWriter.open(root).finalize().num_episodes == 2
 
 
 def test_manifest_round_trip(tmp_path, spec16):

@@ -159,4 +159,5 @@ def write_synthetic_team(
                         images[cam.name] = _render(base + 0.4 * (obj - base), 1.4, cam.height, obj, lift, ees, grips, i)
                 ep[name].add_frame(state=state, action=action, images=images)
         writer.save_episode(ep, start_time=starts)
+    writer.finalize()
     return root

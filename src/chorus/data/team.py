@@ -297,3 +297,9 @@ class TeamWriter:
         self.manifest = self.manifest.with_episode(start_time)
         self.manifest.save(self.root)
         return index
+
+    def finalize(self) -> TeamDataset:
+        """Finalize every robot's dataset (exact stats) and return the team opened for reading."""
+        for w in self.writers.values():
+            w.finalize()
+        return TeamDataset(self.root)

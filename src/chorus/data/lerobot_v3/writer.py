@@ -278,6 +278,22 @@ class LeRobotV3Writer:
         self._write_meta()
         return ep
 
+    def finalize(self) -> LeRobotV3Dataset:
+        """Close the dataset: exact global stats of state and action in meta/stats.json, staging removed.
+
+        Every saved episode is already readable; per-episode saves keep meta/stats.json up to date with
+        count-weighted quantiles, and this replaces those of the numeric features with exact ones.
+        """
+        shutil.rmtree(self.root / STAGING_DIR, ignore_errors=True)
+        if not self.episodes:
+            raise DataError(self.root, "episodes", "nothing to finalize: no episode was saved")
+        ds = LeRobotV3Dataset(self.root, check_videos=False)
+        stats = aggregate_stats(self.episode_stats)
+        for key, attr in ((STATE_KEY, "state"), (ACTION_KEY, "action")):
+            stats[key] = _array_stats(np.concatenate([getattr(ds.episode(i), attr) for i in range(ds.num_episodes)]))
+        layout.atomic_write_json(self.root / STATS_PATH, _stats_to_json(stats))
+        return LeRobotV3Dataset(self.root)
+
     def truncate(self, num_episodes: int) -> None:
         """Drop episodes ``num_episodes`` and later (used to roll back a team episode that failed midway)."""
         if num_episodes >= self.num_episodes:
