@@ -65,7 +65,7 @@ class RobotSampler(Sampler[int]):
     """Draws tuple indices with replacement: a robot by its share, then one of its tuples uniformly.
 
     Deterministic for a given ``seed`` and epoch (``set_epoch``), whatever the number of workers.
-    ``rank``/``world_size`` give each data-parallel process its own disjoint stream.
+    ``rank``/``world_size`` give each data-parallel process its own independent stream (draws are with replacement).
     """
 
     def __init__(
