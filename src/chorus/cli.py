@@ -136,12 +136,12 @@ class DataStats:
         out = self.out or self.path / NORM_STATS_NAME
         save_stats(out, stats)
         table = _table(f"norm stats -> {out}", "robot", "quantity", "dims", "frames", "constant dims (not scaled)")
-        from chorus.transforms import MIN_SCALE
+        from chorus.transforms import constant_dims
 
         for name, s in stats.items():
             spec = team.robot(name).spec
             for q, a, names in (("state", s.state, spec.state_names), ("action", s.action, spec.action_names)):
-                const = [n for n, lo, hi in zip(names, a.q01, a.q99, strict=True) if (hi - lo) / 2 < MIN_SCALE]
+                const = [n for n, c in zip(names, constant_dims(a), strict=True) if c]
                 table.add_row(name, q, str(a.dim), str(a.count), ", ".join(const) or "-")
         console.print(table)
 

@@ -37,6 +37,19 @@ NormMode = Literal["quantile", "zscore"]
 MIN_SCALE = 1e-4
 
 
+def _center_spread(stats: ArrayStats, mode: NormMode) -> tuple[np.ndarray, np.ndarray]:
+    if mode == "quantile":
+        return (stats.q99 + stats.q01) / 2.0, (stats.q99 - stats.q01) / 2.0
+    if mode == "zscore":
+        return stats.mean.copy(), stats.std.copy()
+    raise ChorusError(f"unknown normalisation mode '{mode}' (use 'quantile' or 'zscore')")
+
+
+def constant_dims(stats: ArrayStats, mode: NormMode = "quantile") -> np.ndarray:
+    """(D,) bool: dimensions too constant to scale, which normalisation only shifts."""
+    return _center_spread(stats, mode)[1] < MIN_SCALE
+
+
 @dataclass(frozen=True)
 class Normalizer:
     """Maps a robot's raw vectors to ~[-1, 1] (quantile, π0.5's convention) or to z-scores, and back.
@@ -50,13 +63,8 @@ class Normalizer:
 
     @classmethod
     def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile") -> Normalizer:
-        if mode == "quantile":
-            center, scale = (stats.q99 + stats.q01) / 2.0, (stats.q99 - stats.q01) / 2.0
-        elif mode == "zscore":
-            center, scale = stats.mean.copy(), stats.std.copy()
-        else:
-            raise ChorusError(f"unknown normalisation mode '{mode}' (use 'quantile' or 'zscore')")
-        scale = np.where(scale < MIN_SCALE, 1.0, scale)
+        center, spread = _center_spread(stats, mode)
+        scale = np.where(spread < MIN_SCALE, 1.0, spread)
         return cls(center.astype(np.float64), scale.astype(np.float64))
 
     @property

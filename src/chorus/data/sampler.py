@@ -94,8 +94,9 @@ class RobotSampler(Sampler[int]):
     def __len__(self) -> int:
         return self.num_samples
 
-    def draw(self, n: int, epoch: int | None = None) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, self.rank, self.world_size])
+    def draw(self, n: int) -> np.ndarray:
+        """``n`` tuple indices for the current epoch."""
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank, self.world_size])
         names = list(self.ranges)
         robots = rng.choice(len(names), size=n, p=[self._shares[r] for r in names])
         lo = np.array([self.ranges[r][0] for r in names])

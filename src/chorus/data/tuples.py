@@ -124,13 +124,14 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         bad = [e for e in self.episodes if not 0 <= e < team.num_episodes]
         if bad:
             raise ChorusError(f"episodes {bad} are out of range (the team has {team.num_episodes})")
-        rows, self.robot_ranges = [], {}
+        rows, self.robot_ranges, total = [], {}, 0
         for r in team.robots:
-            start = sum(len(x) for x in rows)
+            start = total
             for e in self.episodes:
                 n = r.dataset.episode(e).length
                 rows.append(np.stack([np.full(n, r.index), np.full(n, e), np.arange(n)], axis=1))
-            self.robot_ranges[r.name] = (start, sum(len(x) for x in rows))
+                total += n
+            self.robot_ranges[r.name] = (start, total)
         self._index = np.concatenate(rows).astype(np.int64)  # (N, 3): robot, episode, frame
         self._frames = EpisodeFrames(config.frame_source)
         if config.frame_source == "memory":

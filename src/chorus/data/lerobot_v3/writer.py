@@ -287,12 +287,12 @@ class LeRobotV3Writer:
         shutil.rmtree(self.root / STAGING_DIR, ignore_errors=True)
         if not self.episodes:
             raise DataError(self.root, "episodes", "nothing to finalize: no episode was saved")
-        ds = LeRobotV3Dataset(self.root, check_videos=False)
+        ds = LeRobotV3Dataset(self.root)  # the reader does not use stats.json: it stays valid after the rewrite
         stats = aggregate_stats(self.episode_stats)
         for key, attr in ((STATE_KEY, "state"), (ACTION_KEY, "action")):
-            stats[key] = _array_stats(np.concatenate([getattr(ds.episode(i), attr) for i in range(ds.num_episodes)]))
+            stats[key] = _array_stats(np.concatenate([getattr(ep, attr) for ep in ds]))
         layout.atomic_write_json(self.root / STATS_PATH, _stats_to_json(stats))
-        return LeRobotV3Dataset(self.root)
+        return ds
 
     def truncate(self, num_episodes: int) -> None:
         """Drop episodes ``num_episodes`` and later (used to roll back a team episode that failed midway)."""
