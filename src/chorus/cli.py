@@ -3,6 +3,7 @@
 Groups and commands:
   data info | validate | stats | team-create | synth    team datasets
   embodiments list | show                               registered robots
+  model configs | inspect | random                      the π0.5 backbone and its checkpoints
   demo                                                  the main job, end to end
 """
 
@@ -14,35 +15,12 @@ from pathlib import Path
 from typing import Annotated
 
 import tyro
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
+from chorus.console import console, err_console
+from chorus.console import progress as _progress
+from chorus.console import table as _table
 from chorus.errors import ChorusError
-
-console = Console()
-if not console.is_terminal:
-    console.width = 160  # piped or captured output: wide enough that table cells stay whole
-err_console = Console(stderr=True)
-
-
-def _table(title: str, *columns: str) -> Table:
-    """A table whose cells wrap rather than truncate (output is often piped or read in narrow terminals)."""
-    table = Table(title=title)
-    for col in columns:
-        table.add_column(col, overflow="fold")
-    return table
-
-
-def _progress() -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=err_console,
-        transient=True,
-    )
+from chorus.models.commands import Model
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -289,6 +267,7 @@ class Demo:
 Command = (
     Annotated[Data, tyro.conf.subcommand("data")]
     | Annotated[Embodiments, tyro.conf.subcommand("embodiments")]
+    | Annotated[Model, tyro.conf.subcommand("model")]
     | Annotated[Demo, tyro.conf.subcommand("demo")]
 )
 
