@@ -58,3 +58,22 @@ def toy_team(toy_team_master: Path, tmp_path: Path) -> Path:
 @pytest.fixture
 def spec16() -> Callable[[str], EmbodimentSpec]:
     return lambda key: small_camera_spec(key, 16)
+
+
+def randomize_(model, seed: int = 0, std: float = 0.1):
+    """Every parameter random, the zero-initialised adaRMS layers and norm scales included: a fresh π0.5
+    has all-zero gates on the expert, which would hide any bug in how the expert sees the prefix."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * std)
+    return model
+
+
+@pytest.fixture
+def dummy_model():
+    from chorus.models import Pi05Model, get_model_config
+
+    return randomize_(Pi05Model(get_model_config("pi05_dummy"))).eval()

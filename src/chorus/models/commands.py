@@ -1,0 +1,131 @@
+"""`chorus model configs | inspect | random`: what a configuration or a checkpoint directory holds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from chorus.console import console, table
+from chorus.errors import ChorusError
+
+
+def _fmt(n: int) -> str:
+    for unit, div in (("B", 1e9), ("M", 1e6), ("k", 1e3)):
+        if n >= div:
+            return f"{n / div:.2f}{unit}"
+    return str(n)
+
+
+@dataclass(frozen=True)
+class ModelConfigs:
+    """List the named model configurations with their sizes (parameters counted without allocating them)."""
+
+    def run(self) -> None:
+        from chorus.models.config import get_model_config, list_model_configs
+        from chorus.models.flops import count_parameters, query_cost
+
+        t = table("model configs", "name", "vlm", "expert", "vision", "image px", "tokens/img", "params", "GFLOP/query")
+        for name in list_model_configs():
+            c = get_model_config(name)
+            q = query_cost(c, cameras=2)
+            t.add_row(
+                name,
+                f"{c.names.get('vlm', '?')} ({c.vlm.width}x{c.vlm.depth})",
+                f"{c.names.get('expert', '?')} ({c.expert.width}x{c.expert.depth})",
+                c.names.get("vision", "?"),
+                str(c.vision.image_size),
+                str(c.vision.num_tokens),
+                _fmt(count_parameters(c)["total"]),
+                f"{q.total / 1e9:,.1f}",
+            )
+        console.print(t)
+        console.print("GFLOP/query: two cameras, a full prompt, 10 denoising steps (benchmarks/model.py)")
+
+
+@dataclass(frozen=True)
+class ModelInspect:
+    """Load a checkpoint directory (CHORUS, openpi or LeRobot layout) and report what is in it."""
+
+    path: tyro.conf.Positional[Path]  # directory with model.safetensors (+ config.json)
+
+    def run(self) -> None:
+        from chorus.models.weights import load_pretrained, parameter_counts, to_layout
+
+        model, report = load_pretrained(self.path, strict=False)
+        c = report.config
+        console.print(f"layout: {report.layout}")
+        info = table("configuration", "part", "value")
+        for part, g in (("vlm", c.vlm), ("expert", c.expert)):
+            name = c.names.get(part)
+            info.add_row(
+                part,
+                (f"{name}: " if name else "")
+                + f"width {g.width}, depth {g.depth}, mlp {g.mlp_dim}, heads {g.num_heads}/{g.num_kv_heads} kv, "
+                f"head_dim {g.head_dim}",
+            )
+        v = c.vision
+        info.add_row(
+            "vision",
+            f"{v.image_size} px / patch {v.patch_size} ({v.num_tokens} tokens), width {v.width}, depth {v.depth}, "
+            f"mlp {v.mlp_dim}, heads {v.num_heads}",
+        )
+        info.add_row("actions", f"dim {c.action_dim}, horizon {c.action_horizon}")
+        info.add_row("prompt", f"{c.max_token_len} tokens, tokenizer {c.tokenizer}, vocab {c.vocab_size}")
+        console.print(info)
+        counts = table("parameters", "module", "count")
+        for k, n in parameter_counts(model).items():
+            counts.add_row(k, f"{n:,}")
+        console.print(counts)
+        for note in report.notes:
+            console.print(f"note: {note}")
+        if report.ignored:
+            console.print(f"ignored (known, unused): {', '.join(report.ignored)}")
+        missing = [to_layout(k, report.layout) for k in report.missing]  # named as the file names them
+        for label, keys in (("missing", missing), ("unexpected", report.unexpected)):
+            if keys:
+                shown = ", ".join(keys[:8]) + (f" … (+{len(keys) - 8})" if len(keys) > 8 else "")
+                console.print(f"{label} {len(keys)}: {shown}")
+        console.print("ok: every tensor fits" if report.ok else "warning: the checkpoint does not fully fit")
+
+
+@dataclass(frozen=True)
+class ModelRandom:
+    """Write a randomly initialised checkpoint of a named config in a real layout (to test a pipeline)."""
+
+    out: tyro.conf.Positional[Path]  # new directory
+    config: str = "pi05_tiny"  # a name from `chorus model configs`
+    layout: Literal["chorus", "openpi", "lerobot"] = "chorus"
+    seed: int = 0
+
+    def run(self) -> None:
+        import torch
+
+        from chorus.models.config import get_model_config
+        from chorus.models.pi05 import Pi05Model
+        from chorus.models.weights import save_pretrained
+
+        if self.out.exists() and any(self.out.iterdir()):
+            raise ChorusError(f"{self.out}: directory exists and is not empty")
+        torch.manual_seed(self.seed)
+        save_pretrained(Pi05Model(get_model_config(self.config)), self.out, layout=self.layout)
+        console.print(f"ok: random {self.config} checkpoint ({self.layout} layout) written to {self.out}")
+
+
+ModelCommand = (
+    Annotated[ModelConfigs, tyro.conf.subcommand("configs")]
+    | Annotated[ModelInspect, tyro.conf.subcommand("inspect")]
+    | Annotated[ModelRandom, tyro.conf.subcommand("random")]
+)
+
+
+@dataclass(frozen=True)
+class Model:
+    """The π0.5 backbone: configs, inspect, random."""
+
+    cmd: ModelCommand
+
+    def run(self) -> None:
+        self.cmd.run()
