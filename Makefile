@@ -34,6 +34,7 @@ demo: setup
 
 bench: setup
 	$(BIN)/python benchmarks/data_loader.py
+	$(BIN)/python benchmarks/model.py
 
 clean:
 	rm -rf $(VENV) outputs

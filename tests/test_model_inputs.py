@@ -15,6 +15,7 @@ from chorus.errors import ChorusError
 from chorus.models import Pi05Model, get_model_config
 from chorus.models.inputs import ModelInputs, image_to_model, resize_with_pad
 from chorus.models.tokenizer import OfflineTokenizer
+from tests.conftest import randomize_
 
 
 def test_letterbox_keeps_aspect_and_pads_black() -> None:
@@ -47,9 +48,14 @@ def test_team_tuples_through_the_model(toy_team: Path) -> None:
         assert ids[0] == tok.bos_id
     robots = set(raw["robot"])
     assert len(robots) == 2  # both robots in one batch: prompts differ by identity
-    model = Pi05Model(cfg)
-    loss = model.compute_loss(batch)
+    model = randomize_(Pi05Model(cfg))
+    noise, tau = torch.randn_like(batch.actions), torch.rand(6)
+    loss = model.compute_loss(batch, noise=noise, time=tau)
     assert loss.shape == (6,) and torch.isfinite(loss).all()
+    # Cutting all-padding prompt columns changes the work, not the result.
+    full = ModelInputs(cfg, trim_padding=False)(raw)
+    assert full.obs.tokens.shape[1] == cfg.max_token_len > batch.obs.tokens.shape[1]
+    torch.testing.assert_close(model.compute_loss(full, noise=noise, time=tau), loss)
     assert model.sample_actions(batch.obs).shape == (6, cfg.action_horizon, 32)
 
 

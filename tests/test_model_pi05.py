@@ -178,3 +178,15 @@ def test_bfloat16_keeps_norms_and_patch_embedding_float32(dummy_model: Pi05Model
     out = half.sample_actions(batch.obs, noise=noise)
     assert out.dtype == torch.float32
     assert (out - ref).abs().mean() < 0.1 * ref.abs().mean()
+
+
+def test_padding_rows_stay_finite_in_bfloat16() -> None:
+    """A padding query sees nothing; in bf16 its additive mask must not round to -inf (NaN rows)."""
+    from chorus.models.pi05.attention import additive_mask, attend
+
+    assert torch.isfinite(additive_mask(torch.zeros(1, 2, 2, dtype=torch.bool), torch.bfloat16)).all()
+    q = torch.randn(1, 2, 3, 4, dtype=torch.bfloat16)
+    k, v = torch.randn(1, 1, 3, 4, dtype=torch.bfloat16), torch.randn(1, 1, 3, 4, dtype=torch.bfloat16)
+    mask = torch.tensor([[[True, True, False], [True, True, False], [False, False, False]]])
+    out = attend(q, k, v, mask)
+    assert torch.isfinite(out).all()

@@ -12,8 +12,8 @@ this step, the same in training and serving: images uint8 (B, H, W, 3) -> float 
 ...          "state": torch.zeros(2, 32), "state_dim_mask": torch.arange(32).expand(2, 32) < 7,
 ...          "prompt": ["<YAM> giver Task: hand over", "<Kinova> taker Task: hand over"]}
 >>> obs = inputs.observation(batch)
->>> tuple(obs.images["top"].shape), obs.tokens.shape[1]
-((2, 3, 32, 32), 64)
+>>> tuple(obs.images["top"].shape), obs.tokens.shape[1]  # the longest prompt; padding beyond it is cut
+((2, 3, 32, 32), 23)
 """
 
 from __future__ import annotations
@@ -71,9 +71,14 @@ def image_to_model(img: Tensor, size: int) -> Tensor:
 class ModelInputs:
     """Collated tuples (as ``TeamTupleDataset`` yields them) -> ``Observation`` / ``ModelBatch``."""
 
-    def __init__(self, config: Pi05Config, tokenizer: PromptTokenizer | None = None) -> None:
+    def __init__(
+        self, config: Pi05Config, tokenizer: PromptTokenizer | None = None, *, trim_padding: bool = True
+    ) -> None:
         self.config = config
         self.tokenizer = tokenizer or make_tokenizer(config)
+        # Cut the prompt columns that are padding in every sample of the batch. Padding is masked, so
+        # the result is the same; only the work shrinks (prompts are far shorter than max_token_len).
+        self.trim_padding = trim_padding
 
     def tokens(self, prompts: Sequence[str], states: Tensor, state_dim_masks: Tensor) -> tuple[Tensor, Tensor]:
         """Per sample: only the robot's real state dims go into the text (not the zero padding)."""
@@ -85,7 +90,11 @@ class ModelInputs:
             i, k = tokenize(self.tokenizer, p, s[m], max_len=c.max_token_len, bins=c.state_bins)
             ids.append(i)
             masks.append(k)
-        return torch.from_numpy(np.stack(ids)), torch.from_numpy(np.stack(masks))
+        tokens, mask = torch.from_numpy(np.stack(ids)), torch.from_numpy(np.stack(masks))
+        if self.trim_padding:
+            keep = int(mask.sum(dim=1).max())
+            tokens, mask = tokens[:, :keep], mask[:, :keep]
+        return tokens, mask
 
     def observation(self, batch: Mapping[str, Any]) -> Observation:
         prompts = batch["prompt"]

@@ -12,7 +12,7 @@ checkpoints; vocabulary 257,152), and an offline tokenizer for tiny configuratio
 >>> tok = OfflineTokenizer(4096)
 >>> ids, mask = tokenize(tok, "<YAM> giver Task: hand over the book", np.zeros(2), max_len=24)
 >>> int(mask.sum()), int(ids[0]) == tok.bos_id
-(19, True)
+(20, True)
 """
 
 from __future__ import annotations

@@ -50,11 +50,15 @@ def _lin(layer: nn.Linear, x: Tensor) -> Tensor:
 
 
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
-    """q (B, N, Tq, hd), k/v (B, K, Tk, hd), additive mask (B, 1, Tq, Tk) -> (B, Tq, N·hd)."""
+    """q (B, N, Tq, hd), k/v (B, K, Tk, hd), mask (B, Tq, Tk) bool -> (B, Tq, N·hd).
+
+    The additive mask is made in the queries' dtype: float32's minimum would round to -inf in bf16.
+    """
     rep = q.shape[1] // k.shape[1]
     if rep > 1:
         k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-    out = F.scaled_dot_product_attention(q, k.to(q.dtype), v.to(q.dtype), attn_mask=mask.to(q.dtype))
+    add = additive_mask(mask, q.dtype)
+    out = F.scaled_dot_product_attention(q, k.to(q.dtype), v.to(q.dtype), attn_mask=add)
     return out.transpose(1, 2).flatten(2)
 
 
@@ -81,7 +85,6 @@ def run_streams(
     lengths = [hs[i].shape[1] for i in live]
     head_dim = streams[live[0]].cfg.head_dim
     cos, sin = rope_cos_sin(positions, head_dim, rope_theta)
-    add_mask = additive_mask(mask, torch.float32)
     kv_out: KVCache = []
     for layer_idx in range(streams[live[0]].cfg.depth):
         layers = {i: streams[i].layers[layer_idx] for i in live}
@@ -101,7 +104,7 @@ def run_streams(
         if past is not None:
             pk, pv = past[layer_idx]
             k, v = torch.cat([pk.to(k.dtype), k], dim=2), torch.cat([pv.to(v.dtype), v], dim=2)
-        out = attend(q, k, v, add_mask)
+        out = attend(q, k, v, mask)
         for i, part in zip(live, out.split(lengths, dim=1), strict=True):
             layer = layers[i]
             h = gated_residual(hs[i], _lin(layer.self_attn.o_proj, part).to(hs[i].dtype), gates[i])
