@@ -1,3 +1,4 @@
+import gc
 from collections import Counter
 
 import numpy as np
@@ -111,3 +112,40 @@ def test_workers_forked_after_the_main_process_decoded_frames(three_robot):
         three_robot[i]  # the main process opens containers and starts decoder threads
     loader = make_dataloader(three_robot, batch_size=8, num_samples=32, num_workers=2, seed=0)
     assert sum(len(b["robot"]) for b in loader) == 32
+
+
+class _CollectingTuples(TeamTupleDataset):
+    """Runs the garbage collector in every fetch, as a busy worker eventually does."""
+
+    def __getitem__(self, i: int):
+        gc.collect()
+        return super().__getitem__(i)
+
+
+@pytest.mark.timeout(120, method="thread")  # a hang must end the run, not stall it
+def test_workers_never_free_the_parents_decoder_garbage(toy_team):
+    """A threaded decoder left as cyclic garbage before the workers fork used to hang them for ever
+    (freeing it in a child waits for codec threads that only the parent has)."""
+    import av
+
+    mp4 = next(toy_team.rglob("*.mp4"))
+    team = TeamDataset(toy_team)
+    ds = _CollectingTuples(team, compute_team_stats(team), TupleConfig(horizon=4, image_hw=(32, 32)))
+
+    class Cycle:
+        pass
+
+    gc.disable()  # keep the garbage uncollected in this process until the workers fork
+    try:
+        c = Cycle()
+        c.me = c
+        c.container = av.open(str(mp4))
+        stream = c.container.streams.video[0]
+        stream.thread_type = "AUTO"
+        c.frames = list(c.container.decode(stream))
+        del c, stream
+        loader = make_dataloader(ds, batch_size=4, num_samples=16, num_workers=2)
+        n = sum(len(b["robot"]) for b in loader)
+    finally:
+        gc.enable()
+    assert n == 16

@@ -22,6 +22,7 @@ Three weightings of the pooled set:
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -112,6 +113,26 @@ def _seed_worker(worker_id: int) -> None:
     np.random.seed(torch.initial_seed() % 2**32)  # noqa: NPY002
 
 
+class ForkSafeDataLoader(DataLoader):
+    """A DataLoader whose worker processes never garbage-collect objects of the process they forked from.
+
+    An FFmpeg decoder left as cyclic garbage in the parent (PyAV containers and frames are common
+    culprits) would otherwise be freed by a worker's collector, and freeing it waits for codec threads
+    that do not exist in the child: the worker hangs for ever. Collecting and then freezing what remains
+    just before the workers fork keeps every inherited object out of the workers' collections.
+    """
+
+    def __iter__(self):
+        if self.num_workers == 0:
+            return super().__iter__()
+        gc.collect()
+        gc.freeze()
+        try:
+            return super().__iter__()  # forks the workers (once, when they are persistent)
+        finally:
+            gc.unfreeze()
+
+
 def make_dataloader(
     dataset: TeamTupleDataset,
     *,
@@ -127,7 +148,7 @@ def make_dataloader(
     """A DataLoader over ``dataset`` drawing batches with a :class:`RobotSampler`."""
     sampler = RobotSampler(dataset, weighting, num_samples=num_samples, seed=seed, rank=rank, world_size=world_size)
     generator = torch.Generator().manual_seed(seed)
-    return DataLoader(
+    return ForkSafeDataLoader(
         dataset,
         batch_size=batch_size,
         sampler=sampler,
@@ -153,4 +174,4 @@ def describe_shares(sampler: RobotSampler, dataset: TeamTupleDataset) -> list[di
     return rows
 
 
-__all__ = ["RobotSampler", "describe_shares", "make_dataloader", "robot_shares"]
+__all__ = ["ForkSafeDataLoader", "RobotSampler", "describe_shares", "make_dataloader", "robot_shares"]
