@@ -9,12 +9,9 @@ in one run. Prints a table and writes JSON.
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -27,6 +24,7 @@ from chorus.data.stats import compute_team_stats
 from chorus.data.synthetic import write_synthetic_team
 from chorus.data.team import TeamDataset
 from chorus.data.tuples import TeamTupleDataset, TupleConfig
+from common import args_dict, machine, save
 
 
 @dataclass(frozen=True)
@@ -87,8 +85,8 @@ def main(args: Args) -> dict:
                 )
     result = {
         "benchmark": "data_loader",
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__},
+        "args": args_dict(args),
+        "machine": machine(),
         "tuples": len(ds),
         "record_s": record_s,
         "rows": rows,
@@ -106,10 +104,7 @@ def main(args: Args) -> dict:
             f"{r['preload_s']:.2f}" if r["frame_source"] == "memory" else "-",
         )
     console.print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    console.print(f"wrote {args.out}")
-    return result
+    return save(result, args.out, console)
 
 
 if __name__ == "__main__":

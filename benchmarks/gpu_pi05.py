@@ -10,12 +10,9 @@ cache) for 1, 2, 4 and 8 robots' queries batched together. Prints a table and wr
 
 from __future__ import annotations
 
-import json
 import platform
-import statistics
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -26,6 +23,7 @@ from rich.table import Table
 from chorus.models import ModelBatch, Observation, Pi05Model, get_model_config
 from chorus.models.lora import LoraSettings, apply_lora, trainable_counts
 from chorus.models.pi05 import set_precision
+from common import args_dict, median_ms, save
 
 
 @dataclass(frozen=True)
@@ -38,23 +36,6 @@ class Args:
     sample_batches: tuple[int, ...] = (1, 2, 4, 8)
     repeats: int = 5
     out: Path = Path("benchmarks/results/gpu_pi05.json")
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def median_ms(fn: Callable[[], object], repeats: int, device: str) -> float:
-    fn()
-    sync(device)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        sync(device)
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
 
 
 def batch_of(cfg, b: int, args: Args) -> ModelBatch:
@@ -74,6 +55,7 @@ def main(args: Args) -> dict:
     torch.manual_seed(0)
     cfg = get_model_config(args.config)
     cuda = args.device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else None
     t = time.perf_counter()
     model = Pi05Model(cfg).to(args.device)
     if cuda:
@@ -99,7 +81,7 @@ def main(args: Args) -> dict:
             opt.step()
 
         try:
-            ms = median_ms(step, args.repeats, args.device)
+            ms = median_ms(step, args.repeats, sync)
             rows.append({"what": f"LoRA train step, batch {b}", "ms": ms, "peak_gib": peak_gib(args.device)})
         except torch.OutOfMemoryError:
             rows.append({"what": f"LoRA train step, batch {b}", "ms": None, "peak_gib": "OOM"})
@@ -114,14 +96,14 @@ def main(args: Args) -> dict:
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
                 merged.sample_actions(obs)
 
-        ms = median_ms(query, args.repeats, args.device)
+        ms = median_ms(query, args.repeats, sync)
         rows.append({"what": f"sample 10 steps, {b} robots batched", "ms": ms, "peak_gib": peak_gib(args.device)})
     gpu = torch.cuda.get_device_name() if cuda else platform.processor() or "cpu"
     result = {
         "benchmark": "gpu_pi05",
         "device": gpu,
         "torch": torch.__version__,
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
+        "args": args_dict(args),
         "build_s": build_s,
         "trainable": counts,
         "rows": rows,
@@ -133,10 +115,7 @@ def main(args: Args) -> dict:
         table.add_row(r["what"], "-" if r["ms"] is None else f"{r['ms']:.1f}", str(r["peak_gib"] or "-")[:6])
     console.print(table)
     console.print(f"trainable: {counts}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    console.print(f"wrote {args.out}")
-    return result
+    return save(result, args.out, console)
 
 
 if __name__ == "__main__":

@@ -15,13 +15,7 @@ Prints tables and writes JSON.
 
 from __future__ import annotations
 
-import json
-import os
-import platform
-import statistics
-import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -33,6 +27,7 @@ from chorus.models import ModelBatch, Pi05Model, get_model_config
 from chorus.models.flops import count_parameters, query_cost
 from chorus.models.inputs import ModelInputs
 from chorus.models.pi05.attention import additive_mask, attend
+from common import args_dict, machine, median_ms, save
 
 
 @dataclass(frozen=True)
@@ -43,16 +38,6 @@ class Args:
     repeats: int = 5  # timed repeats per measurement (after one warm-up); the median is reported
     threads: int = 2  # torch intra-op threads
     out: Path = Path("benchmarks/results/model.json")
-
-
-def median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
 
 
 PROMPT = "<Kinova> right Task: lift the basket together and place it on the mat"
@@ -140,8 +125,8 @@ def main(args: Args) -> dict:
 
     result = {
         "benchmark": "model",
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()},
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__},
+        "args": args_dict(args),
+        "machine": machine(),
         "config": args.config,
         "params": tiny_params,
         "tokens_per_sample": t,
@@ -193,10 +178,7 @@ def main(args: Args) -> dict:
     for k, n in params.items():
         pt.add_row(k, f"{n:,}")
     console.print(pt)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    console.print(f"wrote {args.out}")
-    return result
+    return save(result, args.out, console)
 
 
 if __name__ == "__main__":
