@@ -15,7 +15,8 @@ from chorus.errors import ChorusError
 from chorus.models import Pi05Model, get_model_config
 from chorus.models.inputs import ModelInputs, image_to_model, resize_with_pad
 from chorus.models.tokenizer import OfflineTokenizer
-from tests.conftest import randomize_
+
+from .conftest import randomize_
 
 
 def test_letterbox_keeps_aspect_and_pads_black() -> None:

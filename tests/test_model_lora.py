@@ -9,7 +9,8 @@ import torch
 
 from chorus.models import ModelBatch, Observation, Pi05Model, get_model_config
 from chorus.models.lora import LoraSettings, apply_lora, load_adapter, merge, save_adapter, trainable_counts
-from tests.conftest import randomize_
+
+from .conftest import randomize_
 
 
 def _expected_lora(cfg, rank: int) -> int:

@@ -106,3 +106,19 @@ def test_sentencepiece_bad_files(tmp_path: Path) -> None:
     junk.write_bytes(b"not a model")
     with pytest.raises(ChorusError, match="not a SentencePiece model"):
         SentencePieceTokenizer(junk)
+
+
+def test_checkpoint_directory_finds_its_tokenizer(spm_file: Path, tmp_path: Path) -> None:
+    from chorus.models.config import get_model_config
+    from chorus.models.inputs import inputs_for_checkpoint
+
+    cfg = get_model_config("pi05_dummy").replace(tokenizer="paligemma", vocab_size=400)
+    with pytest.raises(ChorusError, match=r"paligemma_tokenizer\.model"):
+        inputs_for_checkpoint(tmp_path, cfg)
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "assets" / "paligemma_tokenizer.model").write_bytes(spm_file.read_bytes())
+    inputs = inputs_for_checkpoint(tmp_path, cfg)
+    assert isinstance(inputs.tokenizer, SentencePieceTokenizer)
+    too_small = cfg.replace(vocab_size=100)
+    with pytest.raises(ChorusError, match="400 pieces, the model only 100"):
+        inputs_for_checkpoint(tmp_path, too_small)

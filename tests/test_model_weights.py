@@ -18,7 +18,8 @@ from chorus.models.weights import (
     save_pretrained,
     to_layout,
 )
-from tests.conftest import randomize_
+
+from .conftest import randomize_
 
 LAYOUTS = ("chorus", "openpi", "lerobot")
 

@@ -30,7 +30,13 @@ from torch import Tensor
 from chorus.errors import ChorusError
 from chorus.models.config import Pi05Config
 from chorus.models.pi05.model import ModelBatch, Observation
-from chorus.models.tokenizer import OfflineTokenizer, PromptTokenizer, SentencePieceTokenizer, tokenize
+from chorus.models.tokenizer import (
+    OfflineTokenizer,
+    PromptTokenizer,
+    SentencePieceTokenizer,
+    find_tokenizer_file,
+    tokenize,
+)
 
 
 def make_tokenizer(config: Pi05Config, path: str | Path | None = None) -> PromptTokenizer:
@@ -40,12 +46,19 @@ def make_tokenizer(config: Pi05Config, path: str | Path | None = None) -> Prompt
     if path is None:
         raise ChorusError(
             "this model uses PaliGemma's tokenizer: pass the path of 'paligemma_tokenizer.model' "
-            "(or put it in the checkpoint directory)"
+            "(or put that file in the checkpoint directory)"
         )
     tok = SentencePieceTokenizer(path)
     if tok.vocab_size > config.vocab_size:
         raise ChorusError(f"{path}: tokenizer has {tok.vocab_size} pieces, the model only {config.vocab_size} rows")
     return tok
+
+
+def inputs_for_checkpoint(path: str | Path, config: Pi05Config) -> ModelInputs:
+    """The input step for a checkpoint directory: PaliGemma's tokenizer file is looked up in it
+    (``paligemma_tokenizer.model`` or ``tokenizer.model``, also under ``assets/``)."""
+    tok_file = find_tokenizer_file(Path(path)) if config.tokenizer == "paligemma" else None
+    return ModelInputs(config, make_tokenizer(config, tok_file))
 
 
 def resize_with_pad(images: Tensor, size: int) -> Tensor:
