@@ -215,8 +215,20 @@ def _weights_file(path: Path) -> Path:
     return f
 
 
-def read_shapes(path: str | Path) -> tuple[Layout, dict[str, tuple[int, ...]], dict[str, str], dict[str, str]]:
-    """-> layout, our-name -> shape, our-name -> file name, header metadata (tensors are not read)."""
+@dataclass(frozen=True)
+class FileIndex:
+    """A safetensors file's header, read once: names, shapes, and how they map onto our parameters."""
+
+    path: Path
+    layout: Layout
+    keys: list[str]  # every tensor name in the file
+    shapes: dict[str, tuple[int, ...]]  # our name -> shape
+    names: dict[str, str]  # our name -> the file's name for it
+    header: dict[str, str]  # safetensors metadata
+
+
+def index_file(path: str | Path) -> FileIndex:
+    """Read a checkpoint's header (no tensor data)."""
     f = _weights_file(Path(path))
     try:
         with safe_open(str(f), framework="pt") as sf:
@@ -234,7 +246,7 @@ def read_shapes(path: str | Path) -> tuple[Layout, dict[str, tuple[int, ...]], d
     lm_head = _outer(layout) + LM_HEAD
     if "vlm.embed_tokens.weight" not in shapes and lm_head in raw_shapes:
         shapes["vlm.embed_tokens.weight"], names["vlm.embed_tokens.weight"] = raw_shapes[lm_head], lm_head
-    return layout, shapes, names, header
+    return FileIndex(f, layout, keys, shapes, names, header)
 
 
 def load_pretrained(
@@ -245,20 +257,17 @@ def load_pretrained(
     ``strict``: any missing parameter or unexpected name is an error (listing the first few). Shapes are
     always checked; the first mismatching name is reported with both shapes.
     """
-    path = Path(path)
-    f = _weights_file(path)
-    layout, shapes, names, header = read_shapes(f)
-    with safe_open(str(f), framework="pt") as sf:
-        file_keys = list(sf.keys())
+    idx = index_file(path)
+    f, layout, file_keys, shapes, names = idx.path, idx.layout, idx.keys, idx.shapes, idx.names
     outer = _outer(layout)
     pi0 = [k for k in file_keys if k[len(outer) :].startswith(_PI0_ONLY)]
     if pi0:
         raise ChorusError(f"{f}: '{pi0[0]}' belongs to π0, not π0.5 (this loader reads π0.5 checkpoints)")
     if config is None:
         meta = _read_meta(f.parent)
-        if meta.get("format") != CHORUS_FORMAT and META_KEY in header:
+        if meta.get("format") != CHORUS_FORMAT and META_KEY in idx.header:
             try:
-                meta = json.loads(header[META_KEY])
+                meta = json.loads(idx.header[META_KEY])
             except json.JSONDecodeError:
                 raise ChorusError(f"{f}: header entry '{META_KEY}' is not valid JSON") from None
         config = infer_config(shapes, meta)

@@ -202,8 +202,9 @@ class Pi05Model(nn.Module):
         """Flow-matching loss per sample (B,): mean squared error of the velocity over the robot's real
         action dims and the chunk's real steps only.
 
-        x_tau = tau·eps + (1 - tau)·A, target u = eps - A. ``noise_draws`` > 1 encodes the prefix once and
-        reuses it for several (eps, tau) draws of the chunk (the vision and VLM cost is paid once).
+        x_tau = tau·eps + (1 - tau)·A, target u = eps - A. ``noise_draws`` = k > 1 encodes the prefix once and
+        reuses it for k (eps, tau) draws of the chunk (the vision and VLM cost is paid once); then a given
+        ``noise`` is (B·k, H, 32) and ``time`` (B·k,), sample-major. Returns the mean over the draws.
         """
         actions = batch.actions.float()
         b = actions.shape[0]
