@@ -1,0 +1,7 @@
+"""Collaborative team tasks (each registers itself)."""
+
+from chorus.sim.tasks import basket_lift as _basket_lift  # noqa: F401
+from chorus.sim.tasks import handover as _handover  # noqa: F401
+from chorus.sim.tasks.base import Task, TaskConfig, get_task, list_tasks, register_task
+
+__all__ = ["Task", "TaskConfig", "get_task", "list_tasks", "register_task"]

@@ -1,0 +1,109 @@
+"""What a simulated team task is: a scene, the team, per-episode randomisation, scripted operators, and
+scoring with the paper's half credit. Tasks know nothing about policies or methods."""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from chorus.embodiments import Camera, EmbodimentSpec, get_embodiment
+from chorus.errors import ChorusError, did_you_mean
+from chorus.sim.world import RobotPlacement, SimWorld
+
+TABLE_Z = 0.45  # table top height, m
+TABLE_HALF = (0.45, 0.22)  # table half extents (x, y), m: narrow enough for both arms to reach across
+
+
+def table_xml(rgba: str = "0.62 0.47 0.33 1") -> str:
+    hx, hy = TABLE_HALF
+    return (
+        f'<body name="table" pos="0 0 {TABLE_Z / 2}"><geom name="table" type="box" size="{hx} {hy} {TABLE_Z / 2}" '
+        f'rgba="{rgba}" contype="1" conaffinity="1" friction="0.8 0.01 0.001"/></body>'
+    )
+
+
+def sim_spec(
+    key: str,
+    *,
+    control_hz: float | None = None,
+    image_hw: tuple[int, int] = (64, 64),
+    cameras: tuple[str, ...] = ("top", "wrist"),
+) -> EmbodimentSpec:
+    """A registered embodiment with the simulator's cameras (and a task's control rate)."""
+    spec = get_embodiment(key).with_cameras(*(Camera(c, image_hw[0], image_hw[1]) for c in cameras))
+    return dataclasses.replace(spec, control_hz=control_hz) if control_hz else spec
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    image_hw: tuple[int, int] = (64, 64)  # every robot camera's resolution
+    distractors: bool = False  # evaluation-only clutter, absent from demonstrations
+
+
+class Task(ABC):
+    """One collaborative task. Subclasses set ``name``, ``task_text``, ``horizon_s`` and implement the rest."""
+
+    name: str = ""
+    task_text: str = ""  # the language instruction shared by the team
+    horizon_s: float = 20.0  # episode length in simulated seconds (slack for late teammates)
+
+    def __init__(self, config: TaskConfig | None = None) -> None:
+        self.config = config or TaskConfig()
+        self.outcome: dict[str, bool] = {}
+
+    def configure_episode(self, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)
+        """Draw per-episode choices that change the team's placement (called before ``robots``)."""
+
+    @abstractmethod
+    def robots(self) -> list[RobotPlacement]:
+        """The team, with specs at this task's rates and the configured camera resolution."""
+
+    @abstractmethod
+    def roles(self) -> dict[str, str]:
+        """Per robot, the role text of its identity prompt."""
+
+    @abstractmethod
+    def scene(self, rng: np.random.Generator) -> str:
+        """MJCF bodies of the scene for one episode (object placement varies with ``rng``)."""
+
+    @abstractmethod
+    def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
+        """Scripted operators: objects with ``action(t) -> np.ndarray`` per robot."""
+
+    @abstractmethod
+    def track(self, world: SimWorld) -> None:
+        """Update ``self.outcome`` (events seen so far) from the world; called every control tick."""
+
+    @abstractmethod
+    def score(self) -> float:
+        """1, 0.5 or 0 from ``self.outcome`` (the paper's half credit)."""
+
+    def workspace_geoms(self, world: SimWorld) -> set[int]:
+        """Geoms of the task objects a robot's views must keep in sight."""
+        return set()
+
+    def reset_outcome(self) -> None:
+        self.outcome = {}
+
+
+_TASKS: dict[str, type[Task]] = {}
+
+
+def register_task(cls: type[Task]) -> type[Task]:
+    if cls.name in _TASKS:
+        raise ChorusError(f"task '{cls.name}' is already registered")
+    _TASKS[cls.name] = cls
+    return cls
+
+
+def get_task(name: str, config: TaskConfig | None = None) -> Task:
+    if name not in _TASKS:
+        raise ChorusError(f"unknown task '{name}'{did_you_mean(name, _TASKS)}; tasks: {', '.join(sorted(_TASKS))}")
+    return _TASKS[name](config)
+
+
+def list_tasks() -> list[str]:
+    return sorted(_TASKS)

@@ -1,0 +1,209 @@
+"""basket_lift (paper App. B): an ARX-like and a Kinova-like robot, both at 10 Hz, face each other across
+a table; each grasps one handle of a basket, they lift it together and put it down fully on a mat.
+Lifting before the teammate holds its handle tilts the basket off the other side.
+
+Score: 1 = both robots grasped their handle and the basket ends resting fully on the mat; 0.5 = only
+one robot secured its end (or both did and the basket missed the mat); 0 otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from chorus.sim.tasks.base import TABLE_Z, Task, register_task, sim_spec, table_xml
+from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.world import RobotPlacement, SimWorld
+
+BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
+HANDLE_OUT = 0.06  # handle bar centre beyond the wall, m
+HANDLE_Z = 0.08  # handle bar centre above the basket bottom, m
+MAT_HALF = (0.17, 0.14)
+MAT_DX = 0.22  # the mat sits this far along +x from the basket's start
+
+
+@register_task
+class BasketLift(Task):
+    name = "basket_lift"
+    task_text = "lift the basket together and place it on the mat"
+    horizon_s = 22.0
+
+    def robots(self) -> list[RobotPlacement]:
+        hw = self.config.image_hw
+        return [
+            RobotPlacement(
+                "arx", "arx", sim_spec("arx/mobile", control_hz=10.0, image_hw=hw), (0.0, -0.48), math.pi / 2
+            ),
+            RobotPlacement(
+                "kinova", "kinova", sim_spec("kinova/mobile", control_hz=10.0, image_hw=hw), (0.0, 0.48), -math.pi / 2
+            ),
+        ]
+
+    def roles(self) -> dict[str, str]:
+        return {"arx": "you hold the near handle", "kinova": "you hold the far handle"}
+
+    def scene(self, rng: np.random.Generator) -> str:
+        bx = float(rng.uniform(-0.14, -0.08))
+        by = float(rng.uniform(-0.02, 0.02))
+        self.start = (bx, by)
+        self.mat = (bx + MAT_DX, 0.0)
+        hx, hy, hz = BASKET_HALF
+        wall = 0.006
+        hy_out = hy + HANDLE_OUT
+        handles = ""
+        for side, sgn in (("neg", -1), ("pos", 1)):
+            y = sgn * hy_out
+            handles += f"""
+  <geom name="handle_{side}" type="box" size="0.05 0.011 0.011" pos="0 {y} {HANDLE_Z}" rgba="0.95 0.95 0.2 1"
+        mass="0.05" friction="1.5 0.02 0.002" condim="4"/>
+  <geom type="box" size="0.008 {HANDLE_OUT / 2} 0.008" pos="0.045 {sgn * (hy + HANDLE_OUT / 2)} {HANDLE_Z}"
+        rgba="0.9 0.9 0.2 1" mass="0.01"/>
+  <geom type="box" size="0.008 {HANDLE_OUT / 2} 0.008" pos="-0.045 {sgn * (hy + HANDLE_OUT / 2)} {HANDLE_Z}"
+        rgba="0.9 0.9 0.2 1" mass="0.01"/>"""
+        clutter = ""
+        if self.config.distractors:  # clothing-like pieces lying in the basket
+            for i, (dx, dy, rgba) in enumerate(((-0.05, 0.02, "0.8 0.2 0.6 1"), (0.05, -0.03, "0.2 0.6 0.8 1"))):
+                clutter += f"""
+<body name="cloth{i}" pos="{bx + dx} {by + dy} {TABLE_Z + 0.03}"><freejoint/>
+  <geom type="box" size="0.045 0.035 0.008" rgba="{rgba}" mass="0.02" euler="0 0 {0.5 * i}"/></body>"""
+        return f"""
+{table_xml()}
+<geom name="mat" type="box" size="{MAT_HALF[0]} {MAT_HALF[1]} 0.002" pos="{self.mat[0]} {self.mat[1]} {TABLE_Z + 0.002}"
+      rgba="0.2 0.35 0.75 1" contype="1" conaffinity="1"/>
+<body name="basket" pos="{bx} {by} {TABLE_Z + 0.01}">
+  <freejoint/>
+  <geom name="basket_bottom" type="box" size="{hx} {hy} 0.006" pos="0 0 0" rgba="0.55 0.3 0.15 1" mass="0.25"/>
+  <geom name="basket_wall_n" type="box" size="{hx} {wall} {hz}" pos="0 {hy} {hz}" rgba="0.6 0.35 0.18 1" mass="0.05"/>
+  <geom name="basket_wall_s" type="box" size="{hx} {wall} {hz}" pos="0 {-hy} {hz}" rgba="0.6 0.35 0.18 1" mass="0.05"/>
+  <geom name="basket_wall_e" type="box" size="{wall} {hy} {hz}" pos="{hx} 0 {hz}" rgba="0.6 0.35 0.18 1" mass="0.04"/>
+  <geom name="basket_wall_w" type="box" size="{wall} {hy} {hz}" pos="{-hx} 0 {hz}" rgba="0.6 0.35 0.18 1" mass="0.04"/>
+  {handles}
+</body>
+{clutter}"""
+
+    # ------------------------------------------------------------------------------------------- state
+    def handle_geom(self, world: SimWorld, robot: str) -> int:
+        return world.geom_id("handle_neg" if robot == "arx" else "handle_pos")
+
+    def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
+        return world.data.geom_xpos[self.handle_geom(world, robot)].copy()
+
+    def basket(self, world: SimWorld) -> tuple[np.ndarray, np.ndarray]:
+        b = world.body_id("basket")
+        return world.data.xpos[b].copy(), world.data.xmat[b].reshape(3, 3).copy()
+
+    def workspace_geoms(self, world: SimWorld) -> set[int]:
+        return {
+            world.geom_id(n)
+            for n in ("basket_bottom", "basket_wall_n", "basket_wall_s", "handle_neg", "handle_pos", "mat")
+        }
+
+    def on_mat(self, world: SimWorld) -> bool:
+        """Resting (bottom at table height, level) with its whole footprint on the mat."""
+        pos, rot = self.basket(world)
+        hx, hy, _ = BASKET_HALF
+        level = rot[2, 2] > 0.97
+        inside = abs(pos[0] - self.mat[0]) <= MAT_HALF[0] - hx + 0.005 and abs(pos[1] - self.mat[1]) <= (
+            MAT_HALF[1] - hy + 0.005
+        )
+        return bool(level and inside and pos[2] < TABLE_Z + 0.03)
+
+    def track(self, world: SimWorld) -> None:
+        o = self.outcome
+        for r in ("arx", "kinova"):
+            held = world.grasping(r, {self.handle_geom(world, r)})
+            o[f"{r}_grasped"] = o.get(f"{r}_grasped", False) or held
+        o["on_mat"] = self.on_mat(world)
+
+    def score(self) -> float:
+        o = self.outcome
+        both = o.get("arx_grasped", False) and o.get("kinova_grasped", False)
+        if both and o.get("on_mat", False):
+            return 1.0
+        if o.get("arx_grasped", False) or o.get("kinova_grasped", False):
+            return 0.5
+        return 0.0
+
+    # ------------------------------------------------------------------------------------------- operators
+    def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
+        late = str(rng.choice(["arx", "kinova"]))  # who moves first varies
+        ops = {
+            r: Operator(world, r, random_style(rng, extra_delay=float(rng.uniform(0, 1.5)) if r == late else 0.0), rng)
+            for r in ("arx", "kinova")
+        }
+        scripts = {r: _BasketScript(self, world, ops[r], mate) for r, mate in (("arx", "kinova"), ("kinova", "arx"))}
+        scripts["arx"].peer, scripts["kinova"].peer = scripts["kinova"], scripts["arx"]
+        return scripts
+
+
+class _BasketScript:
+    """approach above the handle -> descend -> close -> wait for the teammate's grasp -> lift -> carry over
+    the mat -> lower -> release -> retreat. While both hold the basket, each waits for the teammate at the
+    end of every joint move and both move at one carrying speed, as two people carrying a basket do."""
+
+    LIFT = 0.12
+    CARRY_SPEED = 0.12
+    ORDER = (
+        "wait",
+        "approach",
+        "descend",
+        "close",
+        "lift",
+        "lifted",
+        "carry",
+        "carried",
+        "lower",
+        "lowered",
+        "release",
+        "retreat",
+    )
+
+    def __init__(self, task: BasketLift, world: SimWorld, op: Operator, mate: str) -> None:
+        self.task, self.world, self.op, self.mate = task, world, op, mate
+        self.approach_z = float(op.rng.uniform(0.08, 0.14))
+        self.peer: _BasketScript | None = None
+
+    def mate_holds(self) -> bool:
+        return self.world.grasping(self.mate, {self.task.handle_geom(self.world, self.mate)})
+
+    def mate_reached(self, phase: str) -> bool:
+        return self.peer is not None and self.ORDER.index(self.peer.op.phase) >= self.ORDER.index(phase)
+
+    def action(self, t: float) -> np.ndarray:
+        op, task, w = self.op, self.task, self.world
+        if op.phase == "wait" and t >= op.style.delay:
+            op.grip = 0.5
+            above = task.handle_pos(w, op.robot) + off(0, 0, self.approach_z)
+            op.aim(above, via_height=above[2])
+            op.set_phase("approach", t)
+        elif op.phase == "approach" and op.at_goal():
+            op.aim(task.handle_pos(w, op.robot) + off(0, 0, 0.002))
+            op.set_phase("descend", t)
+        elif op.phase == "descend" and op.at_goal(0.006):
+            op.grip = 1.0
+            op.set_phase("close", t)
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
+            op.style.speed = self.CARRY_SPEED
+            self.lift_from = op.goal.copy()
+            op.aim(self.lift_from + off(0, 0, self.LIFT))
+            op.set_phase("lift", t)
+        elif op.phase == "lift" and op.at_goal():
+            op.set_phase("lifted", t)
+        elif op.phase == "lifted" and self.mate_reached("lifted"):
+            op.aim(self.lift_from + off(task.mat[0] - task.start[0], task.mat[1] - task.start[1], self.LIFT))
+            op.set_phase("carry", t)
+        elif op.phase == "carry" and op.at_goal():
+            op.set_phase("carried", t)
+        elif op.phase == "carried" and self.mate_reached("carried") and op.elapsed(t) > 0.3:
+            op.aim(op.goal + off(0, 0, -self.LIFT + 0.004))
+            op.set_phase("lower", t)
+        elif op.phase == "lower" and op.at_goal(0.006):
+            op.set_phase("lowered", t)
+        elif op.phase == "lowered" and self.mate_reached("lowered") and op.elapsed(t) > 0.4:
+            op.grip = 0.3
+            op.set_phase("release", t)
+        elif op.phase == "release" and op.elapsed(t) > 0.6:
+            op.aim(op.goal + off(0, 0, 0.1))
+            op.set_phase("retreat", t)
+        return op.action(t)

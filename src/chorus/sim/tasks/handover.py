@@ -1,0 +1,214 @@
+"""handover (paper App. B): a YAM-like robot (30 Hz) picks a book standing on the table and holds it out;
+a Kinova-like mobile manipulator (15 Hz) drives up, grasps the book beside the YAM's hand, and the YAM
+lets go. The Kinova only reaches once the YAM presents the book; the YAM only releases once the
+Kinova holds it.
+
+Score: 1 = the Kinova holds the book and the YAM released it; 0.5 = the YAM holds the book and the
+Kinova reached it but failed to grasp; 0 otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from chorus.sim.tasks.base import TABLE_Z, Task, register_task, sim_spec, table_xml
+from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.world import RobotPlacement, SimWorld
+
+BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
+HANDOVER_POINT = np.array([0.0, -0.03, TABLE_Z + 0.25])  # where the YAM presents the book's top edge
+GRASP_DX = 0.045  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
+REACH_TOL = 0.06  # the Kinova "reached" when its end effector came this close to its grasp point
+
+
+@register_task
+class Handover(Task):
+    name = "handover"
+    task_text = "hand the book over"
+    horizon_s = 24.0
+
+    def robots(self) -> list[RobotPlacement]:
+        hw = self.config.image_hw
+        return [
+            RobotPlacement(
+                "yam", "yam", sim_spec("yam/mobile", control_hz=30.0, image_hw=hw), (0.0, -0.47), math.pi / 2
+            ),
+            RobotPlacement(
+                "kinova",
+                "kinova",
+                sim_spec("kinova/mobile", control_hz=15.0, image_hw=hw),
+                self.kinova_start,
+                -math.pi / 2,
+            ),
+        ]
+
+    def roles(self) -> dict[str, str]:
+        return {"yam": "you give the book", "kinova": "you take the book"}
+
+    def scene(self, rng: np.random.Generator) -> str:
+        # The book stands at one of three places (±2 cm); the Kinova starts at one of two distances
+        # and drives its base up to the table.
+        self.book_start = (float(rng.choice([-0.1, 0.0, 0.1]) + rng.uniform(-0.02, 0.02)), -0.11)
+        hx, hy, hz = BOOK_HALF
+        extra = ""
+        if self.config.distractors:  # an extra book on the table, absent from demonstrations
+            ex = 0.22 if self.book_start[0] < 0.05 else -0.22
+            extra = f"""
+<body name="book2" pos="{ex} 0.12 {TABLE_Z + hz}"><freejoint/>
+  <geom name="book2" type="box" size="{hx} {hy} {hz}" rgba="0.75 0.2 0.2 1" mass="0.25" friction="1.2 0.02 0.002"/>
+</body>"""
+        return f"""
+{table_xml()}
+<body name="book" pos="{self.book_start[0]} {self.book_start[1]} {TABLE_Z + hz + 0.001}">
+  <freejoint/>
+  <geom name="book" type="box" size="{hx} {hy} {hz}" rgba="0.15 0.45 0.8 1" mass="0.15" friction="1.5 0.08 0.002"
+        condim="4"/>
+  <geom name="book_spine" type="box" size="{hx} {hy + 0.001} 0.012" pos="0 0 {hz - 0.03}" rgba="0.95 0.9 0.85 1"
+        mass="0.001" contype="0" conaffinity="0"/>
+</body>
+{extra}"""
+
+    @property
+    def kinova_start(self) -> tuple[float, float]:
+        return getattr(self, "_kinova_start", (0.0, 0.72))
+
+    def configure_episode(self, rng: np.random.Generator) -> None:
+        self._kinova_start = (float(rng.uniform(-0.05, 0.05)), float(rng.choice([0.68, 0.78])))
+
+    # ------------------------------------------------------------------------------------------- state
+    def book(self, world: SimWorld) -> tuple[np.ndarray, np.ndarray]:
+        b = world.body_id("book")
+        return world.data.xpos[b].copy(), world.data.xmat[b].reshape(3, 3).copy()
+
+    def book_speed(self, world: SimWorld) -> float:
+        b = world.body_id("book")
+        return float(np.linalg.norm(world.data.cvel[b][3:]))
+
+    def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
+        """On the book's top edge, beside the teammate's hand."""
+        pos, rot = self.book(world)
+        dx = -GRASP_DX if robot == "yam" else GRASP_DX
+        return pos + rot @ np.array([dx, 0.0, BOOK_HALF[2] - 0.025])
+
+    def workspace_geoms(self, world: SimWorld) -> set[int]:
+        return {world.geom_id("book"), world.geom_id("table")}
+
+    def track(self, world: SimWorld) -> None:
+        o = self.outcome
+        book = {world.geom_id("book")}
+        yam = world.grasping("yam", book)
+        kin = world.grasping("kinova", book)
+        yam_touch = world.in_contact(world.geom_id("yam/finger_l"), book) or world.in_contact(
+            world.geom_id("yam/finger_r"), book
+        )
+        pos, _ = self.book(world)
+        off_table = not world.in_contact(world.geom_id("table"), book) and pos[2] > TABLE_Z + BOOK_HALF[2] + 0.03
+        ee, _ = world.controllers["kinova"].ee_world(world.data)
+        o["yam_held"] = o.get("yam_held", False) or (yam and off_table)
+        o["kinova_reached"] = o.get("kinova_reached", False) or (
+            float(np.linalg.norm(ee - self.grasp_point(world, "kinova"))) < REACH_TOL
+        )
+        o["yam_holds"] = yam and off_table
+        o["kinova_holds"] = kin and off_table and not yam_touch
+
+    def score(self) -> float:
+        o = self.outcome
+        if o.get("kinova_holds", False):
+            return 1.0
+        if o.get("yam_held", False) and o.get("kinova_reached", False):
+            return 0.5
+        return 0.0
+
+    # ------------------------------------------------------------------------------------------- operators
+    def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
+        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng), rng))
+        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng), rng))
+        yam.peer, kin.peer = kin, yam
+        return {"yam": yam, "kinova": kin}
+
+
+class _YamScript:
+    """approach above the book -> descend -> close -> lift -> present at the handover point -> wait for
+    the Kinova's grasp -> open -> retreat."""
+
+    def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
+        self.task, self.world, self.op = task, world, op
+        self.peer: _KinovaScript | None = None
+
+    def action(self, t: float) -> np.ndarray:
+        op, task, w = self.op, self.task, self.world
+        if op.phase == "wait" and t >= op.style.delay:
+            op.grip = 0.3
+            above = task.grasp_point(w, "yam") + off(0, 0, 0.08)
+            op.aim(above, via_height=above[2])
+            op.set_phase("approach", t)
+        elif op.phase == "approach" and op.at_goal():
+            op.aim(task.grasp_point(w, "yam"))
+            op.set_phase("descend", t)
+        elif op.phase == "descend" and op.at_goal(0.005):
+            op.grip = 1.0
+            op.set_phase("close", t)
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
+            op.aim(op.goal + off(0, 0, 0.1))
+            op.set_phase("lift", t)
+        elif op.phase == "lift" and op.at_goal():
+            op.aim(HANDOVER_POINT + off(-GRASP_DX, 0, 0))
+            op.set_phase("present", t)
+        elif (
+            op.phase == "present"
+            and self.world.grasping("kinova", {w.geom_id("book")})
+            and (self.peer is not None and self.peer.op.phase == "hold" and self.peer.op.elapsed(t) > 0.3)
+        ):
+            op.grip = 0.2
+            op.set_phase("release", t)
+        elif op.phase == "release" and op.elapsed(t) > 0.5:
+            op.aim(op.goal + off(0, -0.12, 0.08))
+            op.set_phase("retreat", t)
+        return op.action(t)
+
+
+class _KinovaScript:
+    """drive up to the table -> wait until the YAM presents the book -> approach above the book's free
+    side -> descend -> close -> hold; once the YAM let go, take the book back toward itself."""
+
+    def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
+        self.task, self.world, self.op = task, world, op
+        self.peer: _YamScript | None = None
+        start_y = task.kinova_start[1]
+        self.drive = start_y - 0.48  # the base stops 0.48 m from the table centre
+
+    def presented(self) -> bool:
+        return self.peer is not None and self.peer.op.phase == "present" and self.peer.op.at_goal(0.02)
+
+    def action(self, t: float) -> np.ndarray:
+        op, task, w = self.op, self.task, self.world
+        if op.phase == "wait" and t >= op.style.delay:
+            op.base = np.array([0.0, 0.0, 0.0])
+            op.base[0] = self.drive  # odometry: forward along the robot's own x
+            op.hold_local = True
+            op.set_phase("drive", t)
+        elif op.phase == "drive" and op.elapsed(t) > 1.5 and self.presented():
+            op.hold_local = False
+            op.grip = 0.3
+            above = task.grasp_point(w, "kinova") + off(0, 0, 0.08)
+            op.aim(above, via_height=above[2])
+            op.set_phase("approach", t)
+        elif op.phase == "approach":
+            op.retarget(task.grasp_point(w, "kinova") + off(0, 0, 0.08))  # the book may still sway
+            if op.at_goal() and task.book_speed(w) < 0.03:
+                op.style.speed = min(op.style.speed, 0.12)
+                op.aim(task.grasp_point(w, "kinova"))
+                op.set_phase("descend", t)
+        elif op.phase == "descend":
+            op.retarget(task.grasp_point(w, "kinova"))
+            if op.at_goal(0.006):
+                op.grip = 1.0
+                op.set_phase("close", t)
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
+            op.set_phase("hold", t)
+        elif op.phase == "hold" and self.peer is not None and self.peer.op.phase == "retreat":
+            op.aim(op.goal + off(0, 0.12, 0.03))
+            op.set_phase("take", t)
+        return op.action(t)

@@ -1,0 +1,121 @@
+"""Scripted teleoperators: the stand-in for the human operators who recorded the paper's demonstrations.
+
+An operator may read privileged simulator state (object poses, whether the teammate holds its end),
+but it reacts to the teammate the way a person does, and it varies like a person: its own speed, small
+jitter on targets, a start delay. It commands the same absolute targets a policy would: base pose,
+end-effector pose in the robot's mount frame, gripper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+
+from chorus.sim.world import SimWorld
+
+#: Gripper pointing down, fingers closing along world y (handles and book edges run along x).
+DOWN_Y = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+
+def off(x: float, y: float, z: float) -> np.ndarray:
+    """A world-frame offset (m) to add to a position."""
+    return np.array([x, y, z], np.float64)
+
+
+@dataclass
+class Style:
+    """How one operator moves in one episode."""
+
+    speed: float  # m/s of the end effector between waypoints
+    delay: float  # s before the first motion
+    jitter: float  # m, noise on each waypoint
+    pause: float  # s, extra dwell after a grasp
+
+
+def random_style(rng: np.random.Generator, *, extra_delay: float = 0.0) -> Style:
+    return Style(
+        speed=float(rng.uniform(0.14, 0.24)),
+        delay=float(rng.uniform(0.0, 0.8) + extra_delay),
+        jitter=float(rng.uniform(0.0, 0.004)),
+        pause=float(rng.uniform(0.2, 0.6)),
+    )
+
+
+@dataclass
+class Operator:
+    """Moves one robot's end effector toward a world-frame goal at the style's speed; phases advance on
+    conditions the task's script checks each control tick."""
+
+    world: SimWorld
+    robot: str
+    style: Style
+    rng: np.random.Generator
+    base: np.ndarray = field(default_factory=partial(np.zeros, 3))
+    phase: str = "wait"
+    phase_since: float = 0.0
+    grip: float = 0.0
+    goal: np.ndarray | None = None
+    rot: np.ndarray = field(default_factory=DOWN_Y.copy)
+    hold_local: bool = False  # keep the arm still relative to the base (while the base drives)
+    _pos: np.ndarray | None = None
+    _local: tuple[np.ndarray, np.ndarray] | None = None
+    _via: np.ndarray | None = None
+    _offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _last_t: float | None = None
+
+    def set_phase(self, phase: str, t: float) -> None:
+        self.phase, self.phase_since = phase, t
+
+    def elapsed(self, t: float) -> float:
+        return t - self.phase_since
+
+    def aim(self, goal: np.ndarray, *, via_height: float | None = None) -> None:
+        """Head for ``goal``; with ``via_height``, first straight up to that height (over obstacles)."""
+        self._offset = self.rng.normal(0.0, self.style.jitter, 3)
+        self.goal = np.asarray(goal, np.float64) + self._offset
+        self._via = None
+        if self._pos is None or self.hold_local:  # start from where the hand is now
+            self._pos, _ = self.world.controllers[self.robot].ee_world(self.world.data)
+        if via_height is not None and self._pos[2] < via_height - 0.01:
+            self._via = np.array([self._pos[0], self._pos[1], via_height])
+
+    def retarget(self, goal: np.ndarray) -> None:
+        """Follow a moving goal (same jitter as the last ``aim``)."""
+        self.goal = np.asarray(goal, np.float64) + self._offset
+
+    def at_goal(self, tol: float = 0.01) -> bool:
+        """The commanded target has arrived and the end effector is within ``tol`` of it."""
+        if self.goal is None or self._pos is None or self._via is not None:
+            return False
+        ee, _ = self.world.controllers[self.robot].ee_world(self.world.data)
+        return float(np.linalg.norm(self._pos - self.goal)) < 2e-3 and float(np.linalg.norm(ee - self.goal)) < tol
+
+    def action(self, t: float) -> np.ndarray:
+        """The command for this control tick, in the robot's own action layout."""
+        c = self.world.controllers[self.robot]
+        if self.hold_local:
+            if self._local is None:
+                self._local = c.ee_local(self.world.data)
+            self._pos, self._last_t = None, t
+            return self.world.codecs[self.robot].encode(self.base, *self._local, self.grip)
+        self._local = None
+        if self._pos is None:
+            p, _ = c.ee_world(self.world.data)
+            self._pos = p
+            if self.goal is None:
+                self.goal = p.copy()
+        dt = 0.0 if self._last_t is None else t - self._last_t
+        self._last_t = t
+        target = self.goal if self._via is None else self._via
+        step = target - self._pos
+        dist = float(np.linalg.norm(step))
+        if self._via is not None and dist < 1e-3:
+            self._via = None
+        max_move = self.style.speed * dt
+        self._pos = target.copy() if dist <= max_move else self._pos + step * (max_move / dist)
+        o, r = c.base_frame(self.world.data)
+        pos_local = r.T @ (self._pos - o)
+        rot_local = r.T @ self.rot
+        return self.world.codecs[self.robot].encode(self.base, pos_local, rot_local, self.grip)

@@ -1,0 +1,227 @@
+"""The simulated world: one MuJoCo model holding a task's scene and every robot, advanced in simulated time.
+
+Each robot's latest action is held between its own control ticks; the low-level controllers (IK and
+servos) run at 100 Hz on every robot; physics at 500 Hz. Renders come from each robot's own cameras.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from chorus.embodiments import EmbodimentSpec
+from chorus.errors import ChorusError
+from chorus.sim.robots import (
+    RobotController,
+    euler_to_mat,
+    mat_to_euler,
+    mat_to_quat,
+    quat_to_mat,
+    robot_mjcf,
+)
+
+PHYSICS_DT = 0.002
+CONTROL_EVERY = 5  # physics steps per low-level control update (100 Hz)
+MAX_RENDER = 512
+OVERVIEW_POS = (1.45, -1.1, 1.55)  # the third-person camera used for videos
+
+
+@dataclass(frozen=True)
+class RobotPlacement:
+    """A robot of the team: its name, which simulated body, its embodiment spec, and where it starts."""
+
+    name: str
+    kind: str  # "kinova" | "arx" | "yam": geometry in chorus.sim.robots.GEOMETRY
+    spec: EmbodimentSpec
+    pos: tuple[float, float]
+    yaw: float
+
+
+class ActionCodec:
+    """An embodiment's action/state vector <-> (base, ee position, ee rotation matrix, gripper)."""
+
+    def __init__(self, spec: EmbodimentSpec) -> None:
+        self.spec = spec
+        groups = [d.group for d in spec.action]
+        self.base = [i for i, g in enumerate(groups) if g == "base"]
+        self.pos = [i for i, g in enumerate(groups) if g == "ee_pos"]
+        self.rot = [i for i, g in enumerate(groups) if g == "ee_rot"]
+        self.grip = [i for i, g in enumerate(groups) if g == "gripper"]
+        if len(self.pos) != 3 or len(self.rot) not in (3, 4) or len(self.grip) != 1 or len(self.base) not in (0, 3):
+            raise ChorusError(
+                f"'{spec.key}' cannot drive a simulated robot: it needs 3 ee_pos, 3 or 4 ee_rot, 1 gripper "
+                "and 0 or 3 base dims"
+            )
+        self.quat = len(self.rot) == 4
+
+    def decode(self, a: np.ndarray, base_now: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        base = a[self.base] if self.base else base_now
+        r = quat_to_mat(a[self.rot]) if self.quat else euler_to_mat(a[self.rot])
+        return base, a[self.pos], r, float(a[self.grip[0]])
+
+    def encode(self, base: np.ndarray, pos: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
+        out = np.zeros(self.spec.action_dim, np.float64)
+        if self.base:
+            out[self.base] = base
+        out[self.pos] = pos
+        out[self.rot] = mat_to_quat(rot) if self.quat else mat_to_euler(rot)
+        out[self.grip] = grip
+        return out
+
+
+def lookat_xyaxes(pos: tuple[float, float, float], target: tuple[float, float, float]) -> str:
+    """MJCF ``xyaxes`` of a camera at ``pos`` looking at ``target`` with the world's z up."""
+    d = np.subtract(target, pos, dtype=float)
+    d /= np.linalg.norm(d)
+    x = np.cross(d, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, d)
+    return " ".join(f"{v:.4f}" for v in (*x, *y))
+
+
+def scene_xml(bodies: str, robots: list[RobotPlacement], *, extra_assets: str = "") -> str:
+    parts = [robot_mjcf(r.name, r.kind, r.pos, r.yaw) for r in robots]
+    return f"""
+<mujoco model="chorus_team">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="2"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{MAX_RENDER}" offheight="{MAX_RENDER}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+  </visual>
+  <asset>{extra_assets}</asset>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
+    <geom name="floor" type="plane" size="4 4 0.1" rgba="0.82 0.8 0.76 1" contype="2" conaffinity="2"/>
+    <camera name="overview" pos="{" ".join(map(str, OVERVIEW_POS))}" xyaxes="{lookat_xyaxes(OVERVIEW_POS, (0, 0, 0.5))}"
+            fovy="50"/>
+    {bodies}
+    {"".join(b for b, _, _ in parts)}
+  </worldbody>
+  <contact>{"".join(c for _, _, c in parts)}</contact>
+  <actuator>{"".join(a for _, a, _ in parts)}</actuator>
+</mujoco>"""
+
+
+class SimWorld:
+    """MuJoCo model + data + every robot's controller and held command. Thread-safe through ``lock``."""
+
+    def __init__(self, xml: str, robots: list[RobotPlacement]) -> None:
+        try:
+            self.model = mujoco.MjModel.from_xml_string(xml)
+        except ValueError as e:
+            raise ChorusError(f"scene does not compile: {e}") from None
+        self.data = mujoco.MjData(self.model)
+        self.robots = {r.name: r for r in robots}
+        self.controllers = {r.name: RobotController(self.model, r.name, r.kind) for r in robots}
+        self.codecs = {r.name: ActionCodec(r.spec) for r in robots}
+        self.targets: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
+        self.lock = threading.RLock()
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._steps = 0
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def settle(self) -> None:
+        """Arms to their home pose, forward kinematics, then hold every robot there (targets = current pose)."""
+        for c in self.controllers.values():
+            c.go_home(self.data)
+        mujoco.mj_forward(self.model, self.data)
+        for name, c in self.controllers.items():
+            pos, rot = c.ee_local(self.data)
+            self.targets[name] = (c.base_pose(self.data), pos, rot, c.gripper(self.data))
+
+    # ------------------------------------------------------------------------------------------- robots
+    def set_action(self, name: str, action: np.ndarray) -> None:
+        spec = self.robots[name].spec
+        a = np.asarray(action, np.float64)
+        if a.shape != (spec.action_dim,):
+            raise ChorusError(f"robot '{name}': action has shape {a.shape}, '{spec.key}' takes ({spec.action_dim},)")
+        if not np.isfinite(a).all():
+            raise ChorusError(f"robot '{name}': action contains NaN or inf")
+        a = spec.clip_action(a)
+        with self.lock:
+            self.targets[name] = self.codecs[name].decode(a, self.controllers[name].base_pose(self.data))
+
+    def state(self, name: str) -> np.ndarray:
+        """The robot's measured state in its spec's layout (base odometry, ee pose in its mount frame, gripper)."""
+        c = self.controllers[name]
+        with self.lock:
+            pos, rot = c.ee_local(self.data)
+            return self.codecs[name].encode(c.base_pose(self.data), pos, rot, c.gripper(self.data))
+
+    def current_action(self, name: str) -> np.ndarray:
+        base, pos, rot, grip = self.targets[name]
+        return self.codecs[name].encode(base, pos, rot, grip)
+
+    # ------------------------------------------------------------------------------------------- time
+    def advance_to(self, t: float) -> None:
+        """Step physics until sim time reaches ``t`` (held commands, 100 Hz controllers)."""
+        with self.lock:
+            while self.data.time < t - 1e-9:
+                if self._steps % CONTROL_EVERY == 0:
+                    for name, c in self.controllers.items():
+                        c.command(self.data, *self.targets[name])
+                mujoco.mj_step(self.model, self.data)
+                self._steps += 1
+
+    # ------------------------------------------------------------------------------------------- render
+    def renderer(self, h: int, w: int) -> mujoco.Renderer:
+        if h > MAX_RENDER or w > MAX_RENDER or h < 8 or w < 8:
+            raise ChorusError(f"camera resolution {h}x{w} is outside what the renderer makes (8..{MAX_RENDER} px)")
+        key = (h, w)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, h, w)
+        return self._renderers[key]
+
+    def render(self, camera: str, h: int, w: int, *, segmentation: bool = False) -> np.ndarray:
+        r = self.renderer(h, w)
+        with self.lock:
+            if segmentation:
+                r.enable_segmentation_rendering()
+            try:
+                r.update_scene(self.data, camera=camera)
+                return r.render().copy()
+            finally:
+                if segmentation:
+                    r.disable_segmentation_rendering()
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ------------------------------------------------------------------------------------------- queries
+    def body_id(self, name: str) -> int:
+        i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if i < 0:
+            raise KeyError(name)
+        return i
+
+    def geom_id(self, name: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+    def in_contact(self, geom_a: int, geoms_b: set[int]) -> bool:
+        d = self.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if (c.geom1 == geom_a and c.geom2 in geoms_b) or (c.geom2 == geom_a and c.geom1 in geoms_b):
+                return True
+        return False
+
+    def grasping(self, robot: str, geoms: set[int]) -> bool:
+        """Both of the robot's fingers touch one of ``geoms``, and the gripper is commanded closed."""
+        left, right = self.geom_id(f"{robot}/finger_l"), self.geom_id(f"{robot}/finger_r")
+        closed = self.targets[robot][3] > 0.5
+        return closed and self.in_contact(left, geoms) and self.in_contact(right, geoms)
+
+
+def yaw_facing(frm: tuple[float, float], to: tuple[float, float]) -> float:
+    return math.atan2(to[1] - frm[1], to[0] - frm[0])
