@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Installs the Debian packages CHORUS needs when they are missing (root or sudo required only then).
-# Video encoding/decoding comes with PyAV's wheels, so the data layer needs no system package.
+# Video encoding/decoding comes with PyAV's wheels. MuJoCo renders offscreen through EGL (Mesa's
+# software renderer on a CPU) or OSMesa (MUJOCO_GL=osmesa).
 set -euo pipefail
-# Add a package here when a component starts to need one (the simulator will need libosmesa6).
-PACKAGES=()
+PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
 missing=()
 for p in "${PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -4,6 +4,7 @@ Groups and commands:
   data info | validate | stats | team-create | synth    team datasets
   embodiments list | show                               registered robots
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
+  sim tasks | collect | play                            simulated teams (MuJoCo)
   demo                                                  the main job, end to end
 """
 
@@ -21,6 +22,7 @@ from chorus.console import progress as _progress
 from chorus.console import table as _table
 from chorus.errors import ChorusError
 from chorus.models.commands import Model
+from chorus.sim.commands import Sim
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -268,6 +270,7 @@ Command = (
     Annotated[Data, tyro.conf.subcommand("data")]
     | Annotated[Embodiments, tyro.conf.subcommand("embodiments")]
     | Annotated[Model, tyro.conf.subcommand("model")]
+    | Annotated[Sim, tyro.conf.subcommand("sim")]
     | Annotated[Demo, tyro.conf.subcommand("demo")]
 )
 

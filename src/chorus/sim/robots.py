@@ -127,8 +127,8 @@ def robot_mjcf(prefix: str, kind: str, pos: tuple[float, float], yaw: float) -> 
 <position name="{p}/j4" joint="{p}/j4" kp="80" kv="4" forcerange="-40 40"/>
 <position name="{p}/j5" joint="{p}/j5" kp="80" kv="4" forcerange="-40 40"/>
 <position name="{p}/j6" joint="{p}/j6" kp="60" kv="3" forcerange="-30 30"/>
-<position name="{p}/finger_l" joint="{p}/finger_l" kp="1500" kv="20" forcerange="-{f} {f}"/>
-<position name="{p}/finger_r" joint="{p}/finger_r" kp="1500" kv="20" forcerange="-{f} {f}"/>"""
+<position name="{p}/finger_l" joint="{p}/finger_l" kp="2500" kv="20" forcerange="-{f} {f}"/>
+<position name="{p}/finger_r" joint="{p}/finger_r" kp="2500" kv="20" forcerange="-{f} {f}"/>"""
     contact = f'<exclude body1="{p}/finger_l" body2="{p}/finger_r"/>'
     return body, act, contact
 

@@ -38,7 +38,7 @@ def random_style(rng: np.random.Generator, *, extra_delay: float = 0.0) -> Style
     return Style(
         speed=float(rng.uniform(0.14, 0.24)),
         delay=float(rng.uniform(0.0, 0.8) + extra_delay),
-        jitter=float(rng.uniform(0.0, 0.004)),
+        jitter=float(rng.uniform(0.0, 0.002)),
         pause=float(rng.uniform(0.2, 0.6)),
     )
 

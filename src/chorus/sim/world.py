@@ -97,7 +97,7 @@ def scene_xml(bodies: str, robots: list[RobotPlacement], *, extra_assets: str = 
   <asset>{extra_assets}</asset>
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
-    <geom name="floor" type="plane" size="4 4 0.1" rgba="0.82 0.8 0.76 1" contype="2" conaffinity="2"/>
+    <geom name="floor" type="plane" size="4 4 0.1" rgba="0.82 0.8 0.76 1" contype="1" conaffinity="1"/>
     <camera name="overview" pos="{" ".join(map(str, OVERVIEW_POS))}" xyaxes="{lookat_xyaxes(OVERVIEW_POS, (0, 0, 0.5))}"
             fovy="50"/>
     {bodies}

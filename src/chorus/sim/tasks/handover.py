@@ -19,7 +19,7 @@ from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
 HANDOVER_POINT = np.array([0.0, -0.03, TABLE_Z + 0.25])  # where the YAM presents the book's top edge
-GRASP_DX = 0.045  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
+GRASP_DX = 0.04  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
 REACH_TOL = 0.06  # the Kinova "reached" when its end effector came this close to its grasp point
 
 
@@ -104,7 +104,7 @@ class Handover(Task):
             world.geom_id("yam/finger_r"), book
         )
         pos, _ = self.book(world)
-        off_table = not world.in_contact(world.geom_id("table"), book) and pos[2] > TABLE_Z + BOOK_HALF[2] + 0.03
+        off_table = not world.in_contact(world.geom_id("table"), book) and bool(pos[2] > TABLE_Z + BOOK_HALF[2] + 0.03)
         ee, _ = world.controllers["kinova"].ee_world(world.data)
         o["yam_held"] = o.get("yam_held", False) or (yam and off_table)
         o["kinova_reached"] = o.get("kinova_reached", False) or (
@@ -140,14 +140,14 @@ class _YamScript:
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.3
+            op.grip = 0.0  # wide open: the book is 3.4 cm thick, the YAM opens to 7 cm
             above = task.grasp_point(w, "yam") + off(0, 0, 0.08)
             op.aim(above, via_height=above[2])
             op.set_phase("approach", t)
         elif op.phase == "approach" and op.at_goal():
             op.aim(task.grasp_point(w, "yam"))
             op.set_phase("descend", t)
-        elif op.phase == "descend" and op.at_goal(0.005):
+        elif op.phase == "descend" and (op.at_goal(0.005) or op.elapsed(t) > 3.0):
             op.grip = 1.0
             op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
@@ -164,8 +164,11 @@ class _YamScript:
             op.grip = 0.2
             op.set_phase("release", t)
         elif op.phase == "release" and op.elapsed(t) > 0.5:
-            op.aim(op.goal + off(0, -0.12, 0.08))
+            op.aim(op.goal + off(0, 0, 0.08))  # straight up first: the fingers straddle the book
             op.set_phase("retreat", t)
+        elif op.phase == "retreat" and op.at_goal():
+            op.aim(op.goal + off(0, -0.12, 0.0))
+            op.set_phase("clear", t)
         return op.action(t)
 
 
@@ -208,7 +211,8 @@ class _KinovaScript:
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("hold", t)
-        elif op.phase == "hold" and self.peer is not None and self.peer.op.phase == "retreat":
+        elif op.phase == "hold" and self.peer is not None and self.peer.op.phase == "clear":
+            op.style.speed = 0.08  # carry the book off gently
             op.aim(op.goal + off(0, 0.12, 0.03))
             op.set_phase("take", t)
         return op.action(t)

@@ -1,0 +1,124 @@
+"""Scripted demonstrations recorded as a team dataset (one LeRobot v3 dataset per robot + team.json).
+
+Each robot's stream holds what its own cameras and state showed at its own control ticks and the
+command its operator sent. Only successful demonstrations are kept (as with human teleoperation); the
+success rate and the collection rule (every robot keeps its teammates and the workspace in view) are
+reported. Episodes are simulated in worker processes and written in seed order by this one.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from chorus.data.team import TeamWriter
+from chorus.errors import ChorusError
+from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.team import EpisodeResult, SimTeam, run_episode, scripted_controllers
+
+VISIBILITY_EVERY = 5  # check the collection rule on every 5th control tick of each robot
+
+
+@dataclass
+class CollectReport:
+    task: str
+    out: Path
+    kept: int = 0
+    attempts: int = 0
+    failed_seeds: list[int] = field(default_factory=list)
+    visibility: dict[str, float] = field(default_factory=dict)  # mean over kept episodes, per robot
+    sim_seconds: float = 0.0
+
+    @property
+    def success_rate(self) -> float:
+        return self.kept / self.attempts if self.attempts else 0.0
+
+
+def simulate(task_name: str, seed: int, image_hw: tuple[int, int], distractors: bool = False) -> EpisodeResult:
+    """One scripted episode with recording (runs in a worker process)."""
+    task = get_task(task_name, TaskConfig(image_hw, distractors))
+    team = SimTeam(task, seed=seed)
+    try:
+        return run_episode(team, scripted_controllers(team), record=True, check_visibility_every=VISIBILITY_EVERY)
+    finally:
+        team.close()
+
+
+def _simulate_star(args: tuple[str, int, tuple[int, int]]) -> EpisodeResult:
+    return simulate(*args)
+
+
+def _results(task: str, seeds: Iterator[int], image_hw: tuple[int, int], workers: int) -> Iterator[EpisodeResult]:
+    jobs = ((task, s, image_hw) for s in seeds)
+    if workers <= 1:
+        yield from map(_simulate_star, jobs)
+        return
+    # spawn, not fork: an offscreen GL context must not be inherited by a child
+    with mp.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap(_simulate_star, jobs)
+
+
+def collect(
+    task_name: str,
+    episodes: int,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    seed: int = 0,
+    image_hw: tuple[int, int] = (64, 64),
+    max_attempts: int | None = None,
+    progress=None,
+) -> CollectReport:
+    """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset."""
+    if episodes < 1:
+        raise ChorusError("episodes must be at least 1")
+    task = get_task(task_name, TaskConfig(image_hw))
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ChorusError(f"{out}: directory exists and is not empty")
+    placements = task.robots()
+    roles = task.roles()
+    writer = TeamWriter.create(
+        out, team=task.name, task=task.task_text, robots=[(p.name, p.spec, roles[p.name]) for p in placements]
+    )
+    report = CollectReport(task_name, out)
+    limit = max_attempts or max(episodes + 5, int(episodes * 1.5))
+    vis_sum = {p.name: 0.0 for p in placements}
+    results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers)
+    try:
+        _record(results, writer, report, vis_sum, episodes, progress)
+    finally:
+        results.close()  # stops the worker pool once enough episodes are kept
+    writer.finalize()
+    report.visibility = {n: (v / report.kept if report.kept else float("nan")) for n, v in vis_sum.items()}
+    if report.kept < episodes:
+        raise ChorusError(
+            f"only {report.kept} of {report.attempts} scripted episodes succeeded (seeds failed: "
+            f"{report.failed_seeds[:10]}); {out} holds the {report.kept} kept"
+        )
+    return report
+
+
+def _record(
+    results, writer: TeamWriter, report: CollectReport, vis_sum: dict[str, float], episodes: int, progress
+) -> None:
+    for res in results:
+        report.attempts += 1
+        report.sim_seconds += res.sim_seconds
+        if res.score >= 1.0:
+            ep = writer.start_episode()
+            for name, rec in res.recordings.items():
+                for k in range(len(rec.times)):
+                    ep[name].add_frame(state=rec.states[k], action=rec.actions[k], images=rec.images[k])
+            writer.save_episode(ep, start_time={n: rec.times[0] for n, rec in res.recordings.items()})
+            report.kept += 1
+            for n, v in res.visibility.items():
+                vis_sum[n] += v
+        else:
+            report.failed_seeds.append(res.seed)
+        if progress is not None:
+            progress(report)
+        if report.kept >= episodes:
+            break

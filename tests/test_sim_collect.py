@@ -1,0 +1,74 @@
+"""Recording scripted demonstrations into team datasets, the collection rule, the video, the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chorus.cli import main
+from chorus.data.team import TeamDataset
+from chorus.data.video import decode_all
+from chorus.data.validate import validate_team
+from chorus.sim.collect import collect
+
+
+def run(capsys, *args) -> tuple[int, str, str]:
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("task", ["basket_lift", "handover"])
+def test_collect_writes_a_valid_team_at_each_robots_rate(tmp_path: Path, task: str) -> None:
+    report = collect(task, 1, tmp_path / "team", image_hw=(32, 32))
+    assert report.kept == 1 and report.success_rate == 1.0
+    assert all(v == 1.0 for v in report.visibility.values())  # teammates and workspace always in view
+    team = TeamDataset(tmp_path / "team")
+    validate_team(tmp_path / "team")
+    from chorus.sim.tasks import get_task
+
+    horizon = get_task(task).horizon_s
+    for r in team.robots:
+        ep = r.dataset.episode(0)
+        assert ep.length == round(horizon * r.spec.control_hz)  # one frame per own control tick
+        assert r.spec.cameras[0].height == 32
+    assert team.manifest.task == get_task(task).task_text
+
+
+def test_collect_refuses_a_used_directory(tmp_path: Path, capsys) -> None:
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "file").write_text("keep me")
+    code, _, err = run(capsys, "sim", "collect", "basket_lift", "--episodes", "1", "--out", tmp_path / "x")
+    assert code == 2 and "not empty" in err and (tmp_path / "x" / "file").read_text() == "keep me"
+
+
+def test_cli_bad_input_is_one_line(capsys, tmp_path: Path) -> None:
+    for args, msg in (
+        (("sim", "collect", "basket_lif", "--out", tmp_path / "a"), "did you mean 'basket_lift'"),
+        (("sim", "play", "handover", "--policy", "pi05"), "unknown policy 'pi05'"),
+        (("sim", "play", "handover", "--image-size", "4"), "8..512 px"),
+        (("sim", "collect", "handover", "--episodes", "0", "--out", tmp_path / "b"), "at least 1"),
+    ):
+        code, _, err = run(capsys, *args)
+        assert code == 2 and msg in err and err.count("\n") == 1, (args, err)
+
+
+def test_play_writes_a_video_of_every_view(capsys, tmp_path: Path) -> None:
+    out = tmp_path / "play.mp4"
+    code, stdout, _ = run(
+        capsys, "sim", "play", "handover", "--video", out, "--seconds", "1.0", "--image-size", "32"
+    )
+    assert code == 0 and "score" in stdout
+    frames = decode_all(out)
+    assert len(frames) == 30 + 30  # 1 s at the YAM's 30 Hz, then the final frame held for a second
+    h, w, _ = frames[0].shape
+    assert (h, w) == (320, 320 + 2 * 160)  # overview | two robots, top above wrist
+    assert frames[:, :, 320:].std() > 5  # the robots' own views are not blank
+    assert not np.array_equal(frames[10, :, 320:480], frames[10, :, 480:])
+
+
+def test_tasks_lists_both(capsys) -> None:
+    code, out, _ = run(capsys, "sim", "tasks")
+    assert code == 0 and "basket_lift" in out and "handover" in out and "30 Hz" in out

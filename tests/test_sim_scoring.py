@@ -1,0 +1,85 @@
+"""Task scoring with the paper's half credit, on constructed outcomes and constructed physical states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.tasks.base import TABLE_Z
+from chorus.sim.team import SimTeam
+
+
+@pytest.mark.parametrize(
+    ("outcome", "score"),
+    [
+        ({"arx_grasped": True, "kinova_grasped": True, "on_mat": True}, 1.0),
+        ({"arx_grasped": True, "kinova_grasped": True, "on_mat": False}, 0.5),  # both held, missed the mat
+        ({"arx_grasped": False, "kinova_grasped": True, "on_mat": False}, 0.5),  # only one secured its end
+        ({"arx_grasped": True, "kinova_grasped": False, "on_mat": True}, 0.5),  # dragged onto the mat alone
+        ({"arx_grasped": False, "kinova_grasped": False, "on_mat": True}, 0.0),  # pushed there, never grasped
+        ({}, 0.0),
+    ],
+)
+def test_basket_lift_credit(outcome: dict, score: float) -> None:
+    task = get_task("basket_lift")
+    task.outcome = dict(outcome)
+    assert task.score() == score
+
+
+@pytest.mark.parametrize(
+    ("outcome", "score"),
+    [
+        ({"yam_held": True, "kinova_reached": True, "kinova_holds": True}, 1.0),
+        ({"yam_held": True, "kinova_reached": True, "kinova_holds": False}, 0.5),  # reached, failed to grasp
+        ({"yam_held": True, "kinova_reached": False, "kinova_holds": False}, 0.0),  # never reached
+        ({"yam_held": False, "kinova_reached": True, "kinova_holds": False}, 0.0),  # the YAM never held it
+        ({}, 0.0),
+    ],
+)
+def test_handover_credit(outcome: dict, score: float) -> None:
+    task = get_task("handover")
+    task.outcome = dict(outcome)
+    assert task.score() == score
+
+
+def _place(team: SimTeam, body: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+    import mujoco
+
+    w = team.world
+    adr = w.model.jnt_qposadr[w.model.body_jntadr[w.body_id(body)]]
+    w.data.qpos[adr : adr + 3] = pos
+    w.data.qpos[adr + 3 : adr + 7] = quat
+    w.data.qvel[:] = 0
+    mujoco.mj_forward(w.model, w.data)
+
+
+def test_basket_on_mat_from_physical_state() -> None:
+    team = SimTeam(get_task("basket_lift", TaskConfig((32, 32))), seed=0)
+    task = team.task
+    try:
+        assert not task.on_mat(team.world)  # the start pose is off the mat
+        mx, my = task.mat
+        _place(team, "basket", (mx, my, TABLE_Z + 0.01))
+        assert task.on_mat(team.world)
+        _place(team, "basket", (mx + 0.1, my, TABLE_Z + 0.01))  # hanging over the mat's edge
+        assert not task.on_mat(team.world)
+        _place(team, "basket", (mx, my, TABLE_Z + 0.15))  # held above it, not resting
+        assert not task.on_mat(team.world)
+        tilt = (np.cos(0.3), np.sin(0.3), 0.0, 0.0)  # rolled 34 degrees about x
+        _place(team, "basket", (mx, my, TABLE_Z + 0.01), tilt)
+        assert not task.on_mat(team.world)
+        team.task.track(team.world)  # nobody grasped: zero credit even on the mat
+        assert team.score() == 0.0
+    finally:
+        team.close()
+
+
+def test_handover_book_on_table_is_not_held() -> None:
+    team = SimTeam(get_task("handover", TaskConfig((32, 32))), seed=0)
+    try:
+        team.advance_to(0.5)
+        assert team.task.outcome["yam_held"] is False and team.task.outcome["kinova_holds"] is False
+        assert team.score() == 0.0
+    finally:
+        team.close()
