@@ -43,7 +43,8 @@ def steps_per_second(task_name: str, image: int | None, ticks: int) -> float:
             c.privileged = False  # type: ignore[attr-defined]
     hz = max(h.control_hz for h in team.handles.values())
     try:
-        run_episode(team, ctl, horizon_s=5 / hz)  # warm-up: renderer contexts
+        for h in team.handles.values():  # warm-up: renderer contexts
+            h.observe()
         t = time.perf_counter()
         run_episode(team, ctl, horizon_s=ticks / hz)
         return ticks / (time.perf_counter() - t)
@@ -60,7 +61,8 @@ def main(args: Args) -> dict:
     for task in ("basket_lift", "handover"):
         for image in (None, 64, 96):
             rate = steps_per_second(task, image, args.ticks)
-            rows.append({"task": task, "cameras": "none" if image is None else f"2 per robot, {image} px", "steps_per_s": rate})
+            cams = "none" if image is None else f"2 per robot, {image} px"
+            rows.append({"task": task, "cameras": cams, "steps_per_s": rate})
     if affinity:
         os.sched_setaffinity(0, affinity)
     collect_rows = []

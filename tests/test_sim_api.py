@@ -80,7 +80,7 @@ def test_actions_are_clipped_to_the_embodiments_limits(team: SimTeam) -> None:
 def test_bad_names_and_resolutions() -> None:
     with pytest.raises(ChorusError, match="did you mean 'handover'"):
         get_task("handovr")
-    with pytest.raises(ChorusError, match="unknown embodiment|not registered|unknown"):
+    with pytest.raises(ChorusError, match=r"robotron"):
         sim_spec("robotron/mobile")
     t = SimTeam(get_task("basket_lift", SMALL), seed=0)
     try:
@@ -128,7 +128,7 @@ def test_parallel_env_lockstep() -> None:
     acting_kinova = []
     for _ in range(6):
         actions = {a: obs[a]["state"] for a in env.agents}
-        obs, rewards, term, trunc, infos = env.step(actions)
+        obs, rewards, _term, trunc, infos = env.step(actions)
         acting_kinova.append(infos["kinova"]["acting"])
         assert rewards == {"yam": 0.0, "kinova": 0.0} and not any(trunc.values())
     assert acting_kinova == [False, True, False, True, False, True]  # 15 Hz inside a 30 Hz step
@@ -143,7 +143,7 @@ def test_codec_round_trips_both_rotation_layouts() -> None:
         codec = ActionCodec(get_embodiment(key))
         rot = euler_to_mat(rng.uniform(-1, 1, 3))
         a = codec.encode(np.array([0.1, -0.2, 0.3]), np.array([0.4, 0.0, -0.1]), rot, 0.7)
-        base, pos, rot2, grip = codec.decode(a, np.zeros(3))
+        _base, pos, rot2, grip = codec.decode(a, np.zeros(3))
         np.testing.assert_allclose(rot2, rot, atol=1e-9)
         assert grip == pytest.approx(0.7) and pos[0] == pytest.approx(0.4)
     np.testing.assert_allclose(mat_to_euler(euler_to_mat(np.array([0.2, -0.4, 1.0]))), [0.2, -0.4, 1.0])

@@ -9,8 +9,8 @@ import pytest
 
 from chorus.cli import main
 from chorus.data.team import TeamDataset
-from chorus.data.video import decode_all
 from chorus.data.validate import validate_team
+from chorus.data.video import decode_all
 from chorus.sim.collect import collect
 
 
@@ -57,9 +57,7 @@ def test_cli_bad_input_is_one_line(capsys, tmp_path: Path) -> None:
 
 def test_play_writes_a_video_of_every_view(capsys, tmp_path: Path) -> None:
     out = tmp_path / "play.mp4"
-    code, stdout, _ = run(
-        capsys, "sim", "play", "handover", "--video", out, "--seconds", "1.0", "--image-size", "32"
-    )
+    code, stdout, _ = run(capsys, "sim", "play", "handover", "--video", out, "--seconds", "1.0", "--image-size", "32")
     assert code == 0 and "score" in stdout
     frames = decode_all(out)
     assert len(frames) == 30 + 30  # 1 s at the YAM's 30 Hz, then the final frame held for a second

@@ -105,9 +105,7 @@ class SimPlay:
         try:
             with progress() as bar:
                 job = bar.add_task(f"playing {self.task}", total=self.seconds or task.horizon_s)
-                score = play(
-                    team, self.video, progress=lambda t: bar.update(job, completed=t), seconds=self.seconds
-                )
+                score = play(team, self.video, progress=lambda t: bar.update(job, completed=t), seconds=self.seconds)
         finally:
             team.close()
         console.print(f"ok: {self.video} — score {score:g}")

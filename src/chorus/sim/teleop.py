@@ -113,7 +113,7 @@ class Operator:
         dist = float(np.linalg.norm(step))
         if self._via is not None and dist < 1e-3:
             self._via = None
-        max_move = self.style.speed * dt
+        max_move = self.style.speed * max(dt, 0.0)
         self._pos = target.copy() if dist <= max_move else self._pos + step * (max_move / dist)
         o, r = c.base_frame(self.world.data)
         pos_local = r.T @ (self._pos - o)

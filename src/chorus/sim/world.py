@@ -90,14 +90,14 @@ def scene_xml(bodies: str, robots: list[RobotPlacement], *, extra_assets: str = 
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="2"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="8" numstacks="4" numquads="1"/>
     <global offwidth="{MAX_RENDER}" offheight="{MAX_RENDER}"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+    <headlight ambient="0.4 0.4 0.4" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
   <asset>{extra_assets}</asset>
   <worldbody>
-    <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
-    <geom name="floor" type="plane" size="4 4 0.1" rgba="0.82 0.8 0.76 1" contype="1" conaffinity="1"/>
+    <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.3 0.3 0.3" directional="true"/>
+    <geom name="floor" type="plane" size="3 3 1.5" rgba="0.82 0.8 0.76 1" contype="1" conaffinity="1"/>
     <camera name="overview" pos="{" ".join(map(str, OVERVIEW_POS))}" xyaxes="{lookat_xyaxes(OVERVIEW_POS, (0, 0, 0.5))}"
             fovy="50"/>
     {bodies}
