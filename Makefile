@@ -35,6 +35,7 @@ demo: setup
 bench: setup
 	$(BIN)/python benchmarks/data_loader.py
 	$(BIN)/python benchmarks/model.py
+	$(BIN)/python benchmarks/sim.py
 
 clean:
 	rm -rf $(VENV) outputs
