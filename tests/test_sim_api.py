@@ -159,3 +159,33 @@ def test_controller_reaches_commanded_poses(team: SimTeam) -> None:
         kin.act(a)
         team.advance_to(team.time + 2.0)
         np.testing.assert_allclose(kin.observe()["state"][3:6], a[3:6], atol=5e-3)
+
+
+def test_handles_can_be_driven_from_their_own_threads(team: SimTeam) -> None:
+    """Each robot's loop in its own thread, observing and acting at its own rate, while the clock advances."""
+    import threading
+
+    errors: list[BaseException] = []
+    counts = {"yam": 0, "kinova": 0}
+    stop = threading.Event()
+
+    def loop(name: str) -> None:
+        h = team.handles[name]
+        try:
+            while not stop.is_set():
+                obs = h.observe()
+                h.act(obs["state"])
+                counts[name] += 1
+        except BaseException as e:  # surfaced below
+            errors.append(e)
+
+    threads = [threading.Thread(target=loop, args=(n,)) for n in counts]
+    for th in threads:
+        th.start()
+    for k in range(1, 16):
+        team.advance_to(k / 30)
+    stop.set()
+    for th in threads:
+        th.join(timeout=10)
+    assert not errors and all(c > 0 for c in counts.values())
+    assert team.time == pytest.approx(0.5)

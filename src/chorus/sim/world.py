@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import mujoco
@@ -122,7 +123,8 @@ class SimWorld:
         self.codecs = {r.name: ActionCodec(r.spec) for r in robots}
         self.targets: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
         self.lock = threading.RLock()
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}  # used on the GL thread only
+        self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-gl")
         self._steps = 0
 
     @property
@@ -173,6 +175,8 @@ class SimWorld:
                 self._steps += 1
 
     # ------------------------------------------------------------------------------------------- render
+    # OpenGL contexts belong to the thread that made them current, so every render runs on one
+    # dedicated thread; callers (any thread) hold the world lock meanwhile, so physics cannot move.
     def renderer(self, h: int, w: int) -> mujoco.Renderer:
         if h > MAX_RENDER or w > MAX_RENDER or h < 8 or w < 8:
             raise ChorusError(f"camera resolution {h}x{w} is outside what the renderer makes (8..{MAX_RENDER} px)")
@@ -181,22 +185,29 @@ class SimWorld:
             self._renderers[key] = mujoco.Renderer(self.model, h, w)
         return self._renderers[key]
 
-    def render(self, camera: str, h: int, w: int, *, segmentation: bool = False) -> np.ndarray:
+    def _render_on_gl_thread(self, camera: str, h: int, w: int, segmentation: bool) -> np.ndarray:
         r = self.renderer(h, w)
-        with self.lock:
+        if segmentation:
+            r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=camera)
+            return r.render().copy()
+        finally:
             if segmentation:
-                r.enable_segmentation_rendering()
-            try:
-                r.update_scene(self.data, camera=camera)
-                return r.render().copy()
-            finally:
-                if segmentation:
-                    r.disable_segmentation_rendering()
+                r.disable_segmentation_rendering()
+
+    def render(self, camera: str, h: int, w: int, *, segmentation: bool = False) -> np.ndarray:
+        with self.lock:
+            return self._gl.submit(self._render_on_gl_thread, camera, h, w, segmentation).result()
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        def free() -> None:
+            for r in self._renderers.values():
+                r.close()
+            self._renderers.clear()
+
+        self._gl.submit(free).result()
+        self._gl.shutdown()
 
     # ------------------------------------------------------------------------------------------- queries
     def body_id(self, name: str) -> int:
