@@ -54,6 +54,12 @@ class Task(ABC):
         self.config = config or TaskConfig()
         self.outcome: dict[str, bool] = {}
 
+    def placement(self, name: str, key: str, hz: float, pos: tuple[float, float], yaw: float) -> RobotPlacement:
+        """A team member: simulated body ``name``'s kind (the embodiment's name), its spec at ``hz`` with the
+        configured cameras, its start pose."""
+        spec = sim_spec(key, control_hz=hz, image_hw=self.config.image_hw)
+        return RobotPlacement(name, spec.name, spec, pos, yaw)
+
     def configure_episode(self, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)
         """Draw per-episode choices that change the team's placement (called before ``robots``)."""
 

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from chorus.sim.tasks.base import TABLE_Z, Task, register_task, sim_spec, table_xml
+from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
 from chorus.sim.teleop import Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
@@ -30,14 +30,9 @@ class BasketLift(Task):
     horizon_s = 22.0
 
     def robots(self) -> list[RobotPlacement]:
-        hw = self.config.image_hw
         return [
-            RobotPlacement(
-                "arx", "arx", sim_spec("arx/mobile", control_hz=10.0, image_hw=hw), (0.0, -0.48), math.pi / 2
-            ),
-            RobotPlacement(
-                "kinova", "kinova", sim_spec("kinova/mobile", control_hz=10.0, image_hw=hw), (0.0, 0.48), -math.pi / 2
-            ),
+            self.placement("arx", "arx/mobile", 10.0, (0.0, -0.48), math.pi / 2),
+            self.placement("kinova", "kinova/mobile", 10.0, (0.0, 0.48), -math.pi / 2),
         ]
 
     def roles(self) -> dict[str, str]:

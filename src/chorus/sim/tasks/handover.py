@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from chorus.sim.tasks.base import TABLE_Z, Task, register_task, sim_spec, table_xml
+from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
 from chorus.sim.teleop import Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
@@ -30,18 +30,9 @@ class Handover(Task):
     horizon_s = 24.0
 
     def robots(self) -> list[RobotPlacement]:
-        hw = self.config.image_hw
         return [
-            RobotPlacement(
-                "yam", "yam", sim_spec("yam/mobile", control_hz=30.0, image_hw=hw), (0.0, -0.47), math.pi / 2
-            ),
-            RobotPlacement(
-                "kinova",
-                "kinova",
-                sim_spec("kinova/mobile", control_hz=15.0, image_hw=hw),
-                self.kinova_start,
-                -math.pi / 2,
-            ),
+            self.placement("yam", "yam/mobile", 30.0, (0.0, -0.47), math.pi / 2),
+            self.placement("kinova", "kinova/mobile", 15.0, self.kinova_start, -math.pi / 2),
         ]
 
     def roles(self) -> dict[str, str]:
