@@ -189,3 +189,25 @@ def test_handles_can_be_driven_from_their_own_threads(team: SimTeam) -> None:
         th.join(timeout=10)
     assert not errors and all(c > 0 for c in counts.values())
     assert team.time == pytest.approx(0.5)
+
+
+def test_cameras_are_part_of_the_embodiment() -> None:
+    """A robot carries the views its spec names (top only, or a rear view); an unknown one is refused."""
+    import dataclasses
+
+    from chorus.embodiments import Camera
+    from chorus.sim.world import RobotPlacement, SimWorld, scene_xml
+
+    spec = sim_spec("yam/mobile", image_hw=(32, 32), cameras=("top", "rear"))
+    robots = [RobotPlacement("yam", "yam", spec, (0.0, -0.5), np.pi / 2)]
+    world = SimWorld(scene_xml("", robots), robots)
+    try:
+        world.settle()
+        top, rear = world.render("yam/top", 32, 32), world.render("yam/rear", 32, 32)
+        assert top.shape == rear.shape == (32, 32, 3) and not np.array_equal(top, rear)
+    finally:
+        world.close()
+    bad = dataclasses.replace(spec, cameras=(Camera("belly", 32, 32),))
+    robots = [RobotPlacement("yam", "yam", bad, (0.0, -0.5), 0.0)]
+    with pytest.raises(ChorusError, match=r"cameras \['belly'\] the simulator does not mount"):
+        SimWorld(scene_xml("", robots), robots)

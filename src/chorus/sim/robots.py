@@ -17,6 +17,8 @@ import mujoco
 import numpy as np
 
 ARM_JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
+#: Camera mounts every simulated robot has; an embodiment spec picks which of them it uses.
+CAMERA_MOUNTS = ("top", "wrist", "rear")
 #: A bent, non-singular start pose: upper arm raised, elbow and wrist down (the gripper points down).
 HOME = np.array([0.0, -1.4, 2.5, 0.0, 0.47, 0.0])
 BASE_JOINTS = ("base_x", "base_y", "base_yaw")
@@ -69,6 +71,8 @@ def robot_mjcf(prefix: str, kind: str, pos: tuple[float, float], yaw: float) -> 
         rgba="{g.body_rgba}" mass="2" contype="0" conaffinity="0"/>
   <camera name="{p}/top" pos="-0.2 0 {g.head_height}" fovy="75"
           xyaxes="0 -1 0 {math.sin(g.head_pitch)} 0 {math.cos(g.head_pitch)}"/>
+  <camera name="{p}/rear" pos="-0.24 0 {g.head_height - 0.1}" fovy="75"
+          xyaxes="0 1 0 {-math.sin(g.head_pitch)} 0 {math.cos(g.head_pitch)}"/>
   <geom name="{p}/pedestal" type="cylinder" size="0.05 {(g.mount_height - 0.19) / 2}"
         pos="0 0 {0.19 + (g.mount_height - 0.19) / 2}" rgba="{g.body_rgba}" mass="2" contype="0" conaffinity="0"/>
   <body name="{p}/link1" pos="0 0 {g.mount_height}" gravcomp="1">

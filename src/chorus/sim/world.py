@@ -17,6 +17,7 @@ import numpy as np
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.sim.robots import (
+    CAMERA_MOUNTS,
     RobotController,
     euler_to_mat,
     mat_to_euler,
@@ -118,6 +119,13 @@ class SimWorld:
         except ValueError as e:
             raise ChorusError(f"scene does not compile: {e}") from None
         self.data = mujoco.MjData(self.model)
+        for r in robots:
+            unknown = [c.name for c in r.spec.cameras if c.name not in CAMERA_MOUNTS]
+            if unknown:
+                raise ChorusError(
+                    f"robot '{r.name}' ({r.spec.key}) has cameras {unknown} the simulator does not mount; "
+                    f"simulated robots carry {list(CAMERA_MOUNTS)}"
+                )
         self.robots = {r.name: r for r in robots}
         self.controllers = {r.name: RobotController(self.model, r.name, r.kind) for r in robots}
         self.codecs = {r.name: ActionCodec(r.spec) for r in robots}
