@@ -68,7 +68,6 @@ class SimTeam:
         self.placements = task.robots()
         self.world = SimWorld(scene_xml(task.scene(self.rng), self.placements), self.placements)
         self.world.settle()
-        mujoco.mj_step(self.model, self.world.data)  # contacts of the resting scene
         task.reset_outcome()
         self.handles = {p.name: RobotHandle(self, p) for p in self.placements}
         self._tracked_until = 0.0
