@@ -32,7 +32,7 @@ def test_help_lists_every_group(capsys):
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    for word in ("data", "embodiments", "demo", "validate", "team-create"):
+    for word in ("data", "embodiments", "model", "sim", "demo", "validate", "team-create"):
         assert word in out
 
 
