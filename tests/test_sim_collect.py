@@ -20,7 +20,7 @@ def run(capsys, *args) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("task", ["basket_lift", "handover"])
+@pytest.mark.parametrize("task", ["basket_lift", "handover", "tape_measure"])
 def test_collect_writes_a_valid_team_at_each_robots_rate(tmp_path: Path, task: str) -> None:
     report = collect(task, 1, tmp_path / "team", image_hw=(32, 32))
     assert report.kept == 1 and report.success_rate == 1.0
@@ -69,4 +69,4 @@ def test_play_writes_a_video_of_every_view(capsys, tmp_path: Path) -> None:
 
 def test_tasks_lists_both(capsys) -> None:
     code, out, _ = run(capsys, "sim", "tasks")
-    assert code == 0 and "basket_lift" in out and "handover" in out and "30 Hz" in out
+    assert code == 0 and all(t in out for t in ("basket_lift", "handover", "tape_measure")) and "30 Hz" in out

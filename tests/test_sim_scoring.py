@@ -83,3 +83,42 @@ def test_handover_book_on_table_is_not_held() -> None:
         assert team.score() == 0.0
     finally:
         team.close()
+
+
+@pytest.mark.parametrize(
+    ("outcome", "score"),
+    [
+        ({"yam_grasped": True, "kinova_reached": True, "pulled": True}, 1.0),
+        ({"yam_grasped": True, "kinova_reached": True, "pulled": False}, 0.5),  # began to reach, no pull
+        ({"yam_grasped": True, "kinova_reached": False, "pulled": False}, 0.0),
+        ({"yam_grasped": False, "kinova_reached": True, "pulled": False}, 0.0),
+        ({}, 0.0),
+    ],
+)
+def test_tape_measure_credit(outcome: dict, score: float) -> None:
+    task = get_task("tape_measure")
+    task.outcome = dict(outcome)
+    assert task.score() == score
+
+
+def test_tape_extension_from_physical_state() -> None:
+    import mujoco
+
+    from chorus.sim.tasks.tape_measure import PULL_SUCCESS
+
+    team = SimTeam(get_task("tape_measure", TaskConfig((32, 32))), seed=0)
+    try:
+        w, task = team.world, team.task
+        tab0 = task.tab_pos(w)
+        adr = w.model.joint("blade").qposadr[0]
+        w.data.qpos[adr] = PULL_SUCCESS + 0.02  # the blade drawn 12 cm out of the case
+        mujoco.mj_forward(w.model, w.data)
+        assert task.extension(w) == pytest.approx(PULL_SUCCESS + 0.02)
+        assert task.tab_pos(w)[1] - tab0[1] == pytest.approx(PULL_SUCCESS + 0.02, abs=1e-6)
+        task.track(w)
+        assert task.outcome["pulled"] and team.score() == 1.0
+        # Released, the spring winds the blade back in.
+        team.advance_to(2.0)
+        assert task.extension(w) < 0.02
+    finally:
+        team.close()

@@ -1,0 +1,180 @@
+"""tape_measure (paper App. B): a YAM-like robot (30 Hz) picks a tape measure up from the desk and holds
+it; a Kinova-like mobile manipulator (15 Hz) takes the blade's end tab and pulls the tape out. The
+blade runs out of the case on a slide joint with a return spring and friction, so the tape only
+extends while the YAM holds the case against the pull.
+
+Score: 1 = the Kinova pulled the blade out past PULL_SUCCESS; 0.5 = the YAM grasped the tape and the
+Kinova began to reach for it; 0 otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
+from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.world import RobotPlacement, SimWorld
+
+CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
+TAB_HALF = (0.018, 0.008, 0.012)
+PULL_SUCCESS = 0.10  # m of blade out of the case
+HOLD_POINT = np.array([0.0, -0.09, TABLE_Z + 0.22])  # where the YAM holds the case (its end effector)
+REACH_TOL = 0.08
+#: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
+DOWN_X = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+
+
+@register_task
+class TapeMeasure(Task):
+    name = "tape_measure"
+    task_text = "pull out the tape measure"
+    horizon_s = 20.0
+
+    def robots(self) -> list[RobotPlacement]:
+        return [
+            self.placement("yam", "yam/mobile", 30.0, (0.0, -0.47), math.pi / 2),
+            self.placement("kinova", "kinova/mobile", 15.0, (0.0, 0.48), -math.pi / 2),
+        ]
+
+    def roles(self) -> dict[str, str]:
+        return {"yam": "you hold the tape measure", "kinova": "you pull the tape out"}
+
+    def scene(self, rng: np.random.Generator) -> str:
+        self.start = (float(rng.uniform(-0.12, 0.12)), float(rng.uniform(-0.13, -0.09)))
+        cx, cy, cz = CASE_HALF
+        tx, ty, tz = TAB_HALF
+        clutter = ""
+        if self.config.distractors:  # objects the diffusion baselines confused with the tape
+            for i, (dx, rgba) in enumerate(((-0.2, "0.9 0.75 0.1 1"), (0.2, "0.2 0.2 0.25 1"))):
+                x = self.start[0] + dx if abs(self.start[0] + dx) < 0.35 else self.start[0] - dx
+                clutter += f"""
+<body name="clutter{i}" pos="{x} -0.05 {TABLE_Z + 0.03}"><freejoint/>
+  <geom type="box" size="0.03 0.03 0.03" rgba="{rgba}" mass="0.1"/></body>"""
+        return f"""
+{table_xml()}
+<geom name="frame" type="box" size="0.12 0.01 0.09" pos="0.25 0.15 {TABLE_Z + 0.09}" rgba="0.5 0.3 0.2 1"/>
+<body name="tape" pos="{self.start[0]} {self.start[1]} {TABLE_Z + cz + 0.001}">
+  <freejoint/>
+  <geom name="tape_case" type="box" size="{cx} {cy} {cz}" rgba="0.95 0.75 0.05 1" mass="0.12"
+        friction="1.5 0.08 0.002" condim="4"/>
+  <body name="blade" pos="0 {cy} {-cz + tz + 0.004}">
+    <joint name="blade" type="slide" axis="0 1 0" range="0 0.35" stiffness="8" springref="0" damping="1.5"
+           frictionloss="0.1"/>
+    <geom name="blade" type="box" size="0.012 0.009 0.002" pos="0 0.009 0" rgba="0.85 0.85 0.8 1" mass="0.005"
+          contype="0" conaffinity="0"/>
+    <geom name="tape_tab" type="box" size="{tx} {ty} {tz}" pos="0 {ty + 0.016} 0" rgba="0.15 0.15 0.15 1"
+          mass="0.01" friction="1.6 0.08 0.002" condim="4"/>
+  </body>
+</body>
+{clutter}"""
+
+    # ------------------------------------------------------------------------------------------- state
+    def extension(self, world: SimWorld) -> float:
+        j = world.model.joint("blade")
+        return float(world.data.qpos[j.qposadr[0]])
+
+    def case_pos(self, world: SimWorld) -> np.ndarray:
+        return world.data.xpos[world.body_id("tape")].copy()
+
+    def tab_pos(self, world: SimWorld) -> np.ndarray:
+        return world.data.geom_xpos[world.geom_id("tape_tab")].copy()
+
+    def workspace_geoms(self, world: SimWorld) -> set[int]:
+        return {world.geom_id("tape_case"), world.geom_id("tape_tab"), world.geom_id("table")}
+
+    def track(self, world: SimWorld) -> None:
+        o = self.outcome
+        case = {world.geom_id("tape_case")}
+        yam = world.grasping("yam", case) and bool(self.case_pos(world)[2] > TABLE_Z + CASE_HALF[2] + 0.02)
+        ee, _ = world.controllers["kinova"].ee_world(world.data)
+        o["yam_grasped"] = o.get("yam_grasped", False) or yam
+        o["kinova_reached"] = o.get("kinova_reached", False) or bool(
+            np.linalg.norm(ee - self.tab_pos(world)) < REACH_TOL
+        )
+        o["pulled"] = o.get("pulled", False) or self.extension(world) > PULL_SUCCESS
+
+    def score(self) -> float:
+        o = self.outcome
+        if o.get("pulled", False):
+            return 1.0
+        if o.get("yam_grasped", False) and o.get("kinova_reached", False):
+            return 0.5
+        return 0.0
+
+    # ------------------------------------------------------------------------------------------- operators
+    def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
+        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng), rng))
+        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng), rng))
+        kin.op.rot = DOWN_X.copy()
+        yam.peer, kin.peer = kin, yam
+        return {"yam": yam, "kinova": kin}
+
+
+class _YamScript:
+    """approach above the case -> descend -> close -> lift to the hold point -> hold until the Kinova is
+    done pulling."""
+
+    def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
+        self.task, self.world, self.op = task, world, op
+        self.peer: _KinovaScript | None = None
+
+    def action(self, t: float) -> np.ndarray:
+        op, task, w = self.op, self.task, self.world
+        grasp = task.case_pos(w) + off(0, 0, CASE_HALF[2] - 0.03)
+        if op.phase == "wait" and t >= op.style.delay:
+            op.grip = 0.0
+            op.aim(grasp + off(0, 0, 0.08), via_height=grasp[2] + 0.08)
+            op.set_phase("approach", t)
+        elif op.phase == "approach" and op.at_goal():
+            op.aim(grasp)
+            op.set_phase("descend", t)
+        elif op.phase == "descend" and (op.at_goal(0.005) or op.elapsed(t) > 3.0):
+            op.grip = 1.0
+            op.set_phase("close", t)
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
+            op.aim(op.goal + off(0, 0, 0.08))
+            op.set_phase("lift", t)
+        elif op.phase == "lift" and op.at_goal():
+            op.aim(HOLD_POINT)
+            op.set_phase("hold", t)
+        return op.action(t)
+
+
+class _KinovaScript:
+    """wait until the YAM holds the tape up -> approach above the tab -> descend -> close -> pull back
+    toward itself."""
+
+    PULL = 0.16
+
+    def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
+        self.task, self.world, self.op = task, world, op
+        self.peer: _YamScript | None = None
+
+    def held_up(self) -> bool:
+        return self.peer is not None and self.peer.op.phase == "hold" and self.peer.op.at_goal(0.02)
+
+    def action(self, t: float) -> np.ndarray:
+        op, task, w = self.op, self.task, self.world
+        tab = task.tab_pos(w)
+        if op.phase == "wait" and t >= op.style.delay and self.held_up():
+            op.grip = 0.0
+            op.aim(tab + off(0, 0, 0.08), via_height=tab[2] + 0.08)
+            op.set_phase("approach", t)
+        elif op.phase == "approach":
+            op.retarget(tab + off(0, 0, 0.08))
+            if op.at_goal():
+                op.style.speed = min(op.style.speed, 0.12)
+                op.aim(tab + off(0, 0, 0.002))
+                op.set_phase("descend", t)
+        elif op.phase == "descend":
+            op.retarget(tab + off(0, 0, 0.002))
+            if op.at_goal(0.006):
+                op.grip = 1.0
+                op.set_phase("close", t)
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
+            op.style.speed = 0.06  # pull steadily against the spring
+            op.aim(op.goal + off(0, self.PULL, 0.0))
+            op.set_phase("pull", t)
+        return op.action(t)
