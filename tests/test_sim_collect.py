@@ -70,3 +70,39 @@ def test_play_writes_a_video_of_every_view(capsys, tmp_path: Path) -> None:
 def test_tasks_lists_both(capsys) -> None:
     code, out, _ = run(capsys, "sim", "tasks")
     assert code == 0 and all(t in out for t in ("basket_lift", "handover", "tape_measure")) and "30 Hz" in out
+
+
+def test_perturbation_moves_the_book_and_the_scripted_kinova_recovers(capsys, tmp_path: Path) -> None:
+    import json
+
+    from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.team import SimTeam, run_episode, scripted_controllers
+
+    ends = {}
+    for side in ("left", "right", None):
+        team = SimTeam(get_task("handover", TaskConfig((32, 32), perturb=side)), seed=3)
+        try:
+            res = run_episode(team, scripted_controllers(team))
+            ends[side] = team.task.book(team.world)[0]
+        finally:
+            team.close()
+        assert res.score == 1.0, side  # the sanity policy tracks the moved book and completes the grasp
+    assert ends["left"][0] < ends[None][0] - 0.07 and ends["right"][0] > ends[None][0] + 0.07
+    code, out, _ = run(
+        capsys,
+        "sim",
+        "perturb",
+        "handover",
+        "--side",
+        "right",
+        "--trials",
+        "1",
+        "--image-size",
+        "32",
+        "--out",
+        tmp_path / "p.json",
+    )
+    assert code == 0 and "1/1" in out
+    assert json.loads((tmp_path / "p.json").read_text())["results"]["right"][0]["score"] == 1.0
+    code, _, err = run(capsys, "sim", "perturb", "basket_lift", "--trials", "1")
+    assert code == 2 and "has no perturbation 'left'" in err

@@ -1,11 +1,11 @@
-"""`chorus sim tasks | collect | play`: the simulated team from the command line."""
+"""`chorus sim tasks | collect | play | perturb`: the simulated team from the command line."""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -91,6 +91,7 @@ class SimPlay:
     image_size: int = 64
     distractors: bool = False  # evaluation clutter absent from demonstrations
     seconds: float | None = None  # stop early (default: the task's horizon)
+    perturb: str | None = None  # a teammate perturbation the task offers ("left" / "right" for handover)
 
     def run(self) -> None:
         from chorus.sim.play import play
@@ -99,7 +100,7 @@ class SimPlay:
 
         if self.policy != "scripted":
             raise ChorusError(f"unknown policy '{self.policy}' (this command plays: scripted)")
-        task = get_task(self.task, TaskConfig(_hw(self.image_size), self.distractors))
+        task = get_task(self.task, TaskConfig(_hw(self.image_size), self.distractors, self.perturb))
         self.video.parent.mkdir(parents=True, exist_ok=True)
         team = SimTeam(task, seed=self.seed)
         try:
@@ -112,16 +113,70 @@ class SimPlay:
         err_console.print("views: overview | per robot: top above wrist")
 
 
+@dataclass(frozen=True)
+class SimPerturb:
+    """Teammate perturbation (paper Q2): the scripted YAM shifts the presented book left or right while
+    the Kinova reaches; count how often the Kinova still completes the handover."""
+
+    task: tyro.conf.Positional[str]  # a task with perturbations (handover)
+    side: Literal["left", "right", "both"] = "both"  # the YAM's own left (-x) or right (+x)
+    trials: int = 10  # per side (the paper: 10 + 10)
+    policy: str = "scripted"  # the Kinova's driver (scripted: the sanity check; trained policies: `chorus rollout`)
+    seed: int = 0
+    image_size: int = 64
+    out: Path | None = None  # write the per-trial results as JSON
+
+    def run(self) -> None:
+        import json
+
+        from chorus.sim.tasks import TaskConfig, get_task
+        from chorus.sim.team import SimTeam, run_episode, scripted_controllers
+
+        if self.policy != "scripted":
+            raise ChorusError(f"unknown policy '{self.policy}' (this command runs: scripted)")
+        if self.trials < 1:
+            raise ChorusError("trials must be at least 1")
+        sides = ["left", "right"] if self.side == "both" else [self.side]
+        hw = _hw(self.image_size)
+        for side in sides:
+            get_task(self.task, TaskConfig(hw, perturb=side))  # fails fast on a task without perturbations
+        results: dict[str, list[dict]] = {}
+        with progress() as bar:
+            job = bar.add_task(f"perturbing {self.task}", total=len(sides) * self.trials)
+            for side in sides:
+                rows = results.setdefault(side, [])
+                for k in range(self.trials):
+                    team = SimTeam(get_task(self.task, TaskConfig(hw, perturb=side)), seed=self.seed + k)
+                    try:
+                        res = run_episode(team, scripted_controllers(team))
+                    finally:
+                        team.close()
+                    rows.append({"seed": self.seed + k, "score": res.score, "outcome": res.outcome})
+                    bar.advance(job)
+        t = table(
+            f"{self.task}: teammate perturbation, policy {self.policy}", "side", "trials", "recovered", "mean score"
+        )
+        for side, rows in results.items():
+            n_ok = sum(r["score"] >= 1.0 for r in rows)
+            t.add_row(side, str(len(rows)), f"{n_ok}/{len(rows)}", f"{sum(r['score'] for r in rows) / len(rows):.2f}")
+        console.print(t)
+        if self.out is not None:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.out.write_text(json.dumps({"task": self.task, "policy": self.policy, "results": results}, indent=2))
+            console.print(f"wrote {self.out}")
+
+
 SimCommand = (
     Annotated[SimTasks, tyro.conf.subcommand("tasks")]
     | Annotated[SimCollect, tyro.conf.subcommand("collect")]
     | Annotated[SimPlay, tyro.conf.subcommand("play")]
+    | Annotated[SimPerturb, tyro.conf.subcommand("perturb")]
 )
 
 
 @dataclass(frozen=True)
 class Sim:
-    """Simulated teams: tasks, collect, play."""
+    """Simulated teams: tasks, collect, play, perturb."""
 
     cmd: SimCommand
 

@@ -41,6 +41,7 @@ def sim_spec(
 class TaskConfig:
     image_hw: tuple[int, int] = (64, 64)  # every robot camera's resolution
     distractors: bool = False  # evaluation-only clutter, absent from demonstrations
+    perturb: str | None = None  # teammate perturbation (paper Q2): "left" | "right", tasks that support it
 
 
 class Task(ABC):
@@ -49,9 +50,14 @@ class Task(ABC):
     name: str = ""
     task_text: str = ""  # the language instruction shared by the team
     horizon_s: float = 20.0  # episode length in simulated seconds (slack for late teammates)
+    perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
 
     def __init__(self, config: TaskConfig | None = None) -> None:
         self.config = config or TaskConfig()
+        p = self.config.perturb
+        if p is not None and p not in self.perturbations:
+            offered = f"it offers {list(self.perturbations)}" if self.perturbations else "it has none"
+            raise ChorusError(f"task '{self.name}' has no perturbation '{p}' ({offered})")
         self.outcome: dict[str, bool] = {}
 
     def placement(self, name: str, key: str, hz: float, pos: tuple[float, float], yaw: float) -> RobotPlacement:

@@ -19,6 +19,8 @@ from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
 HANDOVER_POINT = np.array([0.0, -0.03, TABLE_Z + 0.25])  # where the YAM presents the book's top edge
+PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left" = its own left, -x)
+PERTURB_SPEED = 0.05  # m/s along that set trajectory
 GRASP_DX = 0.04  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
 REACH_TOL = 0.06  # the Kinova "reached" when its end effector came this close to its grasp point
 
@@ -28,6 +30,7 @@ class Handover(Task):
     name = "handover"
     task_text = "hand the book over"
     horizon_s = 24.0
+    perturbations = ("left", "right")  # the YAM shifts the presented book sideways (paper Q2, Fig. 5)
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -127,6 +130,10 @@ class _YamScript:
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
         self.peer: _KinovaScript | None = None
+        self.shift: float | None = None
+
+    def peer_reaching(self) -> bool:
+        return self.peer is not None and self.peer.op.phase in ("approach", "descend")
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
@@ -147,6 +154,11 @@ class _YamScript:
         elif op.phase == "lift" and op.at_goal():
             op.aim(HANDOVER_POINT + off(-GRASP_DX, 0, 0))
             op.set_phase("present", t)
+        elif op.phase == "present" and self.shift is None and task.config.perturb and self.peer_reaching():
+            # Perturbation: once the Kinova starts to reach, carry the book sideways on a set trajectory.
+            self.shift = -PERTURB_DX if task.config.perturb == "left" else PERTURB_DX
+            op.style.speed = PERTURB_SPEED
+            op.aim(op.goal + off(self.shift, 0, 0))
         elif (
             op.phase == "present"
             and self.world.grasping("kinova", {w.geom_id("book")})
