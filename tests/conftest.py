@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
+# Offscreen rendering for the simulator tests, whichever module imports MuJoCo first.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import shutil
 from collections.abc import Callable
 from pathlib import Path

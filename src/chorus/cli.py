@@ -4,7 +4,7 @@ Groups and commands:
   data info | validate | stats | team-create | synth    team datasets
   embodiments list | show                               registered robots
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
-  sim tasks | collect | play | perturb                  simulated teams (MuJoCo)
+  sim tasks | collect | play | perturb | collect-pretrain   simulated teams (MuJoCo)
   demo                                                  the main job, end to end
 """
 

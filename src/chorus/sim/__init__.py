@@ -1,7 +1,8 @@
 """Simulated heterogeneous teams in MuJoCo: robots, tasks, scripted teleoperators, recording.
 
 Rendering is offscreen: MUJOCO_GL defaults to EGL (Mesa's software renderer on a CPU, the GPU's EGL
-where there is one); set MUJOCO_GL=osmesa to use OSMesa instead. It must be chosen before MuJoCo loads.
+where there is one); set MUJOCO_GL=osmesa to use OSMesa instead. MuJoCo reads it when it is first
+imported: import chorus.sim before mujoco, or set MUJOCO_GL yourself.
 """
 
 import os

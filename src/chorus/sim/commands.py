@@ -1,4 +1,4 @@
-"""`chorus sim tasks | collect | play | perturb`: the simulated team from the command line."""
+"""`chorus sim tasks | collect | play | perturb | collect-pretrain`: the simulator from the command line."""
 
 from __future__ import annotations
 
@@ -166,17 +166,71 @@ class SimPerturb:
             console.print(f"wrote {self.out}")
 
 
+@dataclass(frozen=True)
+class SimCollectPretrain:
+    """Record the single-robot pretraining corpus: reach, pick-place, push, drawer for every embodiment,
+    one LeRobot v3 dataset per embodiment (the stand-in for π0.5's pretraining data)."""
+
+    episodes_per_task: int = 10  # successful episodes per (embodiment, task)
+    out: Path = Path("outputs/pretrain")
+    embodiments: tuple[str, ...] = ("kinova", "arx", "yam")
+    tasks: tuple[str, ...] = ("reach", "pick_place", "push", "drawer")
+    seed: int = 0
+    image_size: int = 64
+
+    def run(self) -> None:
+        from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, collect_pretrain
+
+        hw = _hw(self.image_size)
+        for e in self.embodiments:
+            if e not in EMBODIMENTS:
+                raise ChorusError(f"unknown embodiment '{e}' (pretraining covers {', '.join(EMBODIMENTS)})")
+        for f in self.tasks:
+            if f not in FAMILIES:
+                raise ChorusError(f"unknown pretraining task '{f}' (tasks: {', '.join(FAMILIES)})")
+        if self.episodes_per_task < 1:
+            raise ChorusError("episodes-per-task must be at least 1")
+        if self.out.exists() and any(self.out.iterdir()):
+            raise ChorusError(f"{self.out}: directory exists and is not empty")
+        total = len(self.embodiments) * len(self.tasks) * self.episodes_per_task
+        done = {"n": 0}
+        with progress() as bar:
+            job = bar.add_task("pretraining corpus", total=total)
+
+            def update(e: str, f: str, kept: int, tried: int) -> None:
+                bar.update(job, description=f"pretraining corpus: {e} {f} ({kept}/{tried})")
+                if kept > done.get((e, f), 0):
+                    done[(e, f)] = kept
+                    bar.advance(job)
+
+            counts = collect_pretrain(
+                self.out,
+                episodes_per_task=self.episodes_per_task,
+                embodiments=self.embodiments,
+                families=self.tasks,
+                seed=self.seed,
+                image_hw=hw,
+                progress=update,
+            )
+        t = table(f"pretraining corpus -> {self.out}", "embodiment", *self.tasks)
+        for e, c in counts.items():
+            t.add_row(e, *(f"{c[f]}/{c[f + '_tried']}" for f in self.tasks))
+        console.print(t)
+        console.print("kept/tried scripted episodes; one LeRobot v3 dataset per embodiment")
+
+
 SimCommand = (
     Annotated[SimTasks, tyro.conf.subcommand("tasks")]
     | Annotated[SimCollect, tyro.conf.subcommand("collect")]
     | Annotated[SimPlay, tyro.conf.subcommand("play")]
     | Annotated[SimPerturb, tyro.conf.subcommand("perturb")]
+    | Annotated[SimCollectPretrain, tyro.conf.subcommand("collect-pretrain")]
 )
 
 
 @dataclass(frozen=True)
 class Sim:
-    """Simulated teams: tasks, collect, play, perturb."""
+    """Simulated teams: tasks, collect, play, perturb, collect-pretrain."""
 
     cmd: SimCommand
 

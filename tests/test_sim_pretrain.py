@@ -1,0 +1,73 @@
+"""The single-robot pretraining corpus: every skill for every embodiment, one LeRobot dataset each."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chorus.data.lerobot_v3 import LeRobotV3Dataset
+from chorus.errors import ChorusError
+from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask, collect_pretrain
+from chorus.sim.tasks import TaskConfig
+from chorus.sim.team import SimTeam
+
+TEAM_OBJECTS = ("basket", "book", "tape", "mat", "cloth0", "book2")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_solo_scenes_hold_no_team_task_object(family: str) -> None:
+    team = SimTeam(SoloTask("kinova", family, TaskConfig((32, 32))), seed=0)
+    try:
+        bodies = {team.model.body(i).name for i in range(team.model.nbody)}
+        geoms = {team.model.geom(i).name for i in range(team.model.ngeom)}
+        assert not (bodies | geoms) & set(TEAM_OBJECTS)
+        assert list(team.handles) == ["kinova"]  # one robot, alone
+    finally:
+        team.close()
+
+
+def test_instructions_and_placements_vary() -> None:
+    texts, places = set(), set()
+    for seed in range(6):
+        task = SoloTask("arx", "pick_place", TaskConfig((32, 32)))
+        team = SimTeam(task, seed=seed)
+        texts.add(task.task_text)
+        places.add(tuple(np.round(team.world.data.xpos[team.world.body_id("object")][:2], 3)))
+        team.close()
+    assert len(texts) >= 4 and len(places) == 6
+
+
+def test_collect_pretrain_writes_one_dataset_per_embodiment(tmp_path: Path) -> None:
+    counts = collect_pretrain(tmp_path / "pre", episodes_per_task=1, embodiments=("yam",), image_hw=(32, 32))
+    assert all(counts["yam"][f] == 1 for f in FAMILIES)
+    ds = LeRobotV3Dataset(tmp_path / "pre" / "yam")
+    assert ds.num_episodes == len(FAMILIES) and ds.fps == 30
+    tasks = [ds.episode(i).task for i in range(ds.num_episodes)]
+    assert any(t.startswith("open the drawer") for t in tasks) and any(t.startswith("reach the") for t in tasks)
+
+
+def test_drawer_opens_only_when_pulled() -> None:
+    import mujoco
+
+    task = SoloTask("yam", "drawer", TaskConfig((32, 32)))
+    team = SimTeam(task, seed=0)
+    try:
+        w = team.world
+        task.track(w)
+        assert team.score() == 0.0
+        w.data.qpos[w.model.joint("drawer").qposadr[0]] = 0.1
+        mujoco.mj_forward(w.model, w.data)
+        task.track(w)
+        assert team.score() == 1.0
+    finally:
+        team.close()
+
+
+def test_bad_names(tmp_path: Path) -> None:
+    with pytest.raises(ChorusError, match="did you mean 'kinova'"):
+        SoloTask("kinvoa", "reach")
+    with pytest.raises(ChorusError, match="unknown pretraining task 'fly'"):
+        SoloTask("yam", "fly")
+    assert set(EMBODIMENTS) == {"kinova", "arx", "yam"}
