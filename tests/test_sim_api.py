@@ -211,3 +211,30 @@ def test_cameras_are_part_of_the_embodiment() -> None:
     robots = [RobotPlacement("yam", "yam", bad, (0.0, -0.5), 0.0)]
     with pytest.raises(ChorusError, match=r"cameras \['belly'\] the simulator does not mount"):
         SimWorld(scene_xml("", robots), robots)
+
+
+def test_collisions_between_robots_and_with_static_geoms() -> None:
+    """Detected geometrically: the ARX driven into the desk, two robots placed on top of each other."""
+    from chorus.sim.world import RobotPlacement, SimWorld, scene_xml
+
+    team = SimTeam(get_task("basket_lift", SMALL), seed=0)
+    try:
+        assert team.collisions(static=("table",)) == []
+        a = team.handles["arx"].observe()["state"].copy()
+        a[0] = 0.3  # drive 30 cm forward: the chassis into the desk
+        team.handles["arx"].act(a)
+        team.advance_to(3.0)
+        assert ("arx", "table") in team.collisions(static=("table",))
+        assert ("arx", "kinova") not in team.collisions()
+        with pytest.raises(ChorusError, match="no geoms named"):
+            team.collisions(static=("door_frame",))
+    finally:
+        team.close()
+    spec = sim_spec("yam/mobile", image_hw=(32, 32))
+    robots = [RobotPlacement("a", "yam", spec, (0.0, 0.0), 0.0), RobotPlacement("b", "yam", spec, (0.1, 0.0), 0.0)]
+    world = SimWorld(scene_xml("", robots), robots)
+    try:
+        world.settle()
+        assert world.collisions() == [("a", "b")]
+    finally:
+        world.close()

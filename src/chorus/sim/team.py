@@ -71,7 +71,6 @@ class SimTeam:
         task.reset_outcome()
         self.handles = {p.name: RobotHandle(self, p) for p in self.placements}
         self._tracked_until = 0.0
-        self._robot_geoms = {p.name: self._geoms_of(p.name) for p in self.placements}
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -100,17 +99,9 @@ class SimTeam:
         self.world.close()
 
     # ------------------------------------------------------------------------------------------- views
-    def _geoms_of(self, robot: str) -> set[int]:
-        m = self.model
-        root = self.world.body_id(f"{robot}/base")
-        out = set()
-        for g in range(m.ngeom):
-            b = m.geom_bodyid[g]
-            while b not in (0, root):
-                b = m.body_parentid[b]
-            if b == root:
-                out.add(g)
-        return out
+    def collisions(self, *, static: tuple[str, ...] = (), margin: float = 0.0) -> list[tuple[str, str]]:
+        """Robots overlapping each other or a named static geom now (see ``SimWorld.collisions``)."""
+        return self.world.collisions(static=static, margin=margin)
 
     def visible(self, robot: str) -> dict[str, bool]:
         """Whether each teammate, and the task's workspace, shows in at least one of ``robot``'s cameras."""
@@ -119,7 +110,7 @@ class SimTeam:
             seg = self.world.render(f"{robot}/{c.name}", c.height, c.width, segmentation=True)
             ids, kinds = seg[..., 0], seg[..., 1]
             seen |= set(np.unique(ids[kinds == int(mujoco.mjtObj.mjOBJ_GEOM)]).tolist())
-        out = {mate: bool(seen & geoms) for mate, geoms in self._robot_geoms.items() if mate != robot}
+        out = {m: bool(seen & self.world.robot_geoms(m)) for m in self.handles if m != robot}
         out["workspace"] = bool(seen & self.task.workspace_geoms(self.world))
         return out
 

@@ -132,6 +132,7 @@ class SimWorld:
         self.targets: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
         self.lock = threading.RLock()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}  # used on the GL thread only
+        self._geoms: dict[str, set[int]] = {}
         self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-gl")
         self._steps = 0
 
@@ -234,6 +235,42 @@ class SimWorld:
             if (c.geom1 == geom_a and c.geom2 in geoms_b) or (c.geom2 == geom_a and c.geom1 in geoms_b):
                 return True
         return False
+
+    def robot_geoms(self, robot: str) -> set[int]:
+        """Every geom of a robot's body tree (chassis, mast, arm, fingers)."""
+        if robot not in self._geoms:
+            m, root = self.model, self.body_id(f"{robot}/base")
+            out = set()
+            for g in range(m.ngeom):
+                b = m.geom_bodyid[g]
+                while b not in (0, root):
+                    b = m.body_parentid[b]
+                if b == root:
+                    out.add(g)
+            self._geoms[robot] = out
+        return self._geoms[robot]
+
+    def collisions(self, *, static: tuple[str, ...] = (), margin: float = 0.0) -> list[tuple[str, str]]:
+        """Which robots overlap each other, or one of the named ``static`` geoms (a door frame, a wall),
+        right now: pairs (robot, other). Geometric (signed distances of every geom pair, arms included,
+        which do not collide physically), so scoring sees a brush that physics would not."""
+        statics = {n: self.geom_id(n) for n in static}
+        missing = [n for n, g in statics.items() if g < 0]
+        if missing:
+            raise ChorusError(f"no geoms named {missing} in this scene")
+        names = list(self.robots)
+        hits: list[tuple[str, str]] = []
+        with self.lock:
+            for i, a in enumerate(names):
+                others = [(b, self.robot_geoms(b)) for b in names[i + 1 :]] + [(n, {g}) for n, g in statics.items()]
+                for b, geoms_b in others:
+                    if any(
+                        mujoco.mj_geomDistance(self.model, self.data, ga, gb, margin + 0.05, None) < margin
+                        for ga in self.robot_geoms(a)
+                        for gb in geoms_b
+                    ):
+                        hits.append((a, b))
+        return hits
 
     def grasping(self, robot: str, geoms: set[int]) -> bool:
         """Both of the robot's fingers touch one of ``geoms``, and the gripper is commanded closed."""
