@@ -32,6 +32,14 @@ class EmbodimentError(ChorusError):
     """An embodiment spec that is unknown or inconsistent."""
 
 
+def require_new_dir(path: str | Path) -> Path:
+    """An output directory that must not hold anything yet (nothing is ever overwritten silently)."""
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise ChorusError(f"{path}: directory exists and is not empty")
+    return path
+
+
 def did_you_mean(name: str, choices: list[str] | tuple[str, ...]) -> str:
     """A ' (did you mean 'x'?)' suffix for the closest choice, or '' when nothing is close."""
     import difflib

@@ -228,15 +228,7 @@ class TeamWriter:
             if float(spec.control_hz) != int(spec.control_hz):
                 raise DataError(None, f"{spec.key}.control_hz", "LeRobot datasets need an integer rate")
             rel = f"{ROBOTS_DIR}/{name}"
-            writers[name] = LeRobotV3Writer.create(
-                root / rel,
-                fps=int(spec.control_hz),
-                state_names=spec.state_names,
-                action_names=spec.action_names,
-                cameras={c.name: (c.height, c.width) for c in spec.cameras},
-                robot_type=spec.key,
-                codec=codec,
-            )
+            writers[name] = LeRobotV3Writer.for_spec(root / rel, spec, codec)
             entries.append(
                 RobotEntry(
                     name=name,

@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chorus.console import console, table
-from chorus.errors import ChorusError
+from chorus.errors import require_new_dir
 
 
 def _fmt(n: int) -> str:
@@ -107,8 +107,7 @@ class ModelRandom:
         from chorus.models.pi05 import Pi05Model
         from chorus.models.weights import save_pretrained
 
-        if self.out.exists() and any(self.out.iterdir()):
-            raise ChorusError(f"{self.out}: directory exists and is not empty")
+        require_new_dir(self.out)
         torch.manual_seed(self.seed)
         save_pretrained(Pi05Model(get_model_config(self.config)), self.out, layout=self.layout)
         console.print(f"ok: random {self.config} checkpoint ({self.layout} layout) written to {self.out}")

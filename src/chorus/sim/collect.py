@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from chorus.data.team import TeamWriter
-from chorus.errors import ChorusError
+from chorus.errors import ChorusError, require_new_dir
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import EpisodeResult, SimTeam, run_episode, scripted_controllers
 
@@ -76,8 +76,7 @@ def collect(
         raise ChorusError("episodes must be at least 1")
     task = get_task(task_name, TaskConfig(image_hw))
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise ChorusError(f"{out}: directory exists and is not empty")
+    require_new_dir(out)
     placements = task.robots()
     roles = task.roles()
     writer = TeamWriter.create(
@@ -110,8 +109,7 @@ def _record(
         if res.score >= 1.0:
             ep = writer.start_episode()
             for name, rec in res.recordings.items():
-                for k in range(len(rec.times)):
-                    ep[name].add_frame(state=rec.states[k], action=rec.actions[k], images=rec.images[k])
+                rec.write_to(ep[name])
             writer.save_episode(ep, start_time={n: rec.times[0] for n, rec in res.recordings.items()})
             report.kept += 1
             for n, v in res.visibility.items():

@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chorus.console import console, err_console, progress, table
-from chorus.errors import ChorusError
+from chorus.errors import ChorusError, require_new_dir
 
 
 def _hw(image_size: int) -> tuple[int, int]:
@@ -56,8 +56,7 @@ class SimCollect:
         get_task(self.task)  # a bad name fails before the progress bar starts
         if self.episodes < 1:
             raise ChorusError("episodes must be at least 1")
-        if self.out.exists() and any(self.out.iterdir()):
-            raise ChorusError(f"{self.out}: directory exists and is not empty")
+        require_new_dir(self.out)
         t0 = time.perf_counter()
         with progress() as bar:
             job = bar.add_task(f"collecting {self.task}", total=self.episodes)
@@ -179,19 +178,15 @@ class SimCollectPretrain:
     image_size: int = 64
 
     def run(self) -> None:
-        from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, collect_pretrain
+        from chorus.sim.pretrain import SoloTask, collect_pretrain
 
         hw = _hw(self.image_size)
-        for e in self.embodiments:
-            if e not in EMBODIMENTS:
-                raise ChorusError(f"unknown embodiment '{e}' (pretraining covers {', '.join(EMBODIMENTS)})")
-        for f in self.tasks:
-            if f not in FAMILIES:
-                raise ChorusError(f"unknown pretraining task '{f}' (tasks: {', '.join(FAMILIES)})")
+        for e in self.embodiments:  # bad names fail before the progress bar starts
+            for f in self.tasks:
+                SoloTask(e, f)
         if self.episodes_per_task < 1:
             raise ChorusError("episodes-per-task must be at least 1")
-        if self.out.exists() and any(self.out.iterdir()):
-            raise ChorusError(f"{self.out}: directory exists and is not empty")
+        require_new_dir(self.out)
         total = len(self.embodiments) * len(self.tasks) * self.episodes_per_task
         done = {"n": 0}
         with progress() as bar:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from chorus.data.lerobot_v3 import LeRobotV3Writer
-from chorus.errors import ChorusError, did_you_mean
+from chorus.errors import ChorusError, did_you_mean, require_new_dir
 from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, table_xml
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 from chorus.sim.teleop import Operator, off, random_style
@@ -252,20 +252,12 @@ def collect_pretrain(
     out = Path(out)
     if episodes_per_task < 1:
         raise ChorusError("episodes-per-task must be at least 1")
-    if out.exists() and any(out.iterdir()):
-        raise ChorusError(f"{out}: directory exists and is not empty")
+    require_new_dir(out)
     counts: dict[str, dict[str, int]] = {}
     for e in embodiments:
         probe = SoloTask(e, families[0], TaskConfig(image_hw))
         spec = probe.robots()[0].spec
-        writer = LeRobotV3Writer.create(
-            out / e,
-            fps=int(spec.control_hz),
-            state_names=spec.state_names,
-            action_names=spec.action_names,
-            cameras={c.name: (c.height, c.width) for c in spec.cameras},
-            robot_type=spec.key,
-        )
+        writer = LeRobotV3Writer.for_spec(out / e, spec)
         for f in families:
             kept = tried = 0
             while kept < episodes_per_task and tried < 2 * episodes_per_task + 3:
@@ -277,10 +269,8 @@ def collect_pretrain(
                     team.close()
                 tried += 1
                 if res.score >= 1.0:
-                    rec = res.recordings[e]
                     buf = writer.start_episode(task.task_text)
-                    for k in range(len(rec.times)):
-                        buf.add_frame(state=rec.states[k], action=rec.actions[k], images=rec.images[k])
+                    res.recordings[e].write_to(buf)
                     writer.save_episode(buf)
                     kept += 1
                 if progress is not None:

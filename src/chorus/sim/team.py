@@ -135,6 +135,11 @@ class Recording:
     actions: list[np.ndarray] = field(default_factory=list)
     images: list[dict[str, np.ndarray]] = field(default_factory=list)
 
+    def write_to(self, buffer) -> None:  # buffer: chorus.data.lerobot_v3.EpisodeBuffer
+        """Append every recorded control step to a dataset episode."""
+        for state, action, images in zip(self.states, self.actions, self.images, strict=True):
+            buffer.add_frame(state=state, action=action, images=images)
+
 
 @dataclass
 class EpisodeResult:

@@ -7,7 +7,7 @@ import json
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -41,6 +41,9 @@ from chorus.data.lerobot_v3.layout import (
 from chorus.data.lerobot_v3.reader import LeRobotV3Dataset
 from chorus.data.video import DEFAULT_CODEC, VideoEncoder
 from chorus.errors import DataError
+
+if TYPE_CHECKING:
+    from chorus.embodiments import EmbodimentSpec
 
 
 class EpisodeBuffer:
@@ -178,6 +181,19 @@ class LeRobotV3Writer:
         root.mkdir(parents=True, exist_ok=True)
         layout.atomic_write_json(root / INFO_PATH, info)
         return cls(root, info, [], [], [], codec)
+
+    @classmethod
+    def for_spec(cls, root: str | Path, spec: EmbodimentSpec, codec: str = DEFAULT_CODEC) -> LeRobotV3Writer:
+        """A new dataset recording one embodiment: its rate, state/action names and cameras."""
+        return cls.create(
+            root,
+            fps=int(spec.control_hz),
+            state_names=spec.state_names,
+            action_names=spec.action_names,
+            cameras={c.name: (c.height, c.width) for c in spec.cameras},
+            robot_type=spec.key,
+            codec=codec,
+        )
 
     @classmethod
     def open(cls, root: str | Path, codec: str = DEFAULT_CODEC) -> LeRobotV3Writer:
