@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from chorus.data.corpus import SoloCorpus, open_source
 from chorus.data.lerobot_v3 import LeRobotV3Dataset
+from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
 from chorus.errors import ChorusError
 from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask, collect_pretrain
 from chorus.sim.tasks import TaskConfig
@@ -46,6 +48,15 @@ def test_collect_pretrain_writes_one_dataset_per_embodiment(tmp_path: Path) -> N
     assert ds.num_episodes == len(FAMILIES) and ds.fps == 30
     tasks = [ds.episode(i).task for i in range(ds.num_episodes)]
     assert any(t.startswith("open the drawer") for t in tasks) and any(t.startswith("reach the") for t in tasks)
+    # It is a corpus the trainer reads like a team: per-episode task texts in the prompts, its own stats.
+    corpus = open_source(tmp_path / "pre")
+    assert isinstance(corpus, SoloCorpus) and corpus.robot_names == ["yam"]
+    tuples = TeamTupleDataset(corpus, config=TupleConfig(horizon=4))
+    prompts = {tuples[i]["prompt"] for i in range(0, len(tuples), 7)}
+    assert all(p.startswith("<YAM> you work alone Task: ") for p in prompts)
+    assert {p.split("Task: ")[1] for p in prompts} <= set(tasks) and len(prompts) == len(FAMILIES)
+    train, val = split_source(corpus, 0.25)
+    assert sorted(train["yam"] + val["yam"]) == list(range(len(FAMILIES))) and len(val["yam"]) == 1
 
 
 def test_drawer_opens_only_when_pulled() -> None:

@@ -100,16 +100,16 @@ class DataValidate:
 
 @dataclass(frozen=True)
 class DataStats:
-    """Compute per-robot normalisation stats and write them to <team>/norm_stats.json."""
+    """Compute per-robot normalisation stats and write them to <dir>/norm_stats.json (team or corpus)."""
 
-    path: tyro.conf.Positional[Path]  # team directory
-    out: Path | None = None  # where to write; default <team>/norm_stats.json
+    path: tyro.conf.Positional[Path]  # team directory or single-robot corpus directory
+    out: Path | None = None  # where to write; default <dir>/norm_stats.json
 
     def run(self) -> None:
+        from chorus.data.corpus import open_source
         from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
-        from chorus.data.team import TeamDataset
 
-        team = TeamDataset(self.path)
+        team = open_source(self.path)
         with _progress() as bar:
             task = bar.add_task("computing norm stats", total=sum(team.num_frames(r.name) for r in team.robots))
             stats = compute_team_stats(team, progress=lambda _name, n: bar.advance(task, n))

@@ -28,7 +28,7 @@ from typing import Any
 
 from chorus.data.lerobot_v3 import INFO_PATH, STAGING_DIR, LeRobotV3Dataset, read_json
 from chorus.data.manifest import RobotEntry, TeamEpisodeEntry, TeamManifest
-from chorus.data.team import ROBOTS_DIR, TeamDataset, _check_robot
+from chorus.data.team import ROBOTS_DIR, TeamDataset, check_robot
 from chorus.embodiments import Camera, resolve_embodiment
 from chorus.errors import ChorusError, DataError
 
@@ -82,7 +82,7 @@ def create_team(spec_path: str | Path, out: str | Path, *, link: bool = False) -
             spec=spec.to_json(),
             cameras=cam_map,
         )
-        _check_robot(entry, spec, ds, spec_path)
+        check_robot(entry, spec, ds, spec_path)
         entries.append(entry)
         datasets.append(ds)
     names = [e.name for e in entries]

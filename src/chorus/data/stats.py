@@ -82,10 +82,10 @@ class RobotStats:
 
 
 def compute_team_stats(team: Any, progress: Callable[[str, int], None] | None = None) -> dict[str, RobotStats]:
-    """Stats of every robot of a :class:`~chorus.data.team.TeamDataset` over its committed episodes."""
+    """Stats of every robot of a team (or single-robot corpus) over its committed episodes."""
     out = {}
     for r in team.robots:
-        eps = [r.dataset.episode(i) for i in range(team.num_episodes)]
+        eps = [r.dataset.episode(i) for i in team.episodes_of(r.name)]
         out[r.name] = RobotStats(
             ArrayStats.compute(np.concatenate([e.state for e in eps])),
             ArrayStats.compute(np.concatenate([e.action for e in eps])),

@@ -18,6 +18,7 @@ from chorus.data.lerobot_v3 import (
     ACTION_KEY,
     INFO_PATH,
     STATE_KEY,
+    Episode,
     EpisodeBuffer,
     LeRobotV3Dataset,
     LeRobotV3Writer,
@@ -50,6 +51,7 @@ class TeamRobot:
     spec: EmbodimentSpec
     dataset: LeRobotV3Dataset
     task: str
+    task_from_episode: bool = False  # corpora: every episode carries its own task text
 
     @property
     def name(self) -> str:
@@ -67,6 +69,13 @@ class TeamRobot:
     def prompt(self) -> str:
         """c_r: identity token + role + task text, e.g. ``<YAM> You hold the book out. Task: hand it over``."""
         return team_prompt(self.identity, self.task)
+
+    def prompt_for(self, episode: Episode) -> str:
+        """c_r for one episode: the team's task text, or the episode's own (single-robot corpora)."""
+        return team_prompt(self.identity, episode.task) if self.task_from_episode else self.prompt
+
+    def task_for(self, episode: Episode) -> str:
+        return episode.task if self.task_from_episode else self.task
 
     def dataset_camera(self, camera: str) -> str:
         """The dataset's name for the spec's camera ``camera``."""
@@ -93,7 +102,7 @@ class TeamDataset:
             if not ds_root.is_dir():
                 raise DataError(ds_root, f"robots.{entry.name}.dataset", "robot dataset is missing")
             ds = LeRobotV3Dataset(ds_root, check_videos=check_videos)
-            _check_robot(entry, spec, ds, mpath)
+            check_robot(entry, spec, ds, mpath)
             if ds.num_episodes < len(self.manifest.episodes):
                 raise DataError(
                     ds_root / INFO_PATH,
@@ -125,12 +134,19 @@ class TeamDataset:
     def robot_names(self) -> list[str]:
         return [r.name for r in self.robots]
 
+    #: Episode i of every robot is one team episode (a corpus's robots are independent).
+    paired = True
+
+    def episodes_of(self, robot: str) -> list[int]:
+        """The robot's committed episodes: those the manifest lists."""
+        return list(range(self.num_episodes))
+
     def start_time(self, episode: int, robot: str) -> float:
         return self.manifest.episodes[episode].start_time[robot]
 
     def num_frames(self, robot: str) -> int:
         ds = self.robot(robot).dataset
-        return sum(ds.episode(i).length for i in range(self.num_episodes))
+        return sum(ds.episode(i).length for i in self.episodes_of(robot))
 
     def uncommitted_episodes(self) -> dict[str, int]:
         """Trailing robot episodes beyond the manifest (left by a crash between robots' saves)."""
@@ -141,7 +157,7 @@ class TeamDataset:
         }
 
 
-def _check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, mpath: Path) -> None:
+def check_robot(entry: RobotEntry, spec: EmbodimentSpec, ds: LeRobotV3Dataset, mpath: Path) -> None:
     info = ds.root / INFO_PATH
     if ds.fps != entry.fps:
         raise DataError(info, "fps", f"is {ds.fps} but the team manifest says {entry.fps} for '{entry.name}'")

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from rich.progress import Progress
 
+from chorus.data.corpus import SoloCorpus
 from chorus.data.lerobot_v3 import Episode
 from chorus.data.stats import NORM_STATS_NAME, RobotStats, compute_team_stats, load_stats
 from chorus.data.team import TeamDataset, TeamRobot
@@ -95,11 +96,11 @@ class TeamTupleDataset(torch.utils.data.Dataset):
 
     def __init__(
         self,
-        team: TeamDataset,
+        team: TeamDataset | SoloCorpus,
         stats: dict[str, RobotStats] | None = None,
         config: TupleConfig = TupleConfig(),
         *,
-        episodes: list[int] | None = None,
+        episodes: list[int] | dict[str, list[int]] | None = None,
     ) -> None:
         if config.horizon < 1:
             raise ChorusError(f"horizon must be at least 1, got {config.horizon}")
@@ -120,22 +121,43 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             RobotPipeline(r.spec, stats[r.name], slots=self.slots, image_hw=self.image_hw, norm_mode=config.norm_mode)
             for r in team.robots
         ]
-        self.episodes = list(range(team.num_episodes)) if episodes is None else list(episodes)
-        bad = [e for e in self.episodes if not 0 <= e < team.num_episodes]
-        if bad:
-            raise ChorusError(f"episodes {bad} are out of range (the team has {team.num_episodes})")
+        self.robot_episodes = self._episode_lists(episodes)
         rows, self.robot_ranges, total = [], {}, 0
         for r in team.robots:
             start = total
-            for e in self.episodes:
+            for e in self.robot_episodes[r.name]:
                 n = r.dataset.episode(e).length
                 rows.append(np.stack([np.full(n, r.index), np.full(n, e), np.arange(n)], axis=1))
                 total += n
             self.robot_ranges[r.name] = (start, total)
+        if total == 0:
+            raise ChorusError(f"{team.root}: the selected episodes hold no frames; nothing to train on")
         self._index = np.concatenate(rows).astype(np.int64)  # (N, 3): robot, episode, frame
         self._frames = EpisodeFrames(config.frame_source)
         if config.frame_source == "memory":
             self._check_budget()
+
+    def _episode_lists(self, episodes: list[int] | dict[str, list[int]] | None) -> dict[str, list[int]]:
+        """Per robot, the episodes to cut tuples from (a list applies to every robot of a team)."""
+        out = {}
+        for r in self.team.robots:
+            have = self.team.episodes_of(r.name)
+            if episodes is None:
+                chosen = have
+            elif isinstance(episodes, dict):
+                chosen = list(episodes.get(r.name, []))
+            else:
+                chosen = list(episodes)
+            bad = sorted(set(chosen) - set(have))
+            if bad:
+                raise ChorusError(f"episodes {bad} are out of range for robot '{r.name}' (it has {len(have)})")
+            out[r.name] = chosen
+        return out
+
+    @property
+    def episodes(self) -> list[int]:
+        """The team episodes used (robots of a team share them); for a corpus, the first robot's."""
+        return self.robot_episodes[self.team.robots[0].name]
 
     def __len__(self) -> int:
         return len(self._index)
@@ -176,9 +198,9 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             "episode_index": ep.index,
             "frame_index": raw["frame_index"],
             "time": float(self.team.start_time(ep.index, robot.name) + ep.timestamps[raw["frame_index"]]),
-            "prompt": robot.prompt,
+            "prompt": robot.prompt_for(ep),
             "identity": robot.identity,
-            "task": robot.task,
+            "task": robot.task_for(ep),
             "state": torch.from_numpy(out["state"]),
             "state_dim_mask": torch.from_numpy(out["state_dim_mask"]),
             "actions": torch.from_numpy(out["actions"]),
@@ -193,7 +215,7 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         total = 0
         for r in self.team.robots:
             per_frame = sum(c.height * c.width * 3 for c in r.spec.cameras)
-            total += per_frame * sum(r.dataset.episode(e).length for e in self.episodes)
+            total += per_frame * sum(r.dataset.episode(e).length for e in self.robot_episodes[r.name])
         return total
 
     def _check_budget(self) -> None:
@@ -208,12 +230,26 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         """Decode every episode's frames into memory (before DataLoader workers fork, so they share it)."""
         self._check_budget()
         self._frames.mode = "memory"
-        jobs = [(r, e, c) for r in self.team.robots for e in self.episodes for c in r.spec.cameras]
+        jobs = [(r, e, c) for r in self.team.robots for e in self.robot_episodes[r.name] for c in r.spec.cameras]
         with Progress(disable=not show_progress, transient=True) as bar:
             task = bar.add_task("decoding frames", total=len(jobs))
             for r, e, c in jobs:
                 self._frames.episode(r, r.dataset.episode(e), r.dataset_camera(c.name))
                 bar.advance(task)
+
+
+def split_source(
+    source: TeamDataset | SoloCorpus, val_fraction: float, seed: int = 0
+) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Train/validation episodes per robot: whole team episodes for a team (the same for every robot),
+    each robot's own episodes for a corpus."""
+    if source.paired:
+        train, val = split_episodes(source.num_episodes, val_fraction, seed)
+        return {r: list(train) for r in source.robot_names}, {r: list(val) for r in source.robot_names}
+    train_d, val_d = {}, {}
+    for i, r in enumerate(source.robot_names):
+        train_d[r], val_d[r] = split_episodes(len(source.episodes_of(r)), val_fraction, seed + i)
+    return train_d, val_d
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
@@ -225,4 +261,4 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int = 0) -> tup
     return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
 
 
-__all__ = ["TeamTupleDataset", "TupleConfig", "compute_team_stats", "split_episodes"]
+__all__ = ["TeamTupleDataset", "TupleConfig", "compute_team_stats", "split_episodes", "split_source"]

@@ -6,7 +6,8 @@ object shapes, colours, placements and a language instruction. A robot works alo
 rate on a desk unlike any team task's scene (no basket, book or tape; another desk colour).
 
 ``chorus sim collect-pretrain --episodes-per-task N --out DIR`` writes one LeRobot v3 dataset per
-embodiment (``DIR/<embodiment name>/``), one task text per episode.
+embodiment (``DIR/<embodiment name>/``), one task text per episode, as a single-robot corpus
+(``DIR/corpus.json``, see :mod:`chorus.data.corpus`) with its norm stats.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from chorus.data.corpus import SoloCorpus, write_corpus_manifest
 from chorus.data.lerobot_v3 import LeRobotV3Writer
+from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
 from chorus.errors import ChorusError, did_you_mean, require_new_dir
 from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, table_xml
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
@@ -254,9 +257,11 @@ def collect_pretrain(
         raise ChorusError("episodes-per-task must be at least 1")
     require_new_dir(out)
     counts: dict[str, dict[str, int]] = {}
+    entries = []
     for e in embodiments:
         probe = SoloTask(e, families[0], TaskConfig(image_hw))
         spec = probe.robots()[0].spec
+        entries.append((e, spec, probe.roles()[e]))
         writer = LeRobotV3Writer.for_spec(out / e, spec)
         for f in families:
             kept = tried = 0
@@ -278,4 +283,7 @@ def collect_pretrain(
             counts.setdefault(e, {})[f] = kept
             counts[e][f"{f}_tried"] = tried
         writer.finalize()
+    write_corpus_manifest(out, "pretrain", entries)
+    corpus = SoloCorpus(out)
+    save_stats(out / NORM_STATS_NAME, compute_team_stats(corpus))
     return counts
