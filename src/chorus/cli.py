@@ -5,6 +5,7 @@ Groups and commands:
   embodiments list | show                               registered robots
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
   sim tasks | collect | play | perturb | collect-pretrain   simulated teams (MuJoCo)
+  train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
   demo                                                  the main job, end to end
 """
 
@@ -278,6 +279,11 @@ Command = (
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     try:
+        if args[:1] == ["train"]:  # presets are a runtime registry, so this group parses on its own
+            from chorus.training.commands import main as train_main
+
+            train_main(args[1:])
+            return 0
         cmd = tyro.cli(
             Command, args=args, prog="chorus", description=__doc__, config=(tyro.conf.OmitSubcommandPrefixes,)
         )

@@ -21,15 +21,17 @@ True
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from chorus.data.stats import ArrayStats, RobotStats
 from chorus.embodiments import MAX_DIM, EmbodimentSpec
 from chorus.errors import ChorusError
+
+if TYPE_CHECKING:  # chorus.data imports this module; the stats are only read here
+    from chorus.data.stats import ArrayStats, RobotStats
 
 NormMode = Literal["quantile", "zscore"]
 #: Below this spread (half the q01..q99 range, or the std) a dimension counts as constant and is only

@@ -233,6 +233,12 @@ class Pi05Model(nn.Module):
         per = (err * mask).sum(dim=(1, 2)) / mask.sum(dim=(1, 2)).clamp(min=1)
         return per.view(b, noise_draws).mean(dim=1)
 
+    def forward(
+        self, batch: ModelBatch, *, noise: Tensor | None = None, time: Tensor | None = None, noise_draws: int = 1
+    ) -> Tensor:
+        """The training forward pass is the loss (so data-parallel wrappers see a plain ``forward``)."""
+        return self.compute_loss(batch, noise=noise, time=time, noise_draws=noise_draws)
+
     # ------------------------------------------------------------------------------------------ inference
     def encode_prefix(self, obs: Observation) -> PrefixCache:
         """Run the VLM over images + prompt once; keep every layer's keys/values for the denoising steps."""

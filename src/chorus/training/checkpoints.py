@@ -1,0 +1,413 @@
+"""Training checkpoints: everything needed to serve the policy, and to resume training exactly.
+
+::
+
+    <runs>/<preset>/<exp_name>/checkpoints/<step>/
+        COMPLETE                 written last: a directory without it is ignored (a crash mid-save)
+        train_config.json        the resolved training configuration
+        model/                   full weights: model.safetensors + config.json (full finetuning)
+        adapter/                 or the PEFT adapter (LoRA) ...
+        base/                    ... with the frozen base it adapts (hard-linked, so no extra space)
+        ema.safetensors          EMA of the trained weights (when enabled; preferred for serving)
+        norm_stats.json          per-robot normalisation stats
+        robots.json              embodiment specs, roles and prompts, image slots and size
+        tokenizer.model          PaliGemma's SentencePiece model (real π0.5 only)
+        git.json                 the code's commit
+        training_state/          optimizer.safetensors + .json, scheduler.json, rng.safetensors + .json,
+                                 trainable.safetensors (LoRA), state.json (step, tuples seen)
+
+Nothing here is a pickle: tensors are safetensors, everything else JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from chorus.data.stats import NORM_STATS_NAME, RobotStats, load_stats, save_stats
+from chorus.embodiments import EmbodimentSpec
+from chorus.errors import ChorusError
+from chorus.models.config import Pi05Config
+from chorus.training.config import TrainConfig
+
+CHECKPOINTS = "checkpoints"
+COMPLETE = "COMPLETE"
+ROBOTS_FILE = "robots.json"
+TRAIN_CONFIG = "train_config.json"
+STATE = "training_state"
+
+
+# --------------------------------------------------------------------------------------------- locating
+def run_dir(config: TrainConfig) -> Path:
+    return Path(config.runs_dir) / config.name / config.exp_name
+
+
+def list_checkpoints(run: str | Path) -> list[Path]:
+    """Complete checkpoints of a run, oldest first."""
+    root = Path(run) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    steps = [p for p in root.iterdir() if p.name.isdigit() and (p / COMPLETE).is_file()]
+    return sorted(steps, key=lambda p: int(p.name))
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory, or the newest complete checkpoint of a run directory."""
+    p = Path(path)
+    if (p / COMPLETE).is_file():
+        return p
+    if p.name == CHECKPOINTS:
+        p = p.parent
+    found = list_checkpoints(p)
+    if found:
+        return found[-1]
+    if (p / TRAIN_CONFIG).is_file():
+        raise ChorusError(f"{p}: checkpoint is incomplete (no {COMPLETE} marker; the save was interrupted)")
+    raise ChorusError(f"{p}: not a checkpoint or a run directory with checkpoints")
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    p = Path(path)
+    return (p / COMPLETE).is_file() or bool(list_checkpoints(p if p.name != CHECKPOINTS else p.parent))
+
+
+def prepare_run_dir(config: TrainConfig) -> Path:
+    """The run directory: refuse to overwrite unless asked, require a checkpoint to resume."""
+    run = run_dir(config)
+    if config.resume:
+        if not list_checkpoints(run):
+            raise ChorusError(f"{run}: nothing to resume (no complete checkpoint); drop --resume to start anew")
+        return run
+    if run.exists() and any(run.iterdir()):
+        if not config.overwrite:
+            raise ChorusError(f"{run}: run directory exists; pass --overwrite to replace it or --resume to continue")
+        shutil.rmtree(run)
+    run.mkdir(parents=True, exist_ok=True)
+    return run
+
+
+def git_commit() -> dict[str, Any]:
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=here,
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=True,
+            ).stdout.strip()
+        )
+        return {"commit": sha, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+# ------------------------------------------------------------------------------------------ robot cards
+@dataclass(frozen=True)
+class RobotCard:
+    """What serving needs to know of one robot the policy was trained on."""
+
+    name: str
+    spec: EmbodimentSpec
+    role: str
+    identity: str  # embodiment token + role
+    task: str  # the team's task text ("" for a corpus: every query brings its own)
+
+    @property
+    def prompt(self) -> str:
+        from chorus.data.team import team_prompt
+
+        return team_prompt(self.identity, self.task)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "spec": self.spec.to_json(),
+            "role": self.role,
+            "identity": self.identity,
+            "task": self.task,
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> RobotCard:
+        return cls(obj["name"], EmbodimentSpec.from_json(obj["spec"]), obj["role"], obj["identity"], obj["task"])
+
+
+@dataclass(frozen=True)
+class PolicyMeta:
+    """robots.json: the robots, and how their inputs were shaped in training."""
+
+    robots: tuple[RobotCard, ...]
+    slots: tuple[str, ...]
+    image_hw: tuple[int, int]
+    norm_mode: str
+    source: str  # "team" or "corpus"
+    team: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": "chorus.policy/v1",
+            "robots": [r.to_json() for r in self.robots],
+            "slots": list(self.slots),
+            "image_hw": list(self.image_hw),
+            "norm_mode": self.norm_mode,
+            "source": self.source,
+            "team": self.team,
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> PolicyMeta:
+        return cls(
+            tuple(RobotCard.from_json(r) for r in obj["robots"]),
+            tuple(obj["slots"]),
+            (int(obj["image_hw"][0]), int(obj["image_hw"][1])),
+            obj["norm_mode"],
+            obj["source"],
+            obj["team"],
+        )
+
+
+# --------------------------------------------------------------------------------------- tensor state
+def _flatten_optimizer(sd: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors, rest = {}, {"param_groups": sd["param_groups"], "state": {}}
+    for idx, st in sd["state"].items():
+        rest["state"][str(idx)] = {}
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"{idx}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                rest["state"][str(idx)][k] = v
+    return tensors, rest
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], rest: dict[str, Any]) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {int(i): dict(v) for i, v in rest["state"].items()}
+    for key, t in tensors.items():
+        i, k = key.split(".", 1)
+        state.setdefault(int(i), {})[k] = t
+    return {"state": state, "param_groups": rest["param_groups"]}
+
+
+def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"cuda.{i}"] = s
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002
+    tensors["numpy.keys"] = torch.from_numpy(keys.astype(np.int64))
+    py = random.getstate()
+    return tensors, {"numpy": [kind, int(pos), int(has_gauss), float(gauss)], "python": [py[0], list(py[1]), py[2]]}
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], rest: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["torch"])
+    cuda = [tensors[k] for k in sorted(k for k in tensors if k.startswith("cuda."))]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    kind, pos, has_gauss, gauss = rest["numpy"]
+    np.random.set_state((kind, tensors["numpy.keys"].numpy().astype(np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
+    v, state, g = rest["python"]
+    random.setstate((v, tuple(state), g))
+
+
+def trainable_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {n: p.detach().cpu().contiguous() for n, p in model.named_parameters() if p.requires_grad}
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------------------------- saving
+@dataclass
+class CheckpointContent:
+    """What a checkpoint holds besides the training state."""
+
+    config: TrainConfig
+    model_config: Pi05Config
+    stats: dict[str, RobotStats]
+    meta: PolicyMeta
+    tokenizer_file: Path | None = None
+    base_dir: Path | None = None  # LoRA: the run's saved base (model.safetensors + config.json)
+
+
+def save_checkpoint(
+    run: Path,
+    step: int,
+    content: CheckpointContent,
+    *,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    ema: dict[str, torch.Tensor] | None,
+    counters: dict[str, Any],
+    keep: int = 0,
+) -> Path:
+    """Write ``checkpoints/<step>/`` atomically (into a temporary directory, renamed when complete).
+
+    ``model`` is the unwrapped model (a PeftModel under LoRA)."""
+    from chorus.models.lora import save_adapter
+    from chorus.models.weights import save_pretrained
+
+    root = run / CHECKPOINTS
+    final, tmp = root / str(step), root / f".{step}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / STATE).mkdir(parents=True)
+    cfg = content.config
+    _write_json(tmp / TRAIN_CONFIG, {**cfg.to_json(), "model_config": content.model_config.to_dict()})
+    if cfg.finetune == "lora":
+        save_adapter(model, tmp / "adapter", cfg.lora)
+        if content.base_dir is None:
+            raise ChorusError("a LoRA checkpoint needs the base it adapts")
+        for f in ("model.safetensors", "config.json"):
+            _link_or_copy(content.base_dir / f, tmp / "base" / f)
+        save_file(trainable_state(model), str(tmp / STATE / "trainable.safetensors"))
+    else:
+        save_pretrained(model, tmp / "model")
+    if ema is not None:
+        save_file({k: v.contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    save_stats(tmp / NORM_STATS_NAME, content.stats)
+    _write_json(tmp / ROBOTS_FILE, content.meta.to_json())
+    if content.tokenizer_file is not None:
+        shutil.copy2(content.tokenizer_file, tmp / "tokenizer.model")
+    _write_json(tmp / "git.json", git_commit())
+    opt_t, opt_rest = _flatten_optimizer(optimizer.state_dict())
+    save_file(opt_t, str(tmp / STATE / "optimizer.safetensors"))
+    _write_json(tmp / STATE / "optimizer.json", opt_rest)
+    _write_json(tmp / STATE / "scheduler.json", scheduler.state_dict())
+    rng_t, rng_rest = _rng_state()
+    save_file(rng_t, str(tmp / STATE / "rng.safetensors"))
+    _write_json(tmp / STATE / "rng.json", rng_rest)
+    _write_json(tmp / STATE / "state.json", {"step": step, **counters})
+    (tmp / COMPLETE).write_text(f"{step}\n")
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
+    if keep > 0:
+        for old in list_checkpoints(run)[:-keep]:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+# ---------------------------------------------------------------------------------------------- loading
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise ChorusError(f"{path}: missing; the checkpoint is incomplete or corrupt")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ChorusError(f"{path}: corrupt ({e})") from None
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ChorusError(f"{path}: missing; the checkpoint is incomplete or corrupt") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ChorusError(f"{path}: corrupt ({e})") from None
+
+
+def read_train_config(ckpt: Path) -> tuple[TrainConfig, Pi05Config]:
+    obj = _load_json(ckpt / TRAIN_CONFIG)
+    mc = obj.pop("model_config", None)
+    if mc is None:
+        raise ChorusError(f"{ckpt / TRAIN_CONFIG}: no model_config")
+    return TrainConfig.from_json(obj), Pi05Config.from_dict(mc)
+
+
+def read_meta(ckpt: Path) -> tuple[PolicyMeta, dict[str, RobotStats]]:
+    try:
+        meta = PolicyMeta.from_json(_load_json(ckpt / ROBOTS_FILE))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ChorusError(f"{ckpt / ROBOTS_FILE}: malformed ({e})") from None
+    return meta, load_stats(ckpt / NORM_STATS_NAME)
+
+
+def load_training_state(
+    ckpt: Path, *, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any, finetune: str
+) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
+    """Restore trained weights, optimizer, scheduler and RNG from ``ckpt``. -> (counters, EMA or None)."""
+    from chorus.models.weights import load_pretrained
+
+    if finetune == "lora":
+        weights = _load_tensors(ckpt / STATE / "trainable.safetensors")
+    else:
+        loaded, _ = load_pretrained(ckpt / "model", strict=True)
+        weights = dict(loaded.named_parameters())
+    params = dict(model.named_parameters())
+    names = {n for n, p in params.items() if p.requires_grad} if finetune == "lora" else set(params)
+    if set(weights) != names:
+        missing, extra = sorted(names - set(weights)), sorted(set(weights) - names)
+        raise ChorusError(
+            f"{ckpt}: weights do not match this run's model (missing {missing[:2]}, unexpected {extra[:2]}); "
+            "was the preset or model changed since?"
+        )
+    with torch.no_grad():
+        for n in names:
+            params[n].copy_(weights[n])
+    opt = _unflatten_optimizer(
+        _load_tensors(ckpt / STATE / "optimizer.safetensors"), _load_json(ckpt / STATE / "optimizer.json")
+    )
+    try:
+        optimizer.load_state_dict(opt)
+        scheduler.load_state_dict(_load_json(ckpt / STATE / "scheduler.json"))
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise ChorusError(f"{ckpt}: optimizer state does not fit ({e})") from None
+    _set_rng_state(_load_tensors(ckpt / STATE / "rng.safetensors"), _load_json(ckpt / STATE / "rng.json"))
+    ema = _load_tensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").is_file() else None
+    return _load_json(ckpt / STATE / "state.json"), ema
+
+
+def load_policy_model(path: str | Path, *, device: str = "cpu", use_ema: bool = True) -> tuple[nn.Module, Path]:
+    """The trained model of a checkpoint (or a run's newest), ready to sample: adapters merged, EMA
+    weights in place when present. -> (Pi05Model in eval mode, checkpoint directory)."""
+    from chorus.models.lora import load_adapter, merge
+    from chorus.models.weights import load_pretrained
+
+    ckpt = resolve_checkpoint(path)
+    cfg, model_config = read_train_config(ckpt)
+    if cfg.finetune == "lora":
+        base, _ = load_pretrained(ckpt / "base", config=model_config, device=device)
+        try:
+            model = load_adapter(base, ckpt / "adapter")
+        except (ValueError, RuntimeError, OSError, SafetensorError) as e:
+            raise ChorusError(f"{ckpt / 'adapter'}: cannot load the adapter ({e})") from None
+    else:
+        model, _ = load_pretrained(ckpt / "model", config=model_config, device=device)
+    if use_ema and (ckpt / "ema.safetensors").is_file():
+        ema = _load_tensors(ckpt / "ema.safetensors")
+        params = dict(model.named_parameters())
+        unknown = [k for k in ema if k not in params]
+        if unknown:
+            raise ChorusError(f"{ckpt / 'ema.safetensors'}: names {unknown[:2]} are not the model's")
+        with torch.no_grad():
+            for k, v in ema.items():
+                params[k].copy_(v)
+    if cfg.finetune == "lora":
+        model = merge(model)
+    return model.eval(), ckpt

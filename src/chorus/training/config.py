@@ -1,0 +1,142 @@
+"""Training configuration: frozen dataclasses, resolved once, saved into every checkpoint as JSON.
+
+``batch_size`` is the effective batch of one optimizer step, whatever the hardware: each of the
+``world_size`` processes takes ``batch_size / (world_size * grad_accum)`` tuples per micro-step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from chorus.errors import ChorusError
+from chorus.models.lora import LoraSettings
+from chorus.transforms import NormMode
+
+Finetune = Literal["full", "lora"]
+Precision = Literal["auto", "float32", "bfloat16"]
+Strategy = Literal["ddp", "fsdp"]
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where tuples come from and how they are cut."""
+
+    path: str = ""  # a team (team.json) or single-robot corpus (corpus.json) directory
+    synthetic: bool = False  # generate a small toy team inside the run directory instead (debug)
+    image_hw: tuple[int, int] | None = None  # every camera resized to this; None: the largest camera
+    norm_mode: NormMode = "quantile"
+    weighting: Literal["uniform", "balanced"] = "uniform"  # per-tuple, or every robot equally often
+    robot_weights: dict[str, float] = field(default_factory=dict)  # multiply a robot's tuples (Kinova x2)
+    val_fraction: float = 0.1  # whole episodes held out for the per-robot validation loss
+    frame_source: Literal["video", "memory"] = "memory"  # decode every episode once, or per tuple
+    num_workers: int = 2  # DataLoader worker processes
+    augment_shift: int = 0  # random-shift image augmentation, in pixels (0: off)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warmup and cosine decay (the paper's Appendix A table by default)."""
+
+    peak_lr: float = 2.5e-5
+    warmup_steps: int = 1000
+    decay_steps: int = 30_000
+    decay_lr: float = 2.5e-6
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    clip_grad_norm: float = 1.0  # 0: no clipping
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Presets fill this in; the command line overrides any field by its dotted name."""
+
+    name: str = ""  # the preset's name (runs go to <runs_dir>/<name>/<exp_name>)
+    exp_name: str = ""  # this run's name
+    model: str = "pi05_tiny"  # a registered model config (`chorus model configs`)
+    init: str | None = None  # start from: a checkpoint or run directory, or pretrained weights; None: random
+    finetune: Finetune = "lora"  # LoRA adapters on a frozen base, or every weight
+    lora: LoraSettings = field(default_factory=LoraSettings)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    batch_size: int = 64  # effective tuples per optimizer step (all processes, all accumulation steps)
+    grad_accum: int = 1  # micro-steps per optimizer step
+    num_steps: int = 20_000
+    noise_draws: int = 1  # flow-matching (noise, time) draws per tuple, reusing one prefix encoding
+    precision: Precision = "auto"  # auto: bf16 autocast on GPUs that support it, float32 on a CPU
+    ema_decay: float | None = None  # keep an exponential moving average of the trained weights
+    seed: int = 0
+    device: str = "auto"  # auto: cuda when available, else cpu
+    strategy: Strategy = "ddp"  # under torchrun: data parallel, or sharded (full finetuning only)
+    log_every: int = 10
+    save_every: int = 1000
+    keep_checkpoints: int = 3  # keep the newest k checkpoints (0: all)
+    val_every: int = 500  # 0: no validation
+    val_batches: int = 2  # fixed validation batches per robot
+    runs_dir: str = "runs"
+    wandb: bool = False  # also log to Weights & Biases (needs the wandb package)
+    overwrite: bool = False  # replace an existing run directory
+    resume: bool = False  # continue from the run directory's last checkpoint
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": "chorus.train/v1", **dataclasses.asdict(self)}
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), indent=2)
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> TrainConfig:
+        d = {k: v for k, v in obj.items() if k != "format"}
+        try:
+            d["lora"] = LoraSettings(**d.get("lora", {}))
+            data = dict(d.get("data", {}))
+            if data.get("image_hw") is not None:
+                data["image_hw"] = tuple(data["image_hw"])
+            d["data"] = DataConfig(**data)
+            d["optim"] = OptimConfig(**d.get("optim", {}))
+            return cls(**d)
+        except TypeError as e:
+            raise ChorusError(f"malformed training config: {e}") from None
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def micro_batch(config: TrainConfig, world_size: int) -> int:
+    """Tuples one process takes per micro-step; the effective batch must split evenly."""
+    parts = world_size * config.grad_accum
+    if config.batch_size < 1 or config.grad_accum < 1:
+        raise ChorusError("batch_size and grad_accum must be at least 1")
+    if config.batch_size % parts:
+        raise ChorusError(
+            f"batch_size {config.batch_size} does not split over {world_size} process(es) x "
+            f"{config.grad_accum} accumulation step(s); choose a multiple of {parts}"
+        )
+    return config.batch_size // parts
+
+
+def check_config(config: TrainConfig) -> None:
+    """Problems a user can fix on the command line, as one-line errors."""
+    if not config.exp_name:
+        raise ChorusError("give the run a name: --exp-name NAME")
+    if "/" in config.exp_name or config.exp_name.startswith("."):
+        raise ChorusError(f"--exp-name must be a plain name, got '{config.exp_name}'")
+    if config.num_steps < 1:
+        raise ChorusError("num_steps must be at least 1")
+    if config.noise_draws < 1:
+        raise ChorusError("noise_draws must be at least 1")
+    if not config.data.synthetic and not config.data.path:
+        raise ChorusError("no training data: set --data.path to a team or corpus directory")
+    if not 0.0 <= config.data.val_fraction < 1.0:
+        raise ChorusError("data.val_fraction must be in [0, 1)")
+    if config.ema_decay is not None and not 0.0 < config.ema_decay < 1.0:
+        raise ChorusError("ema_decay must be in (0, 1)")
+    if config.overwrite and config.resume:
+        raise ChorusError("--overwrite and --resume exclude each other")
+    if config.strategy == "fsdp" and config.finetune == "lora":
+        raise ChorusError("strategy fsdp shards full finetuning; LoRA runs use ddp (the adapters are small)")
+    micro_batch(config, 1)

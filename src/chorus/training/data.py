@@ -1,0 +1,164 @@
+"""The training data stream: tuples from a team or corpus, a per-step robot-sampled batch, augmentation.
+
+The stream is a pure function of (seed, step): step s draws ``batch_size`` tuple indices from a
+generator seeded with (seed, s); process r of a data-parallel world takes its slice, and each
+accumulation micro-step a slice of that. Noise, flow times and augmentation shifts come from the same
+kind of per-step generator. So 4 steps = 2 steps + resume + 2 steps exactly, and a world of 2
+processes sees the same effective batch as one process accumulating 2 micro-steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Sampler
+
+from chorus.console import err_console
+from chorus.data.corpus import TupleSource, open_source
+from chorus.data.sampler import ForkSafeDataLoader, RobotSampler
+from chorus.data.stats import NORM_STATS_NAME, RobotStats, compute_team_stats, load_stats, save_stats
+from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
+from chorus.errors import ChorusError
+from chorus.training.config import TrainConfig
+
+
+def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
+    """An independent generator per (seed, step, stream): 0 data, 1 noise/time, 2 augmentation, 3 validation."""
+    return torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, stream]).generate_state(1)[0]))
+
+
+@dataclass(frozen=True)
+class Slice:
+    """Which part of a step's global batch one process and micro-step handle."""
+
+    rank: int
+    world_size: int
+    grad_accum: int
+    micro: int  # tuples per micro-step per process
+
+    def bounds(self, k: int) -> tuple[int, int]:
+        """Global positions of micro-step ``k`` of this rank: ranks take contiguous blocks."""
+        start = (self.rank * self.grad_accum + k) * self.micro
+        return start, start + self.micro
+
+
+class StepBatchSampler(Sampler[list[int]]):
+    """Yields this process's micro-batches of tuple indices for steps ``start .. num_steps - 1``."""
+
+    def __init__(self, sampler: RobotSampler, sl: Slice, *, batch_size: int, start: int, num_steps: int) -> None:
+        self.sampler, self.sl, self.batch_size = sampler, sl, batch_size
+        self.start, self.num_steps = start, num_steps
+
+    def indices(self, step: int) -> np.ndarray:
+        """The global batch of ``step`` (every process computes the same)."""
+        self.sampler.set_epoch(step)
+        return self.sampler.draw(self.batch_size)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start, self.num_steps):
+            idx = self.indices(step)
+            for k in range(self.sl.grad_accum):
+                a, b = self.sl.bounds(k)
+                yield idx[a:b].tolist()
+
+    def __len__(self) -> int:
+        return (self.num_steps - self.start) * self.sl.grad_accum
+
+
+@dataclass
+class TrainData:
+    source: TupleSource
+    stats: dict[str, RobotStats]
+    train: TeamTupleDataset
+    val: TeamTupleDataset | None
+    sampler: RobotSampler
+
+
+def training_root(config: TrainConfig, run: Path, *, is_main: bool) -> Path:
+    """The configured team/corpus directory, or (debug) a toy team generated once into the run directory
+    by the main process (others wait at a barrier before opening it)."""
+    if config.data.synthetic:
+        from chorus.data.synthetic import write_synthetic_team
+
+        root = run / "synthetic_team"
+        if is_main and not (root / "team.json").is_file():
+            hw = config.data.image_hw or (32, 32)
+            write_synthetic_team(root, episodes=4, seconds=2.0, image_size=max(hw), seed=config.seed)
+            save_stats(root / NORM_STATS_NAME, compute_team_stats(open_source(root)))
+        return root
+    path = Path(config.data.path)
+    if not path.exists():
+        hint = (
+            "`chorus sim collect-pretrain --out DIR`"
+            if "pretrain" in config.name
+            else "`chorus sim collect TASK --out DIR` (or `chorus data team-create`)"
+        )
+        raise ChorusError(f"{path}: training data not found; record it with {hint} and pass --data.path DIR")
+    return path
+
+
+def build_data(config: TrainConfig, root: Path, horizon: int, *, rank: int, world_size: int) -> TrainData:
+    source = open_source(root)
+    stats_path = Path(root) / NORM_STATS_NAME
+    if not stats_path.is_file():
+        raise ChorusError(f"{root}: norm stats are missing; compute them with `chorus data stats {root}`")
+    stats = load_stats(stats_path)
+    d = config.data
+    tcfg = TupleConfig(horizon=horizon, image_hw=d.image_hw, norm_mode=d.norm_mode, frame_source=d.frame_source)
+    train_eps, val_eps = split_source(source, d.val_fraction, config.seed)
+    train = TeamTupleDataset(source, stats, tcfg, episodes=train_eps)
+    has_val = any(val_eps.values())
+    val = TeamTupleDataset(source, stats, tcfg, episodes=val_eps) if has_val and config.val_every > 0 else None
+    weighting = dict(d.robot_weights) if d.robot_weights else d.weighting
+    if d.robot_weights and d.weighting == "balanced":
+        raise ChorusError("data.robot_weights multiply per-tuple weights; use them with weighting 'uniform'")
+    sampler = RobotSampler(train, weighting, seed=config.seed, rank=0, world_size=1)  # one global stream
+    return TrainData(source, stats, train, val, sampler)
+
+
+def make_loader(data: TrainData, config: TrainConfig, sl: Slice, start: int) -> DataLoader:
+    batches = StepBatchSampler(data.sampler, sl, batch_size=config.batch_size, start=start, num_steps=config.num_steps)
+    workers = config.data.num_workers
+    if workers > 0 and config.data.frame_source == "memory":
+        data.train.preload(show_progress=sl.rank == 0)  # decoded once here; forked workers share it
+    return ForkSafeDataLoader(
+        data.train,
+        batch_sampler=batches,
+        num_workers=workers,
+        persistent_workers=False,
+        prefetch_factor=4 if workers > 0 else None,
+    )
+
+
+def random_shift(images: dict[str, Tensor], pad: int, offsets: Tensor) -> dict[str, Tensor]:
+    """DrQ-style augmentation: pad each (B, H, W, 3) uint8 image by ``pad`` (edge pixels repeated) and
+    crop back at ``offsets`` (B, slots, 2) in [0, 2·pad], slots in sorted order."""
+    if pad <= 0:
+        return images
+    out = {}
+    for j, slot in enumerate(sorted(images)):
+        img = images[slot]
+        _, h, w, _ = img.shape
+        x = torch.nn.functional.pad(img.permute(0, 3, 1, 2).float(), (pad, pad, pad, pad), mode="replicate")
+        crops = [x[i, :, oy : oy + h, ox : ox + w] for i, (oy, ox) in enumerate(offsets[:, j].tolist())]
+        out[slot] = torch.stack(crops).permute(0, 2, 3, 1).round().to(torch.uint8)
+    return out
+
+
+def describe(data: TrainData) -> list[tuple[str, str, int, int, float]]:
+    """Per robot: name, embodiment, train tuples, val tuples, share of batches."""
+    counts = data.train.robot_counts()
+    val = data.val.robot_counts() if data.val is not None else {}
+    shares = data.sampler.shares()
+    return [(r.name, r.spec.key, counts[r.name], val.get(r.name, 0), shares[r.name]) for r in data.source.robots]
+
+
+def warn_unused_robots(data: TrainData) -> None:
+    for name, share in data.sampler.shares().items():
+        if share == 0:
+            err_console.print(f"note: robot '{name}' has sampling weight 0; its tuples are never drawn")

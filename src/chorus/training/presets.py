@@ -1,0 +1,145 @@
+"""Named training presets: ``chorus train PRESET --exp-name NAME [--dotted.overrides ...]``.
+
+Register your own without touching the library, in a module of yours::
+
+    from chorus.training import TrainConfig, register_preset
+    register_preset("my_team", TrainConfig(model="pi05_tiny", init="assets/pi05_tiny_base",
+                                           data=DataConfig(path="data/my_team")), "my two arms")
+
+and run it with ``CHORUS_PLUGINS=my_module chorus train my_team --exp-name first`` (or call
+``chorus.training.commands.main([...])`` from your own script).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+
+from chorus.errors import ChorusError, did_you_mean
+from chorus.models.lora import LoraSettings
+from chorus.training.config import DataConfig, OptimConfig, TrainConfig
+
+#: Where the tiny pretrained base lives (a checkpoint directory written by the `pretrain_tiny` preset).
+TINY_BASE = "assets/pi05_tiny_base"
+#: Where the real π0.5 base goes (openpi's or LeRobot's PyTorch export with paligemma_tokenizer.model).
+PI05_BASE = "checkpoints/pi05_base"
+#: The team tasks of the simulation benchmark, with the paper's per-robot sampling weights: uniform
+#: over tuples for two robots whose rates differ by at most 2x. The three-robot team (when its task is
+#: registered) takes ``{"kinova": 2.0}``: the two YAMs generate ~4x the Kinova's tuples (§3.2).
+TEAM_TASKS: dict[str, dict[str, float]] = {"basket_lift": {}, "handover": {}, "tape_measure": {}}
+THREE_ROBOT_WEIGHTS = {"kinova": 2.0}
+
+_PRESETS: dict[str, tuple[TrainConfig, str]] = {}
+
+
+def register_preset(name: str, config: TrainConfig, description: str = "") -> None:
+    """Add a named preset; names are unique."""
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise ChorusError(f"preset names are letters, digits, '_' and '-', got '{name}'")
+    if name in _PRESETS:
+        raise ChorusError(f"training preset '{name}' is already registered")
+    _PRESETS[name] = (dataclasses.replace(config, name=name), description)
+
+
+def get_preset(name: str) -> TrainConfig:
+    load_plugins()
+    if name not in _PRESETS:
+        raise ChorusError(f"unknown training preset '{name}'{did_you_mean(name, _PRESETS)}")
+    return _PRESETS[name][0]
+
+
+def list_presets() -> dict[str, tuple[TrainConfig, str]]:
+    load_plugins()
+    return dict(sorted(_PRESETS.items()))
+
+
+_LOADED: set[str] = set()
+
+
+def load_plugins() -> None:
+    """Import the modules named in ``CHORUS_PLUGINS`` (comma-separated) so their presets register."""
+    for mod in filter(None, (m.strip() for m in os.environ.get("CHORUS_PLUGINS", "").split(","))):
+        if mod in _LOADED:
+            continue
+        try:
+            importlib.import_module(mod)
+        except ImportError as e:
+            raise ChorusError(f"CHORUS_PLUGINS names '{mod}', which cannot be imported ({e})") from None
+        _LOADED.add(mod)
+
+
+# ------------------------------------------------------------------------------------------- the presets
+register_preset(
+    "debug",
+    TrainConfig(
+        model="pi05_dummy",
+        finetune="full",
+        data=DataConfig(synthetic=True, image_hw=(32, 32), num_workers=0, val_fraction=0.25),
+        optim=OptimConfig(peak_lr=1e-3, warmup_steps=1, decay_steps=8, decay_lr=1e-4),
+        batch_size=4,
+        num_steps=4,
+        log_every=1,
+        save_every=2,
+        val_every=2,
+        val_batches=1,
+    ),
+    "a few steps of the dummy model on a small generated team (tests, smoke checks)",
+)
+
+# The stand-in for π0.5's pretraining: the tiny backbone from scratch on every embodiment's solo skills.
+register_preset(
+    "pretrain_tiny",
+    TrainConfig(
+        model="pi05_tiny",
+        finetune="full",
+        data=DataConfig(path="outputs/data/pretrain", weighting="balanced", augment_shift=4, val_fraction=0.05),
+        optim=OptimConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=1e-4, weight_decay=1e-4),
+        batch_size=32,
+        num_steps=4000,
+        noise_draws=4,
+        save_every=500,
+        val_every=250,
+        log_every=20,
+    ),
+    "pi05_tiny from scratch on the single-robot corpus (`chorus sim collect-pretrain`)",
+)
+
+_TINY_FINETUNE = TrainConfig(
+    model="pi05_tiny",
+    init=TINY_BASE,
+    finetune="lora",
+    lora=LoraSettings(),
+    optim=OptimConfig(peak_lr=5e-4, warmup_steps=100, decay_steps=2000, decay_lr=5e-5, weight_decay=1e-10),
+    batch_size=32,
+    num_steps=2000,
+    noise_draws=4,
+    save_every=500,
+    val_every=250,
+    log_every=20,
+)
+_PI05_FINETUNE = TrainConfig(
+    model="pi05",
+    init=PI05_BASE,
+    finetune="lora",
+    lora=LoraSettings(vlm_rank=16, vlm_alpha=16.0, expert_rank=32, expert_alpha=32.0),
+    optim=OptimConfig(),  # AdamW b1 0.9, b2 0.95, wd 1e-10, clip 1, warmup 1000 -> 2.5e-5, cosine to 2.5e-6 / 30k
+    batch_size=64,
+    num_steps=20_000,
+    precision="auto",
+    save_every=1000,
+    val_every=1000,
+    log_every=50,
+)
+for _task, _weights in TEAM_TASKS.items():
+    _data = DataConfig(path=f"outputs/data/{_task}", robot_weights=dict(_weights), augment_shift=4)
+    register_preset(
+        _task,
+        dataclasses.replace(_TINY_FINETUNE, data=_data),
+        f"LoRA on the pretrained tiny base, {_task} team (`chorus sim collect {_task}`)",
+    )
+    register_preset(
+        f"pi05_{_task}",
+        dataclasses.replace(_PI05_FINETUNE, data=dataclasses.replace(_data, augment_shift=0, num_workers=4)),
+        f"the paper's recipe on π0.5 (GPU), {_task} team",
+    )

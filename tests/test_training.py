@@ -1,0 +1,273 @@
+"""Training: presets and overrides, the loop, checkpoints that serve alone and resume bit for bit,
+data-parallel runs in two processes, and one-line errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from chorus.cli import main
+from chorus.data.synthetic import write_synthetic_team
+from chorus.errors import ChorusError
+from chorus.training import checkpoints as ck
+from chorus.training.commands import parse
+from chorus.training.config import OptimConfig, TrainConfig
+from chorus.training.data import Slice, StepBatchSampler
+from chorus.training.presets import get_preset, list_presets, register_preset
+from chorus.training.schedule import warmup_cosine
+from chorus.training.trainer import train
+
+
+def run(capsys, *args) -> tuple[int, str, str]:
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def debug(tmp_path: Path, name: str = "run", **changes) -> TrainConfig:
+    return get_preset("debug").replace(exp_name=name, runs_dir=str(tmp_path / "runs"), **changes)
+
+
+def trained_state(run: Path, step: int) -> dict[str, torch.Tensor]:
+    """Everything that must agree between two runs: weights, optimizer moments, EMA."""
+    d = run / "checkpoints" / str(step)
+    out = {f"opt.{k}": v for k, v in load_file(d / "training_state/optimizer.safetensors").items()}
+    if (d / "model").is_dir():
+        out |= {f"w.{k}": v for k, v in load_file(d / "model/model.safetensors").items()}
+    else:
+        out |= {f"w.{k}": v for k, v in load_file(d / "training_state/trainable.safetensors").items()}
+    if (d / "ema.safetensors").is_file():
+        out |= {f"ema.{k}": v for k, v in load_file(d / "ema.safetensors").items()}
+    return out
+
+
+# ------------------------------------------------------------------------------------ presets and CLI
+def test_paper_presets_carry_the_appendix_table() -> None:
+    presets = list_presets()
+    for task in ("basket_lift", "handover", "tape_measure"):
+        assert task in presets and f"pi05_{task}" in presets
+        c = get_preset(f"pi05_{task}")
+        o = c.optim
+        assert (c.model, c.finetune, c.batch_size, c.num_steps) == ("pi05", "lora", 64, 20_000)
+        assert (o.peak_lr, o.decay_lr, o.warmup_steps, o.decay_steps) == (2.5e-5, 2.5e-6, 1000, 30_000)
+        assert (o.b1, o.b2, o.weight_decay, o.clip_grad_norm) == (0.9, 0.95, 1e-10, 1.0)
+        assert (c.lora.vlm_rank, c.lora.expert_rank) == (16, 32)
+        assert c.data.weighting == "uniform" and not c.data.robot_weights
+    from chorus.models.config import get_model_config
+
+    assert get_model_config("pi05").action_horizon == 50  # the paper's training chunk size
+
+
+def test_schedule_matches_the_paper_shape() -> None:
+    lr = warmup_cosine(peak=2.5e-5, warmup=1000, decay_steps=30_000, floor=2.5e-6)
+    assert lr(0) == pytest.approx(2.5e-5 / 1001)
+    assert lr(1000) == pytest.approx(2.5e-5)
+    assert lr(15_500) == pytest.approx((2.5e-5 + 2.5e-6) / 2)  # cosine half-way
+    assert lr(20_000) > lr(30_000) == pytest.approx(2.5e-6)
+    assert all(lr(s) >= lr(s + 500) for s in range(1000, 30_000, 500))
+
+
+def test_overrides_by_dotted_name_and_typos() -> None:
+    c = parse(["basket_lift", "--exp-name", "a", "--optim.peak-lr", "3e-4", "--data.robot-weights", "kinova", "2"])
+    assert c.optim.peak_lr == 3e-4 and c.data.robot_weights == {"kinova": 2.0} and c.name == "basket_lift"
+    assert get_preset("basket_lift").optim.peak_lr != 3e-4  # presets are frozen, overrides make copies
+    with pytest.raises(ChorusError, match="did you mean 'pretrain_tiny'"):
+        parse(["pretrain_tiyn", "--exp-name", "a"])
+
+
+def test_user_presets_register_from_a_plugin_module(tmp_path: Path, monkeypatch, capsys) -> None:
+    (tmp_path / "my_presets.py").write_text(
+        "from chorus.training import register_preset, get_preset\n"
+        "register_preset('my_team', get_preset('debug').replace(num_steps=1), 'mine')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("CHORUS_PLUGINS", "my_presets")
+    code, out, _ = run(capsys, "train", "--list")
+    assert code == 0 and "my_team" in out
+    with pytest.raises(ChorusError, match="already registered"):
+        register_preset("my_team", TrainConfig())
+    code, out, err = run(capsys, "train", "my_team", "--exp-name", "x", "--runs-dir", tmp_path / "runs")
+    assert code == 0, err
+    assert ck.list_checkpoints(tmp_path / "runs" / "my_team" / "x")[-1].name == "1"
+
+
+# ---------------------------------------------------------------------------------------- the loop
+def test_debug_trains_two_steps_from_the_command_line(tmp_path: Path, capsys) -> None:
+    code, _, err = run(
+        capsys, "train", "debug", "--exp-name", "smoke", "--runs-dir", tmp_path / "runs", "--num-steps", "2"
+    )
+    assert code == 0, err
+    r = tmp_path / "runs" / "debug" / "smoke"
+    ckpt = ck.resolve_checkpoint(r)
+    assert ckpt.name == "2"
+    for f in ("train_config.json", "model/model.safetensors", "norm_stats.json", "robots.json", "git.json"):
+        assert (ckpt / f).is_file(), f
+    rows = [json.loads(x) for x in (r / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows if "train/loss" in x] == [1, 2]
+    assert {"val/kinova", "val/yam"} <= {k for x in rows for k in x}  # per-robot validation loss
+    assert (r / "loss_curve.png").stat().st_size > 1000 and any((r / "tensorboard").iterdir())
+    # The same directory again is refused; --overwrite replaces it.
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "smoke", "--runs-dir", tmp_path / "runs")
+    assert code == 2 and "--overwrite" in err and "Traceback" not in err
+
+
+def test_loss_falls_when_training_longer(tmp_path: Path) -> None:
+    optim = OptimConfig(peak_lr=2e-3, warmup_steps=5, decay_steps=60, decay_lr=2e-4)
+    cfg = debug(tmp_path, num_steps=60, val_every=0, save_every=60, batch_size=8, optim=optim)
+    res = train(cfg, show_progress=False)
+    rows = [json.loads(x) for x in (res.run / "metrics.jsonl").read_text().splitlines()]
+    losses = [x["train/loss"] for x in rows]
+    assert np.mean(losses[-10:]) < 0.75 * np.mean(losses[:5])  # ~1.44 -> ~0.88 measured
+
+
+def test_checkpoint_alone_serves(tmp_path: Path) -> None:
+    res = train(debug(tmp_path, num_steps=2, ema_decay=0.9), show_progress=False)
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(res.checkpoint, moved)
+    shutil.rmtree(res.run)  # nothing of the run but the copied checkpoint remains
+    model, ckpt = ck.load_policy_model(moved)
+    meta, stats = ck.read_meta(ckpt)
+    assert [r.name for r in meta.robots] == ["kinova", "yam"] and set(stats) == {"kinova", "yam"}
+    ema = load_file(moved / "ema.safetensors")
+    k = next(iter(ema))
+    assert torch.equal(dict(model.named_parameters())[k], ema[k])  # serving prefers the EMA weights
+    from chorus.models.inputs import ModelInputs
+    from chorus.models.pi05.model import Observation
+
+    obs = Observation.fake(model.config, batch_size=2, slots=meta.slots)
+    a = model.sample_actions(obs, noise=torch.zeros(2, model.config.action_horizon, 32))
+    assert a.shape == (2, model.config.action_horizon, 32) and torch.isfinite(a).all()
+    assert ModelInputs(model.config).config == model.config
+
+
+@pytest.mark.parametrize("finetune", ["full", "lora"])
+def test_resume_is_bit_exact(tmp_path: Path, finetune: str) -> None:
+    kw = {"finetune": finetune, "ema_decay": 0.8, "save_every": 2, "val_every": 2}
+    kw["data"] = get_preset("debug").data.__class__(**{**get_preset("debug").data.__dict__, "augment_shift": 2})
+    straight = train(debug(tmp_path, "straight", num_steps=4, **kw), show_progress=False)
+    train(debug(tmp_path, "resumed", num_steps=2, **kw), show_progress=False)
+    resumed = train(debug(tmp_path, "resumed", num_steps=4, resume=True, **kw), show_progress=False)
+    a, b = trained_state(straight.run, 4), trained_state(resumed.run, 4)
+    assert a.keys() == b.keys() and len(a) > 10
+    diff = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not diff, diff[:3]
+    assert trained_state(straight.run, 2).keys() == a.keys()
+    assert not all(torch.equal(trained_state(straight.run, 2)[k], a[k]) for k in a)  # steps 3-4 did change them
+
+
+def test_lora_finetune_from_a_pretrained_checkpoint_keeps_the_base_frozen(tmp_path: Path) -> None:
+    base = train(debug(tmp_path, "base", num_steps=2), show_progress=False)
+    team = write_synthetic_team(tmp_path / "team2", episodes=3, seconds=1.5, image_size=32, seed=5)
+    assert run_stats(team) == 0
+    cfg = debug(tmp_path, "ft", num_steps=3, finetune="lora", init=str(base.run), save_every=3)
+    cfg = cfg.replace(data=cfg.data.__class__(path=str(team), image_hw=(32, 32), num_workers=0, val_fraction=0.34))
+    res = train(cfg, show_progress=False)
+    ckpt = res.checkpoint
+    base_w = load_file(base.checkpoint / "model/model.safetensors")
+    saved_base = load_file(ckpt / "base/model.safetensors")
+    assert base_w.keys() == saved_base.keys() and all(torch.equal(base_w[k], saved_base[k]) for k in base_w)
+    assert (ckpt / "adapter/adapter_model.safetensors").is_file()
+    assert (ckpt / "base/model.safetensors").stat().st_nlink >= 2  # hard-linked to the run's base copy
+    merged, _ = ck.load_policy_model(ckpt)
+    # Adapters moved the weights away from the base...
+    w = dict(merged.named_parameters())
+    assert not torch.equal(w["expert.layers.0.mlp.down_proj.weight"], base_w["expert.layers.0.mlp.down_proj.weight"])
+    # ... and weights without adapters (norms, embeddings) stayed exactly the base's.
+    assert torch.equal(w["vlm.embed_tokens.weight"], base_w["vlm.embed_tokens.weight"])
+
+
+def run_stats(team: Path) -> int:
+    return main(["data", "stats", str(team)])
+
+
+# ------------------------------------------------------------------------------------ the data stream
+def test_world_of_two_sees_the_batch_of_one_accumulating_two(toy_team: Path) -> None:
+    from chorus.data.sampler import RobotSampler
+    from chorus.data.team import TeamDataset
+    from chorus.data.tuples import TeamTupleDataset, TupleConfig, compute_team_stats
+
+    team = TeamDataset(toy_team)
+    ds = TeamTupleDataset(team, compute_team_stats(team), TupleConfig(horizon=4, image_hw=(16, 16)))
+
+    def stream(world: int, accum: int) -> list[list[int]]:
+        out = []
+        for rank in range(world):
+            sl = Slice(rank, world, accum, 8 // (world * accum))
+            s = StepBatchSampler(RobotSampler(ds, seed=3), sl, batch_size=8, start=1, num_steps=3)
+            out.append(list(s))
+        return out
+
+    (single,) = stream(1, 2)
+    r0, r1 = stream(2, 1)
+    assert [single[0], single[1]] == [r0[0], r1[0]] and [single[2], single[3]] == [r0[1], r1[1]]
+    assert stream(1, 1)[0][0] == single[0] + single[1]  # the whole step-1 batch in one micro-batch
+
+
+def test_two_process_ddp_matches_one_process_accumulating(tmp_path: Path) -> None:
+    """torchrun, two gloo processes with 2 tuples each == one process accumulating two micro-batches of 2."""
+    common = ["--runs-dir", str(tmp_path / "runs"), "--num-steps", "3", "--batch-size", "4", "--save-every", "3"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    ddp = subprocess.run(
+        [*torchrun, "-m", "chorus.cli", "train", "debug", "--exp-name", "ddp", *common],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    assert main(["train", "debug", "--exp-name", "acc", "--grad-accum", "2", *common]) == 0
+    a = trained_state(tmp_path / "runs/debug/ddp", 3)
+    b = trained_state(tmp_path / "runs/debug/acc", 3)
+    assert a.keys() == b.keys()
+    worst = max(float((a[k] - b[k]).abs().max()) for k in a)
+    assert worst < 1e-5, worst
+    rows = (tmp_path / "runs/debug/ddp/metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in rows if "train/loss" in x] == [1, 2, 3]  # rank 0 alone logs
+
+
+# ------------------------------------------------------------------------------------------ bad input
+def test_bad_input_is_one_line(tmp_path: Path, capsys, toy_team: Path) -> None:
+    runs = tmp_path / "runs"
+    (toy_team / "norm_stats.json").unlink(missing_ok=True)
+    code, _, err = run(capsys, "train", "basket_lift", "--exp-name", "a", "--runs-dir", runs, "--init", "None",
+                       "--data.path", toy_team)  # fmt: skip
+    assert code == 2 and "chorus data stats" in err and "Traceback" not in err
+    assert run_stats(toy_team) == 0
+    capsys.readouterr()
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "b", "--runs-dir", runs, "--data.no-synthetic",
+                       "--data.path", toy_team, "--data.robot-weights", "ur5", "2")  # fmt: skip
+    assert code == 2 and "unknown robot(s) ['ur5']" in err
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "c", "--runs-dir", runs, "--data.no-synthetic",
+                       "--data.path", tmp_path / "nothing")  # fmt: skip
+    assert code == 2 and "not found" in err
+    code, _, err = run(capsys, "train", "basket_lift", "--exp-name", "d", "--runs-dir", runs,
+                       "--data.path", toy_team, "--init", tmp_path / "no_base")  # fmt: skip
+    assert code == 2 and "pretrain_tiny" in err
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "e", "--runs-dir", runs, "--batch-size", "5",
+                       "--grad-accum", "2")  # fmt: skip
+    assert code == 2 and "does not split" in err
+    code, _, err = run(capsys, "train", "debug", "--runs-dir", runs)
+    assert code == 2 and "--exp-name" in err
+
+
+def test_corrupt_checkpoint_on_resume_is_one_line(tmp_path: Path, capsys) -> None:
+    res = train(debug(tmp_path, "x", num_steps=2), show_progress=False)
+    opt = res.checkpoint / "training_state" / "optimizer.safetensors"
+    opt.write_bytes(opt.read_bytes()[:100])
+    args = ["train", "debug", "--exp-name", "x", "--runs-dir", tmp_path / "runs", "--num-steps", "4", "--resume"]
+    code, _, err = run(capsys, *args)
+    assert code == 2 and "optimizer.safetensors" in err and "corrupt" in err and "Traceback" not in err
+    (res.checkpoint / "COMPLETE").unlink()  # an interrupted save is not a checkpoint
+    code, _, err = run(capsys, *args)
+    assert code == 2 and "nothing to resume" in err
