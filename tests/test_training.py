@@ -213,7 +213,8 @@ def test_world_of_two_sees_the_batch_of_one_accumulating_two(toy_team: Path) -> 
 
 
 def test_two_process_ddp_matches_one_process_accumulating(tmp_path: Path) -> None:
-    """torchrun, two gloo processes with 2 tuples each == one process accumulating two micro-batches of 2."""
+    """torchrun, two gloo processes with 2 tuples each == one process accumulating two micro-batches of 2,
+    for DDP and for FSDP with a resume in between."""
     common = ["--runs-dir", str(tmp_path / "runs"), "--num-steps", "3", "--batch-size", "4", "--save-every", "3"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
@@ -234,6 +235,15 @@ def test_two_process_ddp_matches_one_process_accumulating(tmp_path: Path) -> Non
     assert worst < 1e-5, worst
     rows = (tmp_path / "runs/debug/ddp/metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in rows if "train/loss" in x] == [1, 2, 3]  # rank 0 alone logs
+    # Sharded (FSDP2) full finetuning, interrupted after 2 steps and resumed: the same weights again.
+    fsdp = [*torchrun, "-m", "chorus.cli", "train", "debug", "--exp-name", "fsdp", "--strategy", "fsdp", *common]
+    first = subprocess.run([*fsdp, "--num-steps", "2"], check=False, capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr[-3000:]
+    second = subprocess.run([*fsdp, "--resume"], check=False, capture_output=True, text=True, env=env)
+    assert second.returncode == 0, second.stderr[-3000:]
+    c = {k: v for k, v in trained_state(tmp_path / "runs/debug/fsdp", 3).items() if k.startswith("w.")}
+    assert c.keys() == {k for k in b if k.startswith("w.")}  # (optimizer state is keyed by name there)
+    assert max(float((c[k] - b[k]).abs().max()) for k in c) < 1e-5
 
 
 # ------------------------------------------------------------------------------------------ bad input

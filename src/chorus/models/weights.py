@@ -345,16 +345,28 @@ def save_pretrained(
 ) -> Path:
     """Write ``model.safetensors`` + ``config.json`` in ``layout``. ``tie_lm_head`` stores the token
     embedding under PaliGemma's ``lm_head.weight`` name instead (as a tied-weight save does)."""
+    return save_state(model.state_dict(), model.config, path, layout=layout, tie_lm_head=tie_lm_head)
+
+
+def save_state(
+    state: dict[str, torch.Tensor],
+    config: Pi05Config,
+    path: str | Path,
+    *,
+    layout: Layout = "chorus",
+    tie_lm_head: bool = False,
+) -> Path:
+    """``save_pretrained`` from a state dict in our names (e.g. gathered from sharded processes)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    sd = layout_state_dict(model, layout)
+    sd = {to_layout(k, layout): v.detach().contiguous() for k, v in state.items()}
     if tie_lm_head and layout != "chorus":
         emb = to_layout("vlm.embed_tokens.weight", layout)
         sd[_outer(layout) + LM_HEAD] = sd.pop(emb)
     # The full configuration rides in the safetensors header too: openpi's and LeRobot's config.json do not
     # record the vision tower's heads or the prompt budget, and their loaders ignore header metadata.
-    save_file(sd, str(path / WEIGHTS_FILE), metadata={"format": "pt", META_KEY: model.config.to_json()})
-    (path / CONFIG_FILE).write_text(json.dumps(layout_meta(model.config, layout), indent=2) + "\n")
+    save_file(sd, str(path / WEIGHTS_FILE), metadata={"format": "pt", META_KEY: config.to_json()})
+    (path / CONFIG_FILE).write_text(json.dumps(layout_meta(config, layout), indent=2) + "\n")
     return path
 
 

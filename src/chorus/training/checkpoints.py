@@ -191,17 +191,20 @@ def _flatten_optimizer(sd: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dic
         rest["state"][str(idx)] = {}
         for k, v in st.items():
             if isinstance(v, torch.Tensor):
-                tensors[f"{idx}.{k}"] = v.detach().cpu().contiguous()
+                tensors[f"{idx}::{k}"] = v.detach().cpu().contiguous()
             else:
                 rest["state"][str(idx)][k] = v
     return tensors, rest
 
 
 def _unflatten_optimizer(tensors: dict[str, torch.Tensor], rest: dict[str, Any]) -> dict[str, Any]:
-    state: dict[int, dict[str, Any]] = {int(i): dict(v) for i, v in rest["state"].items()}
-    for key, t in tensors.items():
-        i, k = key.split(".", 1)
-        state.setdefault(int(i), {})[k] = t
+    def key(i: str) -> int | str:  # parameter ids (one process) or names (gathered from sharded processes)
+        return int(i) if i.isdigit() else i
+
+    state: dict[int | str, dict[str, Any]] = {key(i): dict(v) for i, v in rest["state"].items()}
+    for name, t in tensors.items():
+        i, k = name.rsplit("::", 1)
+        state.setdefault(key(i), {})[k] = t
     return {"state": state, "param_groups": rest["param_groups"]}
 
 
@@ -262,17 +265,19 @@ def save_checkpoint(
     content: CheckpointContent,
     *,
     model: nn.Module,
-    optimizer: torch.optim.Optimizer,
+    optimizer_state: dict[str, Any],
     scheduler: Any,
     ema: dict[str, torch.Tensor] | None,
     counters: dict[str, Any],
     keep: int = 0,
+    full_state: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """Write ``checkpoints/<step>/`` atomically (into a temporary directory, renamed when complete).
 
-    ``model`` is the unwrapped model (a PeftModel under LoRA)."""
+    ``model`` is the unwrapped model (a PeftModel under LoRA); ``full_state`` its weights gathered from
+    sharded processes (FSDP), else they are read from ``model``."""
     from chorus.models.lora import save_adapter
-    from chorus.models.weights import save_pretrained
+    from chorus.models.weights import save_state
 
     root = run / CHECKPOINTS
     final, tmp = root / str(step), root / f".{step}.tmp"
@@ -288,7 +293,7 @@ def save_checkpoint(
             _link_or_copy(content.base_dir / f, tmp / "base" / f)
         save_file(trainable_state(model), str(tmp / STATE / "trainable.safetensors"))
     else:
-        save_pretrained(model, tmp / "model")
+        save_state(full_state if full_state is not None else model.state_dict(), content.model_config, tmp / "model")
     if ema is not None:
         save_file({k: v.contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
     save_stats(tmp / NORM_STATS_NAME, content.stats)
@@ -296,7 +301,7 @@ def save_checkpoint(
     if content.tokenizer_file is not None:
         shutil.copy2(content.tokenizer_file, tmp / "tokenizer.model")
     _write_json(tmp / "git.json", git_commit())
-    opt_t, opt_rest = _flatten_optimizer(optimizer.state_dict())
+    opt_t, opt_rest = _flatten_optimizer(optimizer_state)
     save_file(opt_t, str(tmp / STATE / "optimizer.safetensors"))
     _write_json(tmp / STATE / "optimizer.json", opt_rest)
     _write_json(tmp / STATE / "scheduler.json", scheduler.state_dict())
@@ -348,39 +353,66 @@ def read_meta(ckpt: Path) -> tuple[PolicyMeta, dict[str, RobotStats]]:
     return meta, load_stats(ckpt / NORM_STATS_NAME)
 
 
-def load_training_state(
-    ckpt: Path, *, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any, finetune: str
-) -> tuple[dict[str, Any], dict[str, torch.Tensor] | None]:
-    """Restore trained weights, optimizer, scheduler and RNG from ``ckpt``. -> (counters, EMA or None)."""
+@dataclass
+class TrainingState:
+    weights: dict[str, torch.Tensor]  # the trained weights by parameter name
+    optimizer: dict[str, Any]
+    scheduler: dict[str, Any]
+    counters: dict[str, Any]  # step, tuples seen, seconds trained
+    ema: dict[str, torch.Tensor] | None
+
+
+def load_training_state(ckpt: Path, finetune: str) -> TrainingState:
+    """Read what resuming needs from ``ckpt`` and restore the global RNGs."""
     from chorus.models.weights import load_pretrained
 
     if finetune == "lora":
         weights = _load_tensors(ckpt / STATE / "trainable.safetensors")
     else:
         loaded, _ = load_pretrained(ckpt / "model", strict=True)
-        weights = dict(loaded.named_parameters())
+        weights = {n: p.detach() for n, p in loaded.named_parameters()}
+    opt = _unflatten_optimizer(
+        _load_tensors(ckpt / STATE / "optimizer.safetensors"), _load_json(ckpt / STATE / "optimizer.json")
+    )
+    _set_rng_state(_load_tensors(ckpt / STATE / "rng.safetensors"), _load_json(ckpt / STATE / "rng.json"))
+    ema = _load_tensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").is_file() else None
+    return TrainingState(
+        weights, opt, _load_json(ckpt / STATE / "scheduler.json"), _load_json(ckpt / STATE / "state.json"), ema
+    )
+
+
+def restore(state: TrainingState, ckpt: Path, *, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any,
+            finetune: str, sharded: bool) -> None:  # fmt: skip
+    """Put ``state`` into the (unwrapped, or FSDP-sharded) model, the optimizer and the scheduler."""
     params = dict(model.named_parameters())
     names = {n for n, p in params.items() if p.requires_grad} if finetune == "lora" else set(params)
-    if set(weights) != names:
-        missing, extra = sorted(names - set(weights)), sorted(set(weights) - names)
+    if set(state.weights) != names:
+        missing, extra = sorted(names - set(state.weights)), sorted(set(state.weights) - names)
         raise ChorusError(
             f"{ckpt}: weights do not match this run's model (missing {missing[:2]}, unexpected {extra[:2]}); "
             "was the preset or model changed since?"
         )
-    with torch.no_grad():
-        for n in names:
-            params[n].copy_(weights[n])
-    opt = _unflatten_optimizer(
-        _load_tensors(ckpt / STATE / "optimizer.safetensors"), _load_json(ckpt / STATE / "optimizer.json")
-    )
     try:
-        optimizer.load_state_dict(opt)
-        scheduler.load_state_dict(_load_json(ckpt / STATE / "scheduler.json"))
+        if sharded:
+            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
+
+            set_state_dict(
+                model,
+                optimizer,
+                model_state_dict=state.weights,
+                optim_state_dict=state.optimizer,
+                # strict=False: parameters that never receive a gradient have no optimizer state (names
+                # were checked above).
+                options=StateDictOptions(full_state_dict=True, strict=False),
+            )
+        else:
+            with torch.no_grad():
+                for n in names:
+                    params[n].copy_(state.weights[n])
+            optimizer.load_state_dict(state.optimizer)
+        scheduler.load_state_dict(state.scheduler)
     except (ValueError, KeyError, RuntimeError) as e:
         raise ChorusError(f"{ckpt}: optimizer state does not fit ({e})") from None
-    _set_rng_state(_load_tensors(ckpt / STATE / "rng.safetensors"), _load_json(ckpt / STATE / "rng.json"))
-    ema = _load_tensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").is_file() else None
-    return _load_json(ckpt / STATE / "state.json"), ema
 
 
 def load_policy_model(path: str | Path, *, device: str = "cpu", use_ema: bool = True) -> tuple[nn.Module, Path]:

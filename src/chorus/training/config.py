@@ -139,4 +139,6 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError("--overwrite and --resume exclude each other")
     if config.strategy == "fsdp" and config.finetune == "lora":
         raise ChorusError("strategy fsdp shards full finetuning; LoRA runs use ddp (the adapters are small)")
+    if config.strategy == "fsdp" and config.ema_decay is not None:
+        raise ChorusError("EMA is not kept under strategy fsdp; drop --ema-decay or use ddp")
     micro_batch(config, 1)

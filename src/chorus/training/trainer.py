@@ -236,20 +236,22 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
     else:
         model = base
     model.train()
+    sharded = info.enabled and cfg.strategy == "fsdp"
+    wrapped = wrap_model(model, info, cfg.strategy)  # before the optimizer: FSDP replaces the parameters
     named = _trainable(model)
     optimizer = make_optimizer([p for _, p in named], cfg.optim)
     scheduler = make_scheduler(optimizer, cfg.optim)
     start, counters, ema_state = 0, {"tuples": 0, "seconds": 0.0}, None
     if cfg.resume:
         ckpt = ck.resolve_checkpoint(run)
-        counters, ema_state = ck.load_training_state(
-            ckpt, model=model, optimizer=optimizer, scheduler=scheduler, finetune=cfg.finetune
-        )
+        state = ck.load_training_state(ckpt, cfg.finetune)
+        ck.restore(state, ckpt, model=model, optimizer=optimizer, scheduler=scheduler, finetune=cfg.finetune,
+                   sharded=sharded)  # fmt: skip
+        counters, ema_state = dict(state.counters), state.ema
         start = int(counters.pop("step"))
         if start >= cfg.num_steps:
             raise ChorusError(f"{run}: already trained {start} steps; pass a larger --num-steps to continue")
     ema = EMA(model, cfg.ema_decay, ema_state) if cfg.ema_decay is not None else None
-    wrapped = wrap_model(model, info, cfg.strategy)
     meta = _policy_meta(data, cfg)
     content = ck.CheckpointContent(cfg, model_cfg, data.stats, meta, tok_file, base_dir)
     logger = MetricsLogger(run, config=cfg.to_json(), wandb=cfg.wandb, resume=cfg.resume) if info.is_main else None
@@ -290,6 +292,7 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
                 step_loss += loss.detach() / cfg.grad_accum
             if cfg.optim.clip_grad_norm > 0:
                 gnorm = torch.nn.utils.clip_grad_norm_([p for _, p in named], cfg.optim.clip_grad_norm)
+                gnorm = gnorm.full_tensor() if hasattr(gnorm, "full_tensor") else gnorm  # a DTensor under FSDP
             else:
                 gnorm = torch.zeros(())
             optimizer.step()
@@ -324,13 +327,15 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
                 if logger is not None and last_val:
                     logger.log(done, {f"val/{k}": v for k, v in last_val.items()} | {"val/mean": _mean(last_val)})
             if done % cfg.save_every == 0 or done == cfg.num_steps:
+                full_state, opt_state = _gather(model, optimizer, sharded)
                 if info.is_main:
                     last_ckpt = ck.save_checkpoint(
                         run,
                         done,
                         content,
                         model=model,
-                        optimizer=optimizer,
+                        optimizer_state=opt_state,
+                        full_state=full_state,
                         scheduler=scheduler,
                         ema=ema.state() if ema is not None else None,
                         counters={"tuples": counters["tuples"], "seconds": elapsed},
@@ -353,6 +358,15 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
         plot_loss_curve(run / METRICS_FILE, run / "loss_curve.png", title=f"{cfg.name}/{cfg.exp_name}")
         _print_result(result)
     return result
+
+
+def _gather(model: nn.Module, optimizer: torch.optim.Optimizer, sharded: bool) -> tuple[dict | None, dict]:
+    """Full weights and optimizer state for saving (every process takes part when sharded)."""
+    if not sharded:
+        return None, optimizer.state_dict()
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict
+
+    return get_state_dict(model, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
 def _mean(d: dict[str, float]) -> float:
