@@ -134,7 +134,10 @@ def test_checkpoint_alone_serves(tmp_path: Path) -> None:
     moved = tmp_path / "elsewhere"
     shutil.copytree(res.checkpoint, moved)
     shutil.rmtree(res.run)  # nothing of the run but the copied checkpoint remains
-    model, ckpt = ck.load_policy_model(moved)
+    exported = tmp_path / "exported"
+    assert main(["train", "export", str(moved), str(exported)]) == 0
+    assert not (exported / "training_state").exists() and (exported / "COMPLETE").is_file()
+    model, ckpt = ck.load_policy_model(exported)
     meta, stats = ck.read_meta(ckpt)
     assert [r.name for r in meta.robots] == ["kinova", "yam"] and set(stats) == {"kinova", "yam"}
     ema = load_file(moved / "ema.safetensors")

@@ -318,6 +318,17 @@ def save_checkpoint(
     return final
 
 
+def export_checkpoint(src: str | Path, out: str | Path) -> Path:
+    """Copy what serving needs (everything but ``training_state/``) into a new directory: a checkpoint
+    to share, commit or deploy, which ``load_policy_model`` and ``--init`` accept like the original."""
+    from chorus.errors import require_new_dir
+
+    ckpt, out = resolve_checkpoint(src), Path(out)
+    require_new_dir(out)
+    shutil.copytree(ckpt, out, ignore=shutil.ignore_patterns(STATE), dirs_exist_ok=True)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- loading
 def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():

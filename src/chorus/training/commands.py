@@ -1,4 +1,5 @@
-"""``chorus train PRESET --exp-name NAME [--dotted.overrides ...]`` and ``chorus train --list``.
+"""``chorus train PRESET --exp-name NAME [--dotted.overrides ...]``, ``chorus train --list`` and
+``chorus train export CHECKPOINT OUT`` (a checkpoint without its training state, to share or deploy).
 
 Every field of :class:`~chorus.training.config.TrainConfig` can be overridden by its dotted name, e.g.
 ``chorus train basket_lift --exp-name lr3e4 --optim.peak-lr 3e-4 --data.path outputs/data/basket_lift``.
@@ -15,7 +16,10 @@ from chorus.errors import ChorusError
 from chorus.training.config import TrainConfig
 from chorus.training.presets import get_preset, list_presets
 
-USAGE = "usage: chorus train PRESET --exp-name NAME [--overwrite | --resume] [--field.sub-field VALUE ...]"
+USAGE = (
+    "usage: chorus train PRESET --exp-name NAME [--overwrite | --resume] [--field.sub-field VALUE ...]"
+    " | chorus train --list | chorus train export CHECKPOINT OUT"
+)
 
 
 def print_presets() -> None:
@@ -50,9 +54,22 @@ def parse(argv: list[str]) -> TrainConfig:
     return tyro.cli(TrainConfig, default=base, args=rest, prog=f"chorus train {name}", description=__doc__)
 
 
+def export(argv: list[str]) -> None:
+    if len(argv) != 2 or any(a.startswith("-") for a in argv):
+        raise ChorusError("usage: chorus train export CHECKPOINT_OR_RUN OUT")
+    from chorus.training.checkpoints import export_checkpoint, resolve_checkpoint
+
+    out = export_checkpoint(argv[0], argv[1])
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    console.print(f"ok: {resolve_checkpoint(argv[0])} -> {out} ({size / 2**20:.1f} MiB, no training state)")
+
+
 def main(argv: list[str]) -> None:
     if argv[:1] == ["--list"]:
         print_presets()
+        return
+    if argv[:1] == ["export"]:
+        export(argv[1:])
         return
     config = parse(argv)
     from chorus.training.trainer import train

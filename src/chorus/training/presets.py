@@ -31,6 +31,7 @@ TEAM_TASKS: dict[str, dict[str, float]] = {"basket_lift": {}, "handover": {}, "t
 THREE_ROBOT_WEIGHTS = {"kinova": 2.0}
 
 _PRESETS: dict[str, tuple[TrainConfig, str]] = {}
+RESERVED = ("export", "list")
 
 
 def register_preset(name: str, config: TrainConfig, description: str = "") -> None:
@@ -39,6 +40,8 @@ def register_preset(name: str, config: TrainConfig, description: str = "") -> No
         raise ChorusError(f"preset names are letters, digits, '_' and '-', got '{name}'")
     if name in _PRESETS:
         raise ChorusError(f"training preset '{name}' is already registered")
+    if name in RESERVED:
+        raise ChorusError(f"'{name}' is a `chorus train` command, not a preset name")
     _PRESETS[name] = (dataclasses.replace(config, name=name), description)
 
 
@@ -93,10 +96,14 @@ register_preset(
     TrainConfig(
         model="pi05_tiny",
         finetune="full",
-        data=DataConfig(path="outputs/data/pretrain", weighting="balanced", augment_shift=4, val_fraction=0.05),
-        optim=OptimConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=1e-4, weight_decay=1e-4),
+        # Frames decoded once into memory; on a 2-core CPU collating them in-process beats worker
+        # processes that compete with the trainer for the cores (benchmarks/train.py).
+        data=DataConfig(
+            path="outputs/data/pretrain", weighting="balanced", augment_shift=4, val_fraction=0.05, num_workers=0
+        ),
+        optim=OptimConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=3000, decay_lr=1e-4, weight_decay=1e-4),
         batch_size=32,
-        num_steps=4000,
+        num_steps=3000,
         noise_draws=4,
         save_every=500,
         val_every=250,
@@ -132,7 +139,7 @@ _PI05_FINETUNE = TrainConfig(
     log_every=50,
 )
 for _task, _weights in TEAM_TASKS.items():
-    _data = DataConfig(path=f"outputs/data/{_task}", robot_weights=dict(_weights), augment_shift=4)
+    _data = DataConfig(path=f"outputs/data/{_task}", robot_weights=dict(_weights), augment_shift=4, num_workers=0)
     register_preset(
         _task,
         dataclasses.replace(_TINY_FINETUNE, data=_data),
