@@ -10,11 +10,12 @@ DEMO_OUT ?= outputs/demo
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml requirements/torch-cpu.txt scripts/system_packages.sh
+$(VENV)/.installed: pyproject.toml packages/chorus-client/pyproject.toml requirements/torch-cpu.txt scripts/system_packages.sh
 	bash scripts/system_packages.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(if $(strip $(TORCH_SPEC)),$(BIN)/python -m pip install --quiet $(TORCH_SPEC))
+	$(BIN)/python -m pip install --quiet -e packages/chorus-client
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
 

@@ -6,6 +6,8 @@ Groups and commands:
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
   sim tasks | collect | play | perturb | collect-pretrain   simulated teams (MuJoCo)
   train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
+  serve CHECKPOINT [--host 127.0.0.1] [--port 8000] [--robot NAME]   the policy server
+  rollout CHECKPOINT TASK --episodes N [--latency-ms R=MS] [--video out.mp4]   decentralized sim rollouts
   demo                                                  the main job, end to end
 """
 
@@ -23,6 +25,8 @@ from chorus.console import progress as _progress
 from chorus.console import table as _table
 from chorus.errors import ChorusError
 from chorus.models.commands import Model
+from chorus.runtime.commands import Rollout
+from chorus.serving.commands import Serve
 from chorus.sim.commands import Sim
 
 
@@ -272,6 +276,8 @@ Command = (
     | Annotated[Embodiments, tyro.conf.subcommand("embodiments")]
     | Annotated[Model, tyro.conf.subcommand("model")]
     | Annotated[Sim, tyro.conf.subcommand("sim")]
+    | Annotated[Serve, tyro.conf.subcommand("serve")]
+    | Annotated[Rollout, tyro.conf.subcommand("rollout")]
     | Annotated[Demo, tyro.conf.subcommand("demo")]
 )
 

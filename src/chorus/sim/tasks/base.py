@@ -50,6 +50,9 @@ class Task(ABC):
     name: str = ""
     task_text: str = ""  # the language instruction shared by the team
     horizon_s: float = 20.0  # episode length in simulated seconds (slack for late teammates)
+    #: Seconds of each action chunk a robot executes before the next one takes over (paper App. B: 4/3 s,
+    #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; the basket task runs 30 at 10 Hz).
+    execution_s: float = 4.0 / 3.0
     perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
 
     def __init__(self, config: TaskConfig | None = None) -> None:

@@ -28,6 +28,7 @@ class BasketLift(Task):
     name = "basket_lift"
     task_text = "lift the basket together and place it on the mat"
     horizon_s = 22.0
+    execution_s = 3.0  # 30 actions at 10 Hz, both robots
 
     def robots(self) -> list[RobotPlacement]:
         return [

@@ -1,0 +1,155 @@
+"""Asynchronous chunk execution at the robot's own control rate (paper §3.3 and App. B).
+
+Every control tick the executor returns one command. It runs the current chunk open-loop, asks for the
+next chunk ``lead`` ticks before the execution chunk is used up (``lead`` follows the measured
+latency), and when a chunk arrives that was computed from the observation of tick q, starts it at
+index ``now - q``: the actions that elapsed during inference are dropped. If no new chunk has come when
+the execution chunk is spent, it keeps to the old chunk until ``deadline_s`` has passed since the
+request (or the chunk ends), then holds its last command; a chunk with non-finite values or the wrong
+shape is refused. Every command is clipped to the embodiment's limits.
+
+Time is counted in control ticks, so the same executor runs against a wall clock (a robot) or a
+simulated one (rollouts), given a matching requester.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+def execution_chunk(hz: float, seconds: float = 4.0 / 3.0) -> int:
+    """Actions executed per chunk, scaled with the control rate: the paper's 40 at 30 Hz and 20 at 15 Hz
+    (4/3 s); its basket task runs 30 at 10 Hz (``seconds=3``)."""
+    return max(1, round(hz * seconds))
+
+
+class Requester(Protocol):
+    """Gets chunks for the executor. ``submit(obs, tick)``; ``poll(tick)`` -> (chunk, tick of its obs) once."""
+
+    def submit(self, obs: dict[str, Any], tick: int) -> None: ...
+
+    def poll(self, tick: int) -> tuple[np.ndarray, int] | None: ...
+
+    @property
+    def busy(self) -> bool: ...
+
+
+class ThreadRequester:
+    """Real time: each request runs in a background thread, so the control loop never blocks."""
+
+    def __init__(self, request: Callable[[dict[str, Any]], np.ndarray]) -> None:
+        self._request = request
+        self._thread: threading.Thread | None = None
+        self._result: tuple[np.ndarray | None, int] | None = None
+        self.errors: list[str] = []
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None
+
+    def submit(self, obs: dict[str, Any], tick: int) -> None:
+        def work() -> None:
+            try:
+                self._result = (np.asarray(self._request(obs)), tick)
+            except Exception as e:  # a server error must never stop the robot's loop
+                self.errors.append(f"{type(e).__name__}: {e}")
+                self._result = (None, tick)
+
+        self._thread = threading.Thread(target=work, daemon=True)
+        self._thread.start()
+
+    def poll(self, tick: int) -> tuple[np.ndarray, int] | None:
+        if self._thread is None or self._thread.is_alive():
+            return None
+        self._thread, res, self._result = None, self._result, None
+        if res is None or res[0] is None:
+            return None
+        return res[0], res[1]
+
+
+@dataclass
+class ExecutorStats:
+    requests: int = 0
+    chunks: int = 0  # chunks started
+    refused: int = 0  # chunks with bad values or shapes
+    dropped: int = 0  # actions skipped because they elapsed during inference
+    held: int = 0  # ticks on which the last command was held (no usable chunk)
+    latency_ticks: list[int] = field(default_factory=list)
+
+
+class ChunkExecutor:
+    def __init__(
+        self,
+        requester: Requester | Callable[[dict[str, Any]], np.ndarray],
+        *,
+        hz: float,
+        execute: int,
+        low: np.ndarray | list[float],
+        high: np.ndarray | list[float],
+        expected_latency_s: float = 0.1,
+        deadline_s: float = 1.0,
+        initial: np.ndarray | None = None,
+    ) -> None:
+        self.requester: Requester = requester if hasattr(requester, "poll") else ThreadRequester(requester)  # type: ignore[arg-type]
+        self.hz, self.execute = float(hz), int(execute)
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self.deadline_ticks = max(1, math.ceil(deadline_s * self.hz))
+        self._latency = expected_latency_s * self.hz  # ticks, tracked as a moving average
+        self.chunk: np.ndarray | None = None
+        self.start = 0  # tick whose observation the current chunk answers
+        self.asked_at: int | None = None
+        self.last = None if initial is None else self.clip(np.asarray(initial, np.float32))
+        self.k = 0
+        self.stats = ExecutorStats()
+
+    @property
+    def lead(self) -> int:
+        """Ticks before the end of the execution chunk at which the next chunk is asked for."""
+        return math.ceil(self._latency) + 1
+
+    def clip(self, a: np.ndarray) -> np.ndarray:
+        return np.clip(a, self.low, self.high).astype(np.float32)
+
+    def _accept(self, chunk: np.ndarray, q: int) -> None:
+        d = len(self.low)
+        if chunk.ndim != 2 or chunk.shape[1] != d or len(chunk) == 0 or not np.isfinite(chunk).all():
+            self.stats.refused += 1
+            return
+        lat = self.k - q
+        self.stats.latency_ticks.append(lat)
+        self._latency = 0.7 * self._latency + 0.3 * lat
+        if lat >= len(chunk):
+            self.stats.refused += 1  # it arrived after all of its actions were due
+            return
+        self.chunk, self.start = self.clip(chunk), q
+        self.stats.chunks += 1
+        self.stats.dropped += lat
+
+    def tick(self, obs: dict[str, Any] | Callable[[], dict[str, Any]]) -> np.ndarray | None:
+        """The command for this control tick (None only before any chunk arrived and without ``initial``).
+        ``obs`` may be a callable, so the observation is taken only on ticks that ask for a chunk."""
+        k = self.k
+        got = self.requester.poll(k)
+        if got is not None:
+            self.asked_at = None
+            self._accept(np.asarray(got[0], np.float32), got[1])
+        idx = k - self.start if self.chunk is not None else None
+        execute = min(self.execute, len(self.chunk)) if self.chunk is not None else self.execute
+        if not self.requester.busy and (idx is None or idx >= execute - self.lead):
+            self.requester.submit(obs() if callable(obs) else obs, k)
+            self.asked_at = k
+            self.stats.requests += 1
+        late = self.asked_at is not None and k - self.asked_at > self.deadline_ticks
+        usable = self.chunk is not None and idx is not None and idx < len(self.chunk)
+        if usable and (idx < execute or not late):
+            self.last = self.chunk[idx]
+        else:
+            self.stats.held += 1 if self.chunk is not None or self.last is not None else 0
+        self.k += 1
+        return None if self.last is None else self.last.copy()

@@ -1,0 +1,149 @@
+"""The policy: a trained checkpoint + the robots' transform pipelines -> actions in each robot's own layout.
+
+``Policy.infer(robot, obs)`` is the one call that the server, the simulated rollouts and a real robot
+share. Observations are checked against the robot's embodiment before anything touches the model;
+several robots' queries go through one forward pass with ``infer_batch``.
+
+>>> # policy = Policy.load("runs/basket_lift/a")
+>>> # policy.infer("kinova", {"images": {"top": img, "wrist": img2}, "state": state})  # (H, 8) float32
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+
+from chorus.errors import ChorusError
+from chorus.models.inputs import inputs_for_checkpoint
+from chorus.training.checkpoints import RobotCard, load_policy_model, read_meta
+from chorus.transforms import RobotPipeline
+
+
+class ObservationError(ChorusError):
+    """An observation that does not fit the robot it claims to come from."""
+
+
+@dataclass(frozen=True)
+class Query:
+    robot: str
+    obs: Mapping[str, Any]
+
+
+class Policy:
+    def __init__(
+        self, model: torch.nn.Module, ckpt: Path, *, device: str = "cpu", num_steps: int | None = None
+    ) -> None:
+        self.model, self.checkpoint, self.device = model.to(device), ckpt, device
+        self.meta, self.stats = read_meta(ckpt)
+        self.inputs = inputs_for_checkpoint(ckpt, model.config)
+        self.robots: dict[str, RobotCard] = {r.name: r for r in self.meta.robots}
+        self.pipelines = {
+            r.name: RobotPipeline(
+                r.spec,
+                self.stats[r.name],
+                slots=self.meta.slots,
+                image_hw=self.meta.image_hw,
+                norm_mode=self.meta.norm_mode,
+            )
+            for r in self.meta.robots
+        }
+        self.num_steps = num_steps
+
+    @classmethod
+    def load(
+        cls, path: str | Path, *, device: str = "cpu", use_ema: bool = True, num_steps: int | None = None
+    ) -> Policy:
+        model, ckpt = load_policy_model(path, device=device, use_ema=use_ema)
+        return cls(model, ckpt, device=device, num_steps=num_steps)
+
+    @property
+    def horizon(self) -> int:
+        return self.model.config.action_horizon
+
+    def metadata(self) -> dict[str, Any]:
+        """What a client needs to know: per robot its rate, action layout and limits, cameras, horizon."""
+        out = {}
+        for name, r in self.robots.items():
+            s = r.spec
+            out[name] = {
+                "embodiment": s.key,
+                "control_hz": float(s.control_hz),
+                "action_dim": s.action_dim,
+                "state_dim": s.state_dim,
+                "action_names": s.action_names,
+                "action_low": s.action_low.astype(np.float32),
+                "action_high": s.action_high.astype(np.float32),
+                "cameras": {c.name: [c.height, c.width] for c in s.cameras},
+                "prompt": r.prompt,
+                "horizon": self.horizon,
+            }
+        return {"robots": out, "team": self.meta.team, "source": self.meta.source, "horizon": self.horizon}
+
+    # ------------------------------------------------------------------------------------- validation
+    def check(self, robot: str, obs: Mapping[str, Any]) -> None:
+        """Raise ObservationError unless ``obs`` is exactly what ``robot`` sends: its cameras as uint8
+        (H, W, 3) at their recorded size, its state as finite (state_dim,) numbers."""
+        if robot not in self.robots:
+            raise ObservationError(f"unknown robot {robot!r}; this policy serves {sorted(self.robots)}")
+        spec = self.robots[robot].spec
+        if not isinstance(obs, Mapping):
+            raise ObservationError("an observation is a map with 'images' and 'state'")
+        extra = set(obs) - {"images", "state", "task", "robot"}
+        if extra:
+            raise ObservationError(f"unexpected keys {sorted(extra)}")
+        images, state = obs.get("images"), obs.get("state")
+        if not isinstance(images, Mapping):
+            raise ObservationError("'images' must map camera names to arrays")
+        want = {c.name: (c.height, c.width, 3) for c in spec.cameras}
+        if set(images) != set(want):
+            raise ObservationError(f"{robot} sends cameras {sorted(want)}, got {sorted(images)}")
+        for cam, shape in want.items():
+            img = images[cam]
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != shape:
+                got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+                raise ObservationError(f"camera '{cam}' must be uint8 {shape}, got {got}")
+        if not isinstance(state, np.ndarray) or state.dtype.kind not in "fiu" or state.shape != (spec.state_dim,):
+            got = f"{state.dtype} {state.shape}" if isinstance(state, np.ndarray) else type(state).__name__
+            raise ObservationError(f"'state' must be numeric ({spec.state_dim},), got {got}")
+        if not np.isfinite(state).all():
+            raise ObservationError("'state' holds NaN or inf")
+        task = obs.get("task")
+        if task is not None and (not isinstance(task, str) or len(task) > 500):
+            raise ObservationError("'task' must be a string of at most 500 characters")
+        if self.meta.source == "corpus" and not task:
+            raise ObservationError("this policy was trained on single-robot tasks: send the 'task' text")
+
+    # -------------------------------------------------------------------------------------- inference
+    def _item(self, q: Query) -> dict[str, Any]:
+        card, pipe = self.robots[q.robot], self.pipelines[q.robot]
+        out = pipe.inputs({"state": np.asarray(q.obs["state"], np.float64), "images": dict(q.obs["images"])})
+        task = q.obs.get("task") or card.task
+        from chorus.data.team import team_prompt
+
+        return {
+            "prompt": team_prompt(card.identity, task),
+            "state": torch.from_numpy(out["state"]),
+            "state_dim_mask": torch.from_numpy(out["state_dim_mask"]),
+            "images": {s: torch.from_numpy(v) for s, v in out["images"].items()},
+            "image_masks": {s: torch.tensor(v) for s, v in out["image_masks"].items()},
+        }
+
+    @torch.no_grad()
+    def infer_batch(self, queries: Sequence[Query], *, noise: torch.Tensor | None = None) -> list[np.ndarray]:
+        """One forward pass for every query (any mix of robots) -> per query (H, action_dim) float32 in the
+        robot's own units, clipped to its limits."""
+        for q in queries:
+            self.check(q.robot, q.obs)
+        batch = default_collate([self._item(q) for q in queries])
+        obs = self.inputs.observation(batch).to(self.device)
+        actions = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()
+        return [self.pipelines[q.robot].outputs(a) for q, a in zip(queries, actions, strict=True)]
+
+    def infer(self, robot: str, obs: Mapping[str, Any], *, noise: torch.Tensor | None = None) -> np.ndarray:
+        return self.infer_batch([Query(robot, obs)], noise=noise)[0]

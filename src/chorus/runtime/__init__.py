@@ -1,0 +1,1 @@
+"""Robot runtimes over the simulated team: decentralized rollouts through the policy server."""

@@ -1,0 +1,139 @@
+"""``chorus rollout CHECKPOINT TASK --episodes N``: decentralized rollouts through a policy server."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from chorus.console import console, err_console, progress, table
+from chorus.errors import ChorusError
+
+
+def parse_latency(items: tuple[str, ...]) -> dict[str, float]:
+    out = {}
+    for it in items:
+        name, _, ms = it.partition("=")
+        try:
+            out[name] = float(ms)
+        except ValueError:
+            raise ChorusError(f"--latency-ms takes ROBOT=MS items, got {it!r}") from None
+        if not name or out[name] < 0:
+            raise ChorusError(f"--latency-ms takes ROBOT=MS with MS >= 0, got {it!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Roll a trained team policy out in simulation, decentralized: every robot its own client, executor and clock."""
+
+    checkpoint: tyro.conf.Positional[Path]  # a checkpoint or run directory
+    task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
+    episodes: int = 10
+    seed: int = 1000  # first episode seed (demonstrations use 0.., so these scenes are unseen)
+    latency_ms: tuple[str, ...] = ()  # injected network round trip per robot, e.g. kinova=80 yam=20
+    inference_ms: float = 50.0  # modelled server time per query, in simulated time
+    jitter_ms: float = 0.0  # uniform +- jitter on every query's latency
+    realtime: bool = False  # against the wall clock (latencies are then the real ones)
+    distractors: bool = False  # evaluation clutter absent from the demonstrations
+    execution_s: float | None = None  # seconds of each chunk executed; default: the task's (paper App. B)
+    server: str | None = None  # HOST:PORT of a running `chorus serve`; default: serve in this process
+    api_key: str | None = None
+    video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
+    out: Path | None = None  # results JSON; default <checkpoint>/rollouts/<task>.json
+    device: str = "cpu"
+
+    def run(self) -> None:
+        from chorus_client import PolicyClient
+
+        from chorus.runtime.rollout import LatencyModel, mean_ci, run_rollout, write_results
+        from chorus.sim.tasks import get_task
+        from chorus.training.checkpoints import resolve_checkpoint
+
+        get_task(self.task)  # a typo fails before anything loads
+        if self.episodes < 1:
+            raise ChorusError("--episodes must be at least 1")
+        latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
+        server = None
+        if self.server is None:
+            from chorus.policy import Policy
+            from chorus.serving.server import PolicyServer
+
+            server = PolicyServer(Policy.load(self.checkpoint, device=self.device), port=0)
+            host, port = "127.0.0.1", server.start_in_thread()
+        else:
+            host, _, p = self.server.rpartition(":")
+            host, port = host or "127.0.0.1", int(p)
+        reports = []
+        try:
+            with progress() as bar:
+                task = bar.add_task(f"rollouts {self.task}", total=self.episodes)
+                for i in range(self.episodes):
+                    sink, enc = self._video_sink() if (self.video is not None and i == 0) else (None, None)
+                    try:
+                        rep = run_rollout(
+                            self.task,
+                            lambda robot: PolicyClient(host, port, robot=robot, api_key=self.api_key),
+                            seed=self.seed + i,
+                            latency=latency,
+                            realtime=self.realtime,
+                            distractors=self.distractors,
+                            execution_s=self.execution_s,
+                            frame_sink=sink,
+                        )
+                    finally:
+                        if enc is not None:
+                            enc.close()
+                    reports.append(rep)
+                    bar.advance(task)
+        finally:
+            if server is not None:
+                server.stop()
+        t = table(
+            f"decentralized rollouts: {self.task}",
+            "seed",
+            "score",
+            "outcome",
+            "robots: requests / held ticks / latency (ticks)",
+        )
+        for r in reports:
+            outcome = " ".join(f"{k}={int(v)}" for k, v in r.outcome.items())
+            robots = "; ".join(
+                f"{n} {s['requests']}/{s['held_ticks']}/{s['median_latency_ticks']:.0f}" for n, s in r.robots.items()
+            )
+            t.add_row(str(r.seed), f"{r.score:.1f}", outcome, robots)
+        console.print(t)
+        for r in reports:
+            for n, s in r.robots.items():
+                if s["errors"]:
+                    err_console.print(
+                        f"note: seed {r.seed}, {n}: {s['errors']} failed queries, first: {s['first_error']}"
+                    )
+        mean, ci = mean_ci([r.score for r in reports])
+        console.print(f"mean score {mean:.2f} ± {ci:.2f} (95%) over {len(reports)} episodes")
+        out = self.out or resolve_checkpoint(self.checkpoint) / "rollouts" / f"{self.task}.json"
+        meta = {"task": self.task, "checkpoint": str(resolve_checkpoint(self.checkpoint)), "latency": vars(latency),
+                "realtime": self.realtime, "distractors": self.distractors}  # fmt: skip
+        write_results(out, meta, reports)
+        err_console.print(f"results: {out}" + (f"; video: {self.video}" if self.video else ""))
+
+    def _video_sink(self):
+        from chorus.data.video import VideoEncoder
+        from chorus.sim.play import compose
+
+        state: dict = {"enc": None}
+
+        class _Enc:
+            def close(self) -> None:
+                if state["enc"] is not None:
+                    state["enc"].close()
+
+        def sink(team, views, t) -> None:
+            frame = compose(team, views, f"{self.task} (decentralized) t={t:5.2f}s score {team.task.score():.1f}")
+            if state["enc"] is None:
+                fps = int(max(h.control_hz for h in team.handles.values()))
+                state["enc"] = VideoEncoder(self.video, height=frame.shape[0], width=frame.shape[1], fps=fps)
+            state["enc"].add(frame)
+
+        return sink, _Enc()

@@ -1,0 +1,215 @@
+"""Decentralized rollouts in simulation: every robot is its own client, executor and clock.
+
+Each robot reads only its own observation from the simulated team, queries the policy server through
+its own ``PolicyClient`` (the robot-side package), and runs its chunks at its own rate with its own
+``ChunkExecutor``. Nothing passes between robots.
+
+Simulated time (the default): the simulation waits while the server computes, and a reply becomes
+usable ``inference_ms + network latency (+ jitter)`` of *simulated* time after its query, so a result
+does not depend on how fast this machine is. Queries issued at the same simulated instant travel
+concurrently, so the server batches them. ``realtime=True`` runs against the wall clock instead: the
+simulation keeps pace with real time and every latency is what it really is.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from chorus_client import ChunkExecutor, PolicyClient, execution_chunk
+from chorus_client.executor import ThreadRequester
+
+from chorus.errors import ChorusError
+from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.team import SimTeam, tick_schedule
+
+
+@dataclass(frozen=True)
+class LatencyModel:
+    """Per-query latency in simulated time: the server's modelled inference time plus each robot's
+    network round trip, with optional uniform jitter (seeded per episode)."""
+
+    inference_ms: float = 50.0
+    network_ms: dict[str, float] = field(default_factory=dict)  # robot -> extra round-trip ms
+    jitter_ms: float = 0.0
+
+    def sample(self, robot: str, rng: np.random.Generator) -> float:
+        j = rng.uniform(-self.jitter_ms, self.jitter_ms) if self.jitter_ms > 0 else 0.0
+        return max(0.0, self.inference_ms + self.network_ms.get(robot, 0.0) + j)
+
+
+class SimRequester:
+    """A robot's requests in simulated time: the query goes to the server at once (in a thread, so
+    robots querying at the same instant are batched) and its reply is released ``latency`` later."""
+
+    def __init__(self, client: PolicyClient, robot: str, hz: float, latency: LatencyModel, rng: np.random.Generator):
+        self.client, self.robot, self.hz, self.latency, self.rng = client, robot, hz, latency, rng
+        self._thread: threading.Thread | None = None
+        self._reply: np.ndarray | None = None
+        self.errors: list[str] = []
+        self._asked = 0
+        self._ready = 0
+        self.server_ms: list[float] = []
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None
+
+    def submit(self, obs: dict[str, Any], tick: int) -> None:
+        def work() -> None:
+            try:
+                reply = self.client.infer(obs)
+                self._reply = np.asarray(reply["actions"], np.float32)
+                self.server_ms.append(float(reply.get("server_timing", {}).get("infer_ms", float("nan"))))
+            except Exception as e:  # the executor holds; the episode goes on
+                self.errors.append(f"{type(e).__name__}: {e}")
+
+        self._asked = tick
+        self._ready = tick + math.ceil(self.latency.sample(self.robot, self.rng) / 1e3 * self.hz - 1e-9)
+        self._reply = None
+        self._thread = threading.Thread(target=work, daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def poll(self, tick: int) -> tuple[np.ndarray, int] | None:
+        if self._thread is None or tick < self._ready:
+            return None
+        self._thread.join()
+        self._thread = None
+        if self._reply is None:
+            return None
+        return self._reply, self._asked
+
+
+@dataclass
+class EpisodeReport:
+    seed: int
+    score: float
+    outcome: dict[str, Any]
+    robots: dict[str, dict[str, Any]]  # per robot: requests, chunks, held ticks, latency, server ms
+    wall_s: float
+
+
+def _robot_obs(handle) -> dict[str, Any]:
+    o = handle.observe()
+    return {"images": o["images"], "state": np.asarray(o["state"], np.float32)}
+
+
+def run_rollout(
+    task_name: str,
+    connect: Callable[[str], PolicyClient],
+    *,
+    seed: int,
+    latency: LatencyModel = LatencyModel(),
+    realtime: bool = False,
+    distractors: bool = False,
+    image_hw: tuple[int, int] | None = None,
+    execution_s: float | None = None,
+    frame_sink: Callable[[SimTeam, dict[str, dict[str, np.ndarray]], float], None] | None = None,
+) -> EpisodeReport:
+    """One decentralized episode. ``connect(robot)`` gives that robot its own client. Cameras render at
+    the size the policy was trained with (from the server's metadata) unless ``image_hw`` is given."""
+    t_wall = time.perf_counter()
+    clients: dict[str, PolicyClient] = {}
+    team: SimTeam | None = None
+    try:
+        for p in get_task(task_name).robots():
+            clients[p.name] = connect(p.name)
+        if image_hw is None:
+            cams = next(iter(clients.values())).spec["cameras"]
+            image_hw = tuple(next(iter(cams.values())))  # type: ignore[assignment]
+        task = get_task(task_name, TaskConfig(image_hw, distractors=distractors))
+        team = SimTeam(task, seed=seed)
+        execs, reqs = {}, {}
+        for name, h in team.handles.items():
+            spec = clients[name].spec
+            hz = float(spec["control_hz"])
+            if abs(hz - h.control_hz) > 1e-6:
+                raise ChorusError(
+                    f"robot '{name}' runs at {h.control_hz:g} Hz here, the policy was trained at {hz:g} Hz"
+                )
+            req = (
+                ThreadRequester(clients[name].request)
+                if realtime
+                else SimRequester(clients[name], name, hz, latency, np.random.default_rng([seed, len(reqs)]))
+            )
+            reqs[name] = req
+            execs[name] = ChunkExecutor(
+                req,
+                hz=hz,
+                execute=execution_chunk(hz, execution_s or task.execution_s),
+                low=spec["action_low"],
+                high=spec["action_high"],
+                expected_latency_s=(latency.inference_ms + latency.network_ms.get(name, 0.0)) / 1e3,
+                initial=team.world.current_action(name),
+            )
+        rates = {n: h.control_hz for n, h in team.handles.items()}
+        views = {n: h.observe()["images"] for n, h in team.handles.items()}
+        t0 = time.perf_counter()
+        for t, names in tick_schedule(rates, task.horizon_s):
+            if realtime:
+                time.sleep(max(0.0, t - (time.perf_counter() - t0)))
+            team.advance_to(t)
+            for name in names:
+                h = team.handles[name]
+                cmd = execs[name].tick(lambda h=h: _robot_obs(h))
+                if cmd is not None:
+                    h.act(cmd)
+            if not realtime:
+                for r in reqs.values():  # the simulation waits for the server (simulated time)
+                    if isinstance(r, SimRequester):
+                        r.join()
+            if frame_sink is not None:
+                for name in names:
+                    views[name] = team.handles[name].observe()["images"]
+                frame_sink(team, views, t)
+        team.advance_to(task.horizon_s)
+        robots = {}
+        for name, ex in execs.items():
+            s = ex.stats
+            server = getattr(reqs[name], "server_ms", [])
+            robots[name] = {
+                "requests": s.requests,
+                "chunks": s.chunks,
+                "held_ticks": s.held,
+                "dropped_actions": s.dropped,
+                "median_latency_ticks": float(np.median(s.latency_ticks)) if s.latency_ticks else float("nan"),
+                "median_server_ms": float(np.nanmedian(server)) if server else float("nan"),
+                "errors": len(reqs[name].errors),
+                "first_error": reqs[name].errors[0] if reqs[name].errors else None,
+            }
+        return EpisodeReport(seed, team.score(), dict(task.outcome), robots, time.perf_counter() - t_wall)
+    finally:
+        for c in clients.values():
+            c.close()
+        if team is not None:
+            team.close()
+
+
+def mean_ci(scores: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of a 95% normal interval (0 for fewer than two scores)."""
+    x = np.asarray(scores, float)
+    if len(x) < 2:
+        return float(x.mean()) if len(x) else float("nan"), 0.0
+    return float(x.mean()), float(1.96 * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def write_results(path: Path, meta: dict[str, Any], reports: list[EpisodeReport]) -> Path:
+    import json
+    from dataclasses import asdict
+
+    mean, ci = mean_ci([r.score for r in reports])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        json.dumps({**meta, "mean_score": mean, "ci95": ci, "episodes": [asdict(r) for r in reports]}, indent=2) + "\n"
+    )
+    return path
