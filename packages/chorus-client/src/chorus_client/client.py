@@ -43,8 +43,9 @@ class PolicyClient:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                ws = connect(self.uri, additional_headers=headers, compression=None, max_size=self.max_frame_bytes,
-                             open_timeout=max(1.0, deadline - time.monotonic()))  # fmt: skip
+                conn = connect(self.uri, additional_headers=headers, compression=None, max_size=self.max_frame_bytes,
+                               open_timeout=max(1.0, deadline - time.monotonic()))  # fmt: skip
+                ws = conn.__enter__()  # the connection lives as long as this client (closed in close())
                 break
             except InvalidStatus as e:
                 raise PolicyError(f"{self.uri} refused the connection ({e.response.status_code})") from None

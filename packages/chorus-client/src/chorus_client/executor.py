@@ -1,9 +1,10 @@
 """Asynchronous chunk execution at the robot's own control rate (paper §3.3 and App. B).
 
-Every control tick the executor returns one command. It runs the current chunk open-loop, asks for the
-next chunk ``lead`` ticks before the execution chunk is used up (``lead`` follows the measured
-latency), and when a chunk arrives that was computed from the observation of tick q, starts it at
-index ``now - q``: the actions that elapsed during inference are dropped. If no new chunk has come when
+Every control tick the executor returns one command. It runs the current chunk open-loop for
+``execute`` ticks (the execution chunk), asks for the next chunk ``lead`` ticks before those run out
+(``lead`` follows the measured latency, so the reply lands just in time), and when a chunk arrives that
+was computed from the observation of tick q, starts it at index ``now - q``: the actions that elapsed
+during inference are dropped. If no new chunk has come when
 the execution chunk is spent, it keeps to the old chunk until ``deadline_s`` has passed since the
 request (or the chunk ends), then holds its last command; a chunk with non-finite values or the wrong
 shape is refused. Every command is clipped to the embodiment's limits.
@@ -103,6 +104,7 @@ class ChunkExecutor:
         self._latency = expected_latency_s * self.hz  # ticks, tracked as a moving average
         self.chunk: np.ndarray | None = None
         self.start = 0  # tick whose observation the current chunk answers
+        self.arrived = 0  # tick from which the current chunk is executed
         self.asked_at: int | None = None
         self.last = None if initial is None else self.clip(np.asarray(initial, np.float32))
         self.k = 0
@@ -127,7 +129,7 @@ class ChunkExecutor:
         if lat >= len(chunk):
             self.stats.refused += 1  # it arrived after all of its actions were due
             return
-        self.chunk, self.start = self.clip(chunk), q
+        self.chunk, self.start, self.arrived = self.clip(chunk), q, self.k
         self.stats.chunks += 1
         self.stats.dropped += lat
 
@@ -139,15 +141,16 @@ class ChunkExecutor:
         if got is not None:
             self.asked_at = None
             self._accept(np.asarray(got[0], np.float32), got[1])
-        idx = k - self.start if self.chunk is not None else None
-        execute = min(self.execute, len(self.chunk)) if self.chunk is not None else self.execute
-        if not self.requester.busy and (idx is None or idx >= execute - self.lead):
+        idx = k - self.start if self.chunk is not None else None  # index into the chunk
+        ran = k - self.arrived  # actions of this chunk executed so far
+        due = idx is None or ran >= self.execute - self.lead or idx >= len(self.chunk) - self.lead
+        if not self.requester.busy and due:
             self.requester.submit(obs() if callable(obs) else obs, k)
             self.asked_at = k
             self.stats.requests += 1
         late = self.asked_at is not None and k - self.asked_at > self.deadline_ticks
         usable = self.chunk is not None and idx is not None and idx < len(self.chunk)
-        if usable and (idx < execute or not late):
+        if usable and (ran < self.execute or not late):
             self.last = self.chunk[idx]
         else:
             self.stats.held += 1 if self.chunk is not None or self.last is not None else 0

@@ -1,0 +1,280 @@
+"""Serving: the wire codec, the policy server (batching, validation, fuzzing), the robot-side chunk
+executor with a fake clock, and a decentralized rollout end to end."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import threading
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from chorus_client import ChunkExecutor, PolicyClient, PolicyError, execution_chunk, packb, unpackb
+from chorus_client.msgpack_numpy import FrameError
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from chorus.cli import main
+from chorus.policy import ObservationError, Policy, Query
+from chorus.serving.server import PolicyServer
+from chorus.training.presets import get_preset
+from chorus.training.trainer import train
+
+
+# ------------------------------------------------------------------------------------------- the codec
+def test_codec_round_trip_and_refusals() -> None:
+    msg = {"state": np.arange(7, dtype=np.float32), "img": np.zeros((4, 5, 3), np.uint8), "n": np.int64(3), "s": "x"}
+    back = unpackb(packb(msg))
+    assert back["state"].dtype == np.float32 and np.array_equal(back["state"], msg["state"])
+    assert back["img"].shape == (4, 5, 3) and back["n"] == 3 and back["s"] == "x"
+    with pytest.raises(TypeError):
+        packb({"x": np.array([object()])})
+    # openpi's packer writes bytes keys; those decode too.
+    openpi = msgpack.packb({"a": {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "<f4", b"shape": (2,)}})
+    assert unpackb(openpi)["a"].tolist() == [0.0, 0.0]
+    bad = [
+        {"__ndarray__": True, "data": b"\x00" * 8, "dtype": "|O", "shape": [1]},  # object dtype: never
+        {"__ndarray__": True, "data": b"\x00" * 7, "dtype": "<f4", "shape": [2]},  # bytes do not match
+        {"__ndarray__": True, "data": b"", "dtype": "<f4", "shape": [1 << 40, 1 << 20]},  # huge
+        {"__ndarray__": True, "data": b"", "dtype": "<f4", "shape": [-1]},
+        {"__ndarray__": True, "dtype": "<f4", "shape": [1]},  # no data
+    ]
+    for b in bad:
+        with pytest.raises(FrameError):
+            unpackb(msgpack.packb({"x": b}))
+    with pytest.raises(FrameError):
+        unpackb(b"\xc1\xff\x00garbage")
+    with pytest.raises(FrameError, match="over the limit"):
+        unpackb(packb({"x": np.zeros(100)}), max_bytes=50)
+
+
+# -------------------------------------------------------------------------------------- the executor
+class FakeRequester:
+    """Replies with a chosen chunk ``delay`` ticks after each request (or never, when delay is None)."""
+
+    def __init__(self, make_chunk, delay: int | None) -> None:
+        self.make_chunk, self.delay = make_chunk, delay
+        self.pending: tuple[int, dict] | None = None
+        self.asked: list[int] = []
+
+    @property
+    def busy(self) -> bool:
+        return self.pending is not None
+
+    def submit(self, obs, tick: int) -> None:
+        self.pending = (tick, obs)
+        self.asked.append(tick)
+
+    def poll(self, tick: int):
+        if self.pending is None or self.delay is None or tick < self.pending[0] + self.delay:
+            return None
+        q, _ = self.pending
+        self.pending = None
+        return self.make_chunk(q), q
+
+
+def chunk_for(q: int, h: int = 10) -> np.ndarray:
+    """Chunk computed at tick q: action i is q + i (it names the tick it is meant for)."""
+    return (q + np.arange(h, dtype=np.float32))[:, None].repeat(2, axis=1)
+
+
+def test_executor_drops_elapsed_actions_and_asks_early() -> None:
+    req = FakeRequester(chunk_for, delay=2)
+    ex = ChunkExecutor(req, hz=10, execute=6, low=[-100, -100], high=[100, 100], expected_latency_s=0.2,
+                       initial=np.zeros(2))  # fmt: skip
+    cmds = [ex.tick({}) for _ in range(30)]
+    # Until the first chunk arrives the initial command is held; from then on every command is the
+    # action meant for exactly that tick: the actions that elapsed during inference were dropped.
+    assert [c[0] for c in cmds[:2]] == [0.0, 0.0]
+    assert all(c[0] == k for k, c in enumerate(cmds) if k >= 2)
+    assert ex.stats.dropped == 2 * ex.stats.chunks and ex.stats.latency_ticks[-1] == 2
+    # The next chunk is asked for lead = latency + 1 ticks before the 6 executed actions run out, so
+    # each chunk runs execute - 1 ticks (one tick of margin) before the next takes over.
+    assert req.asked[:4] == [0, 5, 10, 15] and ex.lead == 3
+
+
+def test_executor_holds_on_stall_and_refuses_bad_chunks() -> None:
+    calls = {"n": 0}
+
+    def make(q: int) -> np.ndarray:
+        calls["n"] += 1
+        return chunk_for(q) if calls["n"] == 1 else np.full((10, 2), np.nan, np.float32)
+
+    req = FakeRequester(make, delay=1)
+    ex = ChunkExecutor(req, hz=10, execute=4, low=[-100, -100], high=[5, 100], deadline_s=0.3)
+    cmds = [ex.tick({}) for _ in range(20)]
+    assert cmds[0] is None  # nothing to do before the first chunk (no initial command given)
+    assert [c[1] for c in cmds[1:5]] == [1.0, 2.0, 3.0, 4.0]
+    assert max(c[0] for c in cmds[1:]) == 5.0  # clipped to the limit
+    assert ex.stats.refused >= 1  # the NaN chunk never reached the robot
+    assert all(np.isfinite(c).all() for c in cmds[1:])
+    assert ex.stats.held > 0 and cmds[-1][1] == cmds[-2][1]  # holding the last good command
+    # A server that never answers: the old chunk runs past the execution chunk only until the deadline.
+    ex2 = ChunkExecutor(FakeRequester(chunk_for, delay=None), hz=10, execute=4, low=[-100] * 2, high=[100] * 2,
+                        deadline_s=0.3, initial=np.full(2, 7.0))  # fmt: skip
+    cmds2 = [ex2.tick({})[0] for _ in range(10)]
+    assert cmds2 == [7.0] * 10 and ex2.stats.requests == 1
+
+
+def test_execution_chunks_scale_with_the_rate() -> None:
+    assert (execution_chunk(30), execution_chunk(15), execution_chunk(10, 3.0)) == (40, 20, 30)
+
+
+# ------------------------------------------------------------------------------------------ the server
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    runs = tmp_path_factory.mktemp("serve") / "runs"
+    cfg = get_preset("debug").replace(exp_name="s", runs_dir=str(runs), num_steps=1, val_every=0, save_every=1)
+    return train(cfg, show_progress=False).checkpoint
+
+
+@pytest.fixture(scope="module")
+def server(checkpoint: Path):
+    srv = PolicyServer(Policy.load(checkpoint), port=0, max_batch=8, window_ms=200.0, api_key="k")
+    port = srv.start_in_thread()
+    yield srv, port
+    srv.stop()
+
+
+def good_obs(policy: Policy, robot: str, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    spec = policy.robots[robot].spec
+    images = {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras}
+    return {"images": images, "state": rng.normal(size=spec.state_dim).astype(np.float32)}
+
+
+def test_two_robots_query_at_once_and_get_their_own_layouts(server) -> None:
+    srv, port = server
+    pol = srv.policy
+    replies: dict[str, dict] = {}
+    barrier = threading.Barrier(2)
+
+    def robot(name: str) -> None:
+        with PolicyClient("127.0.0.1", port, robot=name, api_key="k") as c:
+            barrier.wait()
+            replies[name] = c.infer(good_obs(pol, name))
+
+    before = len(srv.batcher.batches)
+    threads = [threading.Thread(target=robot, args=(n,)) for n in ("kinova", "yam")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    for name, r in replies.items():
+        spec = pol.robots[name].spec
+        a = r["actions"]
+        assert a.shape == (pol.horizon, spec.action_dim) and a.dtype == np.float32
+        assert (a >= spec.action_low - 1e-6).all() and (a <= spec.action_high + 1e-6).all()
+    assert replies["kinova"]["actions"].shape[1] == 11 and replies["yam"]["actions"].shape[1] == 7
+    assert 2 in srv.batcher.batches[before:]  # one forward pass for both robots
+    assert replies["kinova"]["server_timing"]["batch_size"] == 2
+
+
+def test_batched_answers_are_the_single_answers(checkpoint: Path) -> None:
+    import torch
+
+    pol = Policy.load(checkpoint)
+    qs = [Query("kinova", good_obs(pol, "kinova", 1)), Query("yam", good_obs(pol, "yam", 2))]
+    noise = torch.randn(2, pol.horizon, 32, generator=torch.Generator().manual_seed(0))
+    both = pol.infer_batch(qs, noise=noise)
+    for i, q in enumerate(qs):
+        alone = pol.infer(q.robot, q.obs, noise=noise[i : i + 1])
+        assert np.allclose(both[i], alone, atol=1e-5)
+
+
+def test_malformed_frames_get_an_error_and_leave_others_alone(server) -> None:
+    srv, port = server
+    pol = srv.policy
+    steady = PolicyClient("127.0.0.1", port, robot="yam", api_key="k")  # a robot mid-session throughout
+    assert steady.request(good_obs(pol, "yam")).shape == (pol.horizon, 7)
+    rng = np.random.default_rng(0)
+    ok = good_obs(pol, "kinova")
+    float_img = {**ok, "images": {k: v.astype(np.float32) for k, v in ok["images"].items()}}
+    nan_state = {**ok, "state": np.full(11, np.nan, np.float32)}
+    huge = msgpack.packb({"robot": "kinova", "state": {"__ndarray__": True, "data": b"", "dtype": "<f4",
+                                                      "shape": [1 << 30, 1 << 30]}})  # fmt: skip
+    frames = [
+        rng.bytes(64),
+        rng.bytes(5000),
+        b"",
+        "a text frame",
+        packb([1, 2, 3]),
+        packb({"robot": "kinova"}),  # missing keys
+        packb({**ok, "robot": "kinova", "state": ok["state"][:3]}),  # wrong shape
+        packb({**float_img, "robot": "kinova"}),  # wrong dtype
+        packb({**nan_state, "robot": "kinova"}),
+        packb({**ok, "robot": "ur5"}),  # unknown robot
+        packb({**ok}),  # which robot?
+        packb({**ok, "robot": "kinova", "extra": 1}),
+        huge,
+    ]
+    for f in frames:
+        with connect(f"ws://127.0.0.1:{port}", additional_headers={"Authorization": "Api-Key k"}) as ws:
+            unpackb(ws.recv())  # metadata
+            ws.send(f)
+            reply = ws.recv(timeout=30)
+            assert isinstance(reply, str) and reply.startswith("bad request"), reply
+            with pytest.raises(ConnectionClosed):  # then the server closes this session
+                ws.recv(timeout=5)
+        assert steady.request(good_obs(pol, "yam", 3)).shape == (pol.horizon, 7)
+    steady.close()
+    with PolicyClient("127.0.0.1", port, robot="kinova", api_key="k") as c:
+        assert np.isfinite(c.request(ok)).all()
+
+
+def test_healthz_api_key_and_one_robot_servers(server, checkpoint: Path) -> None:
+    _, port = server
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", "/healthz")
+    assert conn.getresponse().status == 200
+    with pytest.raises(PolicyError, match="401"):
+        PolicyClient("127.0.0.1", port, robot="kinova", api_key="wrong", connect_timeout_s=2)
+    solo = PolicyServer(Policy.load(checkpoint), port=0, robot="kinova")
+    p = solo.start_in_thread()
+    try:
+        with PolicyClient("127.0.0.1", p) as c:  # no robot name needed: the server is the Kinova's
+            assert list(c.metadata["robots"]) == ["kinova"]
+            assert c.request(good_obs(solo.policy, "kinova")).shape[1] == 11
+        with PolicyClient("127.0.0.1", p, robot="yam") as c, pytest.raises(PolicyError, match="only 'kinova'"):
+            c.request(good_obs(solo.policy, "yam"))
+    finally:
+        solo.stop()
+
+
+def test_policy_checks_observations(checkpoint: Path) -> None:
+    pol = Policy.load(checkpoint)
+    ok = good_obs(pol, "yam")
+    pol.check("yam", ok)
+    with pytest.raises(ObservationError, match="cameras"):
+        pol.check("yam", {**ok, "images": {"top": ok["images"]["top"]}})
+    with pytest.raises(ObservationError, match="uint8"):
+        pol.check("yam", {**ok, "images": {k: v[:8] for k, v in ok["images"].items()}})
+
+
+# -------------------------------------------------------------------------------------------- rollouts
+def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys) -> None:
+    """A tiny checkpoint trained on two simulated basket-lift demos, played through the server and the
+    client package, every robot with its own client, clock and injected latency."""
+    from chorus.sim.collect import collect
+
+    team = tmp_path / "team"
+    collect("basket_lift", 2, team, image_hw=(32, 32))
+    assert main(["data", "stats", str(team)]) == 0
+    runs = tmp_path / "runs"
+    args = ["train", "debug", "--exp-name", "r", "--runs-dir", runs, "--data.no-synthetic", "--data.path", team,
+            "--num-steps", "2"]  # fmt: skip
+    assert main([str(a) for a in args]) == 0
+    out, video = tmp_path / "res.json", tmp_path / "r.mp4"
+    code = main(["rollout", str(runs / "debug/r"), "basket_lift", "--episodes", "1", "--latency-ms", "kinova=250",
+                 "--out", str(out), "--video", str(video)])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    res = json.loads(out.read_text())
+    ep = res["episodes"][0]
+    assert set(ep["robots"]) == {"arx", "kinova"} and res["mean_score"] == ep["score"]
+    for name, s in ep["robots"].items():
+        assert s["errors"] == 0 and s["requests"] > 10 and s["chunks"] >= s["requests"] - 1, (name, s)
+    # 50 ms of inference = 1 tick at 10 Hz; the Kinova's extra 250 ms make it 3 ticks, in simulated time.
+    assert ep["robots"]["arx"]["median_latency_ticks"] == 1 and ep["robots"]["kinova"]["median_latency_ticks"] == 3
+    assert video.stat().st_size > 10_000
