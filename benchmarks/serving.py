@@ -1,0 +1,219 @@
+"""Serving cost: robots batched on one server versus served one after another; decentralized versus
+centralized context length and latency (the paper's Table 1, measured).
+
+    python benchmarks/serving.py [--config pi05_tiny] [--robots 1 2 3 4 8] [--rounds 20] [--threads 2]
+                                 [--device cpu] [--out benchmarks/results/serving.json]
+
+1. A checkpoint of ``--config`` with random weights (two robots' embodiments, two cameras each) is served
+   over loopback websockets. N robots (one client and thread each) query at the same instant, ``rounds``
+   times; each query's round trip is timed at the robot. Once with micro-batching (``max_batch`` = 8),
+   once with ``max_batch`` = 1 (queries served one after another). p50/p99 over all queries.
+2. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
+   query per robot, batched: the context stays one robot's) versus centralized (one query holding every
+   robot's cameras and state: the context grows with N). Parameters: one shared model for CHORUS and the
+   centralized policy, N models for per-robot policies without weight sharing. Full-size pi05 FLOPs per
+   query are analytic. Prints tables and writes JSON.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+from chorus_client import PolicyClient
+from rich.console import Console
+
+from chorus.models.config import get_model_config
+from chorus.models.flops import count_parameters, query_cost
+from chorus.models.pi05.model import Observation, Pi05Model
+from chorus.policy import Policy
+from chorus.serving.server import PolicyServer
+from chorus.training.presets import get_preset
+from chorus.training.trainer import train
+from common import args_dict, machine, median_ms, save, table
+
+
+@dataclass(frozen=True)
+class Args:
+    config: str = "pi05_tiny"
+    robots: tuple[int, ...] = (1, 2, 3, 4, 8)
+    rounds: int = 20  # simultaneous queries per robot count
+    repeats: int = 5  # for the single-forward latencies (median)
+    threads: int = 2
+    device: str = "cpu"
+    window_ms: float = 5.0
+    out: Path = Path("benchmarks/results/serving.json")
+
+
+def make_checkpoint(config: str, root: Path) -> Path:
+    """One optimizer step of ``config`` on the generated toy team (64 px): random-ish weights, real layout."""
+    cfg = get_preset("debug").replace(
+        exp_name="bench", runs_dir=str(root), model=config, num_steps=1, save_every=1, val_every=0, batch_size=2
+    )
+    cfg = cfg.replace(data=cfg.data.__class__(synthetic=True, image_hw=(64, 64), num_workers=0, val_fraction=0.0))
+    return train(cfg, show_progress=False).checkpoint
+
+
+def obs_for(policy: Policy, robot: str, rng: np.random.Generator) -> dict:
+    spec = policy.robots[robot].spec
+    return {
+        "images": {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras},
+        "state": rng.normal(size=spec.state_dim).astype(np.float32),
+    }
+
+
+def round_trips(policy: Policy, n: int, rounds: int, max_batch: int, window_ms: float) -> list[float]:
+    srv = PolicyServer(policy, port=0, max_batch=max_batch, window_ms=window_ms)
+    port = srv.start_in_thread()
+    names = [list(policy.robots)[i % len(policy.robots)] for i in range(n)]
+    clients = [PolicyClient("127.0.0.1", port, robot=r) for r in names]
+    rng = np.random.default_rng(0)
+    obs = [obs_for(policy, r, rng) for r in names]
+    for c, o in zip(clients, obs, strict=True):
+        c.infer(o)  # warm-up
+    times: list[float] = []
+    lock = threading.Lock()
+    for _ in range(rounds):
+        barrier = threading.Barrier(n)
+
+        def one(i: int, barrier: threading.Barrier = barrier) -> None:
+            barrier.wait()
+            t = time.perf_counter()
+            clients[i].infer(obs[i])
+            with lock:
+                times.append((time.perf_counter() - t) * 1e3)
+
+        ts = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    for c in clients:
+        c.close()
+    srv.stop()
+    return times
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    console = Console()
+    ckpt = make_checkpoint(args.config, Path(tempfile.mkdtemp(prefix="chorus_bench_serve_")))
+    policy = Policy.load(ckpt, device=args.device)
+    rows = []
+    for n in args.robots:
+        b = round_trips(policy, n, args.rounds, 8, args.window_ms)
+        s = round_trips(policy, n, args.rounds, 1, args.window_ms)
+        rows.append(
+            {
+                "robots": n,
+                "batched_p50": float(np.percentile(b, 50)),
+                "batched_p99": float(np.percentile(b, 99)),
+                "sequential_p50": float(np.percentile(s, 50)),
+                "sequential_p99": float(np.percentile(s, 99)),
+            }
+        )
+    one = rows[0]["batched_p50"] if rows[0]["robots"] == 1 else float("nan")
+    t1 = table(
+        f"{args.config} served on {args.device}: round trip per query (ms), N robots at once",
+        "N",
+        "batched p50",
+        "batched p99",
+        "one after another p50",
+        "one after another p99",
+        "batched p50 / N=1",
+    )
+    for r in rows:
+        t1.add_row(
+            str(r["robots"]),
+            f"{r['batched_p50']:.1f}",
+            f"{r['batched_p99']:.1f}",
+            f"{r['sequential_p50']:.1f}",
+            f"{r['sequential_p99']:.1f}",
+            f"{r['batched_p50'] / one:.2f}",
+        )
+    console.print(t1)
+
+    # ---------------------------------------------------------------- Table 1: decentralized vs centralized
+    mcfg = get_model_config(args.config)
+    model = Pi05Model(mcfg).eval().to(args.device)
+    params = count_parameters(mcfg)["total"]
+    full = get_model_config("pi05")
+    full_params = count_parameters(full)["total"]
+    cams, prompt = 2, 48  # per robot: two cameras, an identity prompt with state of ~48 tokens
+    table1 = []
+    for n in (1, 2, 3, 4, 8):
+        dec_obs = Observation.fake(mcfg, batch_size=n, slots=tuple(f"c{i}" for i in range(cams)))
+        dec_obs = Observation(
+            dec_obs.images, dec_obs.image_masks, dec_obs.tokens[:, :prompt], dec_obs.token_mask[:, :prompt]
+        )
+        cen_obs = Observation.fake(mcfg, batch_size=1, slots=tuple(f"c{i}" for i in range(cams * n)))
+        cen_len = min(mcfg.max_token_len, prompt * n)
+        cen_obs = Observation(
+            cen_obs.images, cen_obs.image_masks, cen_obs.tokens[:, :cen_len], cen_obs.token_mask[:, :cen_len]
+        )
+        dec_ms = median_ms(lambda o=dec_obs: model.sample_actions(o), args.repeats)
+        cen_ms = median_ms(lambda o=cen_obs: model.sample_actions(o), args.repeats)
+        dec_ctx = cams * mcfg.vision.num_tokens + prompt + mcfg.action_horizon
+        cen_ctx = cams * n * mcfg.vision.num_tokens + cen_len + mcfg.action_horizon
+        table1.append(
+            {
+                "robots": n,
+                "params_chorus": params,
+                "params_centralized": params,
+                "params_per_robot_no_ws": n * params,
+                "pi05_params_chorus": full_params,
+                "pi05_params_per_robot_no_ws": n * full_params,
+                "context_decentralized": dec_ctx,
+                "context_centralized": cen_ctx,
+                "ms_decentralized_batch_of_n": dec_ms,
+                "ms_centralized_one_query": cen_ms,
+                "pi05_tflop_decentralized_per_robot": query_cost(full, cameras=cams, prompt_tokens=200).total / 1e12,
+                "pi05_tflop_centralized": query_cost(full, cameras=cams * n, prompt_tokens=200).total / 1e12,
+            }
+        )
+    t2 = table(
+        f"Table 1, measured ({args.config}, {args.device}) with pi05 analytic",
+        "N",
+        "context dec.",
+        "context cen.",
+        "ms dec. (N batched)",
+        "ms cen. (1 query)",
+        "params CHORUS",
+        "params w/o WS",
+        "pi05 TFLOP dec./robot",
+        "pi05 TFLOP cen.",
+    )
+    for r in table1:
+        t2.add_row(
+            str(r["robots"]),
+            str(r["context_decentralized"]),
+            str(r["context_centralized"]),
+            f"{r['ms_decentralized_batch_of_n']:.1f}",
+            f"{r['ms_centralized_one_query']:.1f}",
+            f"{r['pi05_params_chorus'] / 1e9:.2f}B",
+            f"{r['pi05_params_per_robot_no_ws'] / 1e9:.2f}B",
+            f"{r['pi05_tflop_decentralized_per_robot']:.1f}",
+            f"{r['pi05_tflop_centralized']:.1f}",
+        )
+    console.print(t2)
+    return save(
+        {
+            "benchmark": "serving",
+            "machine": machine(),
+            "args": args_dict(args),
+            "round_trip_ms": rows,
+            "table1": table1,
+        },
+        args.out,
+        console,
+    )
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
