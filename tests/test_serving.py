@@ -6,6 +6,7 @@ from __future__ import annotations
 import http.client
 import json
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -254,20 +255,26 @@ def test_policy_checks_observations(checkpoint: Path) -> None:
 
 
 # -------------------------------------------------------------------------------------------- rollouts
-def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys) -> None:
-    """A tiny checkpoint trained on two simulated basket-lift demos, played through the server and the
-    client package, every robot with its own client, clock and injected latency."""
+@pytest.fixture(scope="module")
+def checkpoint_sim(tmp_path_factory) -> Path:
+    """A tiny checkpoint trained on two simulated basket-lift demos (32 px)."""
     from chorus.sim.collect import collect
 
-    team = tmp_path / "team"
+    root = tmp_path_factory.mktemp("simckpt")
+    team = root / "team"
     collect("basket_lift", 2, team, image_hw=(32, 32))
     assert main(["data", "stats", str(team)]) == 0
-    runs = tmp_path / "runs"
-    args = ["train", "debug", "--exp-name", "r", "--runs-dir", runs, "--data.no-synthetic", "--data.path", team,
-            "--num-steps", "2"]  # fmt: skip
+    args = ["train", "debug", "--exp-name", "r", "--runs-dir", root / "runs", "--data.no-synthetic",
+            "--data.path", team, "--num-steps", "2"]  # fmt: skip
     assert main([str(a) for a in args]) == 0
+    return root / "runs/debug/r"
+
+
+def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys, checkpoint_sim: Path) -> None:
+    """The checkpoint played through the server and the client package, every robot with its own
+    client, clock and injected latency."""
     out, video = tmp_path / "res.json", tmp_path / "r.mp4"
-    code = main(["rollout", str(runs / "debug/r"), "basket_lift", "--episodes", "1", "--latency-ms", "kinova=250",
+    code = main(["rollout", str(checkpoint_sim), "basket_lift", "--episodes", "1", "--latency-ms", "kinova=250",
                  "--out", str(out), "--video", str(video)])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     res = json.loads(out.read_text())
@@ -278,3 +285,20 @@ def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys) -> None:
     # 50 ms of inference = 1 tick at 10 Hz; the Kinova's extra 250 ms make it 3 ticks, in simulated time.
     assert ep["robots"]["arx"]["median_latency_ticks"] == 1 and ep["robots"]["kinova"]["median_latency_ticks"] == 3
     assert video.stat().st_size > 10_000
+
+
+def test_realtime_rollout_keeps_wall_clock_pace(tmp_path: Path, checkpoint_sim: Path, monkeypatch) -> None:
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
+    srv = PolicyServer(Policy.load(checkpoint_sim), port=0)
+    port = srv.start_in_thread()
+    try:
+        t = time.perf_counter()
+        rep = run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), seed=5, realtime=True)
+        wall = time.perf_counter() - t
+    finally:
+        srv.stop()
+    assert wall >= 2.0  # the simulation never ran ahead of the wall clock
+    assert all(s["requests"] >= 1 and s["chunks"] >= 1 for s in rep.robots.values()), rep.robots
