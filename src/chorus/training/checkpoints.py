@@ -257,6 +257,7 @@ class CheckpointContent:
     meta: PolicyMeta
     tokenizer_file: Path | None = None
     base_dir: Path | None = None  # LoRA: the run's saved base (model.safetensors + config.json)
+    git: dict[str, Any] | None = None  # the code's commit when the run started (not when a checkpoint is saved)
 
 
 def save_checkpoint(
@@ -300,7 +301,7 @@ def save_checkpoint(
     _write_json(tmp / ROBOTS_FILE, content.meta.to_json())
     if content.tokenizer_file is not None:
         shutil.copy2(content.tokenizer_file, tmp / "tokenizer.model")
-    _write_json(tmp / "git.json", git_commit())
+    _write_json(tmp / "git.json", content.git if content.git is not None else git_commit())
     opt_t, opt_rest = _flatten_optimizer(optimizer_state)
     save_file(opt_t, str(tmp / STATE / "optimizer.safetensors"))
     _write_json(tmp / STATE / "optimizer.json", opt_rest)

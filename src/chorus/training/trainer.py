@@ -253,7 +253,7 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
             raise ChorusError(f"{run}: already trained {start} steps; pass a larger --num-steps to continue")
     ema = EMA(model, cfg.ema_decay, ema_state) if cfg.ema_decay is not None else None
     meta = _policy_meta(data, cfg)
-    content = ck.CheckpointContent(cfg, model_cfg, data.stats, meta, tok_file, base_dir)
+    content = ck.CheckpointContent(cfg, model_cfg, data.stats, meta, tok_file, base_dir, git=ck.git_commit())
     logger = MetricsLogger(run, config=cfg.to_json(), wandb=cfg.wandb, resume=cfg.resume) if info.is_main else None
     if info.is_main:
         _print_plan(cfg, data, model, info, micro, start, run)
