@@ -1,12 +1,12 @@
 """Serving cost: robots batched on one server versus served one after another; decentralized versus
 centralized context length and latency (the paper's Table 1, measured).
 
-    python benchmarks/serving.py [--config pi05_tiny] [--robots 1 2 3 4 8] [--rounds 20] [--threads 2]
+    python benchmarks/serving.py [--config pi05_tiny] [--robots 1 2 3 4 8] [--rounds 40] [--threads 2]
                                  [--device cpu] [--out benchmarks/results/serving.json]
 
 1. A checkpoint of ``--config`` with random weights (two robots' embodiments, two cameras each) is served
-   over loopback websockets. N robots (one client and thread each) query at the same instant, ``rounds``
-   times; each query's round trip is timed at the robot. Once with micro-batching (``max_batch`` = 8),
+   by ``chorus serve`` in its own process over loopback websockets. N robots (one client and thread
+   each) query at the same instant, ``rounds`` times; each query's round trip is timed at the robot. Once with micro-batching (``max_batch`` = 8),
    once with ``max_batch`` = 1 (queries served one after another). p50/p99 over all queries.
 2. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
    query per robot, batched: the context stays one robot's) versus centralized (one query holding every
@@ -17,9 +17,14 @@ centralized context length and latency (the paper's Table 1, measured).
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +38,6 @@ from chorus.models.config import get_model_config
 from chorus.models.flops import count_parameters, query_cost
 from chorus.models.pi05.model import Observation, Pi05Model
 from chorus.policy import Policy
-from chorus.serving.server import PolicyServer
 from chorus.training.presets import get_preset
 from chorus.training.trainer import train
 from common import args_dict, machine, median_ms, save, table
@@ -43,7 +47,7 @@ from common import args_dict, machine, median_ms, save, table
 class Args:
     config: str = "pi05_tiny"
     robots: tuple[int, ...] = (1, 2, 3, 4, 8)
-    rounds: int = 20  # simultaneous queries per robot count
+    rounds: int = 40  # simultaneous queries per robot count
     repeats: int = 5  # for the single-forward latencies (median)
     threads: int = 2
     device: str = "cpu"
@@ -68,15 +72,37 @@ def obs_for(policy: Policy, robot: str, rng: np.random.Generator) -> dict:
     }
 
 
-def round_trips(policy: Policy, n: int, rounds: int, max_batch: int, window_ms: float) -> list[float]:
-    srv = PolicyServer(policy, port=0, max_batch=max_batch, window_ms=window_ms)
-    port = srv.start_in_thread()
+def start_server(
+    ckpt: Path, max_batch: int, window_ms: float, threads: int, device: str
+) -> tuple[subprocess.Popen, int]:
+    """`chorus serve` in its own process, as deployed (clients in this process never share its GIL)."""
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    cmd = [sys.executable, "-m", "chorus.cli", "serve", str(ckpt), "--port", str(port), "--max-batch", str(max_batch),
+           "--window-ms", str(window_ms), "--device", device]  # fmt: skip
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(600):
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as r:
+                if r.status == 200:
+                    return proc, port
+        except OSError:
+            time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError("the server did not come up")
+
+
+def round_trips(ckpt: Path, policy: Policy, n: int, rounds: int, max_batch: int, args: Args) -> list[float]:
+    proc, port = start_server(ckpt, max_batch, args.window_ms, args.threads, args.device)
     names = [list(policy.robots)[i % len(policy.robots)] for i in range(n)]
     clients = [PolicyClient("127.0.0.1", port, robot=r) for r in names]
     rng = np.random.default_rng(0)
     obs = [obs_for(policy, r, rng) for r in names]
-    for c, o in zip(clients, obs, strict=True):
-        c.infer(o)  # warm-up
+    for _ in range(3):
+        for c, o in zip(clients, obs, strict=True):
+            c.infer(o)  # warm-up
     times: list[float] = []
     lock = threading.Lock()
     for _ in range(rounds):
@@ -96,7 +122,8 @@ def round_trips(policy: Policy, n: int, rounds: int, max_batch: int, window_ms: 
             t.join()
     for c in clients:
         c.close()
-    srv.stop()
+    proc.terminate()
+    proc.wait(30)
     return times
 
 
@@ -107,8 +134,8 @@ def main(args: Args) -> dict:
     policy = Policy.load(ckpt, device=args.device)
     rows = []
     for n in args.robots:
-        b = round_trips(policy, n, args.rounds, 8, args.window_ms)
-        s = round_trips(policy, n, args.rounds, 1, args.window_ms)
+        b = round_trips(ckpt, policy, n, args.rounds, 8, args)
+        s = round_trips(ckpt, policy, n, args.rounds, 1, args)
         rows.append(
             {
                 "robots": n,
