@@ -6,8 +6,9 @@ centralized context length and latency (the paper's Table 1, measured).
 
 1. A checkpoint of ``--config`` with random weights (two robots' embodiments, two cameras each) is served
    by ``chorus serve`` in its own process over loopback websockets. N robots (one client and thread
-   each) query at the same instant, ``rounds`` times; each query's round trip is timed at the robot. Once with micro-batching (``max_batch`` = 8),
-   once with ``max_batch`` = 1 (queries served one after another). p50/p99 over all queries.
+   each) query at the same instant, ``rounds`` times; each query's round trip is timed at the robot.
+   Once with micro-batching (``max_batch`` = 8), once with ``max_batch`` = 1 (queries served one after
+   another). p50/p99 over all queries.
 2. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
    query per robot, batched: the context stays one robot's) versus centralized (one query holding every
    robot's cameras and state: the context grows with N). Parameters: one shared model for CHORUS and the
