@@ -300,5 +300,5 @@ def test_realtime_rollout_keeps_wall_clock_pace(tmp_path: Path, checkpoint_sim: 
         wall = time.perf_counter() - t
     finally:
         srv.stop()
-    assert wall >= 2.0  # the simulation never ran ahead of the wall clock
+    assert wall >= 1.9  # the simulation never ran ahead of the wall clock (its last tick is at 1.9 s)
     assert all(s["requests"] >= 1 and s["chunks"] >= 1 for s in rep.robots.values()), rep.robots

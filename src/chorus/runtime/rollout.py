@@ -14,7 +14,6 @@ simulation keeps pace with real time and every latency is what it really is.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,50 +43,35 @@ class LatencyModel:
         return max(0.0, self.inference_ms + self.network_ms.get(robot, 0.0) + j)
 
 
-class SimRequester:
+class SimRequester(ThreadRequester):
     """A robot's requests in simulated time: the query goes to the server at once (in a thread, so
     robots querying at the same instant are batched) and its reply is released ``latency`` later."""
 
     def __init__(self, client: PolicyClient, robot: str, hz: float, latency: LatencyModel, rng: np.random.Generator):
+        super().__init__(self._infer)
         self.client, self.robot, self.hz, self.latency, self.rng = client, robot, hz, latency, rng
-        self._thread: threading.Thread | None = None
-        self._reply: np.ndarray | None = None
-        self.errors: list[str] = []
-        self._asked = 0
         self._ready = 0
         self.server_ms: list[float] = []
 
-    @property
-    def busy(self) -> bool:
-        return self._thread is not None
+    def _infer(self, obs: dict[str, Any]) -> np.ndarray:
+        reply = self.client.infer(obs)
+        self.server_ms.append(float(reply.get("server_timing", {}).get("infer_ms", float("nan"))))
+        return np.asarray(reply["actions"], np.float32)
 
     def submit(self, obs: dict[str, Any], tick: int) -> None:
-        def work() -> None:
-            try:
-                reply = self.client.infer(obs)
-                self._reply = np.asarray(reply["actions"], np.float32)
-                self.server_ms.append(float(reply.get("server_timing", {}).get("infer_ms", float("nan"))))
-            except Exception as e:  # the executor holds; the episode goes on
-                self.errors.append(f"{type(e).__name__}: {e}")
-
-        self._asked = tick
         self._ready = tick + math.ceil(self.latency.sample(self.robot, self.rng) / 1e3 * self.hz - 1e-9)
-        self._reply = None
-        self._thread = threading.Thread(target=work, daemon=True)
-        self._thread.start()
+        super().submit(obs, tick)
 
     def join(self) -> None:
+        """Wait for the server (the simulation does not advance meanwhile)."""
         if self._thread is not None:
             self._thread.join()
 
     def poll(self, tick: int) -> tuple[np.ndarray, int] | None:
-        if self._thread is None or tick < self._ready:
+        if tick < self._ready:
             return None
-        self._thread.join()
-        self._thread = None
-        if self._reply is None:
-            return None
-        return self._reply, self._asked
+        self.join()
+        return super().poll(tick)
 
 
 @dataclass
