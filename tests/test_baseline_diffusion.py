@@ -1,0 +1,106 @@
+"""The diffusion-policy baseline: its parts behave, and it learns a chunk it is shown."""
+
+from __future__ import annotations
+
+import torch
+
+from chorus.baselines.diffusion.model import (
+    ConditionalUnet1D,
+    DiffusionConfig,
+    DiffusionPolicy,
+    NoiseSchedule,
+    SpatialSoftmax,
+)
+
+
+def small(**kw) -> DiffusionConfig:
+    base = {"action_dim": 3, "state_dim": 2, "cameras": ("top",), "image_size": 16, "horizon": 8,
+            "encoder_channels": (8, 8, 8), "keypoints": 4, "unet_channels": (16, 32), "step_embed_dim": 16,
+            "groups": 4}  # fmt: skip
+    return DiffusionConfig(**{**base, **kw})
+
+
+def test_spatial_softmax_finds_the_bright_spot() -> None:
+    ss = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        ss.proj.weight.fill_(50.0)
+        ss.proj.bias.zero_()
+    x = torch.zeros(1, 1, 9, 9)
+    x[0, 0, 2, 6] = 1.0  # row 2 (y), column 6 (x)
+    kx, ky = ss(x)[0].tolist()
+    assert abs(kx - (-1 + 2 * 6 / 8)) < 0.02 and abs(ky - (-1 + 2 * 2 / 8)) < 0.02
+
+
+def test_ddim_with_a_perfect_noise_model_returns_the_data() -> None:
+    pol = DiffusionPolicy(small())
+    x0 = torch.linspace(-0.8, 0.8, 8)[None, :, None].repeat(1, 1, 3)
+    ac = pol.schedule.alphas_cumprod
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t, cond):
+            a = ac[t].view(-1, 1, 1)
+            return (x - a.sqrt() * x0) / (1 - a).sqrt()
+
+    pol.unet = Oracle()
+    out = pol.sample({"top": torch.zeros(1, 2, 3, 16, 16)}, torch.zeros(1, 2, 2))
+    assert torch.allclose(out, x0, atol=1e-5)
+
+
+def test_schedule_goes_from_data_to_noise() -> None:
+    s = NoiseSchedule(100)
+    a = s.alphas_cumprod
+    assert a[0] > 0.99 and a[-1] < 1e-3 and bool((a[1:] < a[:-1]).all())
+    assert s.ddim_timesteps(10) == [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
+
+
+def test_unet_keeps_the_chunk_shape_and_uses_the_condition() -> None:
+    cfg = small()
+    net = ConditionalUnet1D(cfg)
+    x, t = torch.randn(2, cfg.horizon, cfg.action_dim), torch.tensor([3, 50])
+    c1, c2 = torch.zeros(2, cfg.cond_dim), torch.ones(2, cfg.cond_dim)
+    y = net(x, t, c1)
+    assert y.shape == x.shape and not torch.allclose(y, net(x, t, c2))
+
+
+def test_it_learns_a_chunk_per_observation() -> None:
+    torch.manual_seed(0)
+    cfg = small(sample_steps=20)
+    pol = DiffusionPolicy(cfg)
+    # Two observations: a bright square top-left, or bottom-right (GroupNorm would erase a mere
+    # difference in overall brightness), each with its own action chunk to learn.
+    img = torch.full((2, 2, 3, 16, 16), -1.0)
+    img[0, :, :, 1:6, 1:6] = 1.0
+    img[1, :, :, 10:15, 10:15] = 1.0
+    images = {"top": img}
+    state = torch.zeros(2, 2, 2)
+    target = torch.stack([torch.linspace(-0.8, 0.8, 8)[:, None].repeat(1, 3), torch.full((8, 3), -0.5)])
+    opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(500):  # 8 (noise, step) draws per observation per update
+        loss = pol.compute_loss({"top": img.repeat(8, 1, 1, 1, 1)}, state.repeat(8, 1, 1), target.repeat(8, 1, 1))
+        losses.append(float(loss.mean().detach()))
+        opt.zero_grad()
+        loss.mean().backward()
+        opt.step()
+    assert sum(losses[-25:]) < 0.15 * sum(losses[:25])
+    pol.eval()
+    out = pol.sample(images, state, noise=torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(1)))
+    assert out.shape == (2, 8, 3)
+    own = (out - target).abs().mean(dim=(1, 2))
+    swapped = (out - target.flip(0)).abs().mean(dim=(1, 2))
+    assert (own < 0.15).all() and (own < 0.5 * swapped).all(), (own, swapped)  # each gets its own chunk back
+
+
+def test_padded_steps_do_not_count() -> None:
+    torch.manual_seed(0)
+    pol = DiffusionPolicy(small())
+    images = {"top": torch.rand(2, 2, 3, 16, 16) * 2 - 1}
+    state = torch.zeros(2, 2, 2)
+    actions, noise, t = torch.randn(2, 8, 3), torch.randn(2, 8, 3), torch.tensor([10, 60])
+    pad = torch.zeros(2, 8, dtype=torch.bool)
+    pad[0, 5:] = True  # the first chunk ran past its episode's end after 5 steps
+    loss = pol.compute_loss(images, state, actions, pad, noise=noise, t=t)
+    with torch.no_grad():
+        pred = pol.unet(pol.schedule.add_noise(actions, noise, t), t, pol.condition(images, state))
+    per_step = (pred - noise).square().mean(dim=-1)  # (2, 8)
+    assert torch.allclose(loss, torch.stack([per_step[0, :5].mean(), per_step[1].mean()]), atol=1e-6)
