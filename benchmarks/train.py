@@ -49,7 +49,7 @@ class Args:
 
 
 def loader_rate(cfg: TrainConfig, root: Path, steps: int) -> float:
-    data = build_data(cfg, root, 50, rank=0, world_size=1)
+    data = build_data(cfg, root, 50)
     loader = make_loader(data, cfg.replace(num_steps=steps + 2), Slice(0, 1, 1, cfg.batch_size), 0)
     it = iter(loader)
     next(it)  # workers started, first batches prefetched
@@ -61,7 +61,7 @@ def loader_rate(cfg: TrainConfig, root: Path, steps: int) -> float:
 
 
 def step_ms(cfg: TrainConfig, root: Path, finetune: str, draws: int, repeats: int) -> float:
-    data = build_data(cfg, root, 50, rank=0, world_size=1)
+    data = build_data(cfg, root, 50)
     from torch.utils.data import default_collate
 
     raw = default_collate([data.train[i] for i in range(cfg.batch_size)])

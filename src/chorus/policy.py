@@ -135,11 +135,14 @@ class Policy:
         }
 
     @torch.no_grad()
-    def infer_batch(self, queries: Sequence[Query], *, noise: torch.Tensor | None = None) -> list[np.ndarray]:
+    def infer_batch(
+        self, queries: Sequence[Query], *, noise: torch.Tensor | None = None, checked: bool = False
+    ) -> list[np.ndarray]:
         """One forward pass for every query (any mix of robots) -> per query (H, action_dim) float32 in the
-        robot's own units, clipped to its limits."""
-        for q in queries:
-            self.check(q.robot, q.obs)
+        robot's own units, clipped to its limits. ``checked``: the caller already ran :meth:`check`."""
+        if not checked:
+            for q in queries:
+                self.check(q.robot, q.obs)
         batch = default_collate([self._item(q) for q in queries])
         obs = self.inputs.observation(batch).to(self.device)
         actions = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()

@@ -85,6 +85,9 @@ class PolicyServer:
         self.policy.check(robot, msg)
         return Query(robot, msg)
 
+    def _infer_checked(self, queries: list[Query]) -> list:
+        return self.policy.infer_batch(queries, checked=True)  # every query passed _parse's check
+
     async def _handler(self, ws: ServerConnection) -> None:
         assert self.batcher is not None
         await ws.send(packb(self.metadata))
@@ -126,7 +129,7 @@ class PolicyServer:
     # ------------------------------------------------------------------------------------ lifecycle
     async def serve(self, ready: threading.Event | None = None) -> None:
         self._loop = asyncio.get_running_loop()
-        self.batcher = MicroBatcher(self.policy.infer_batch, max_batch=self.max_batch, window_ms=self.window_ms)
+        self.batcher = MicroBatcher(self._infer_checked, max_batch=self.max_batch, window_ms=self.window_ms)
         self.batcher.start()
         async with serve(
             self._handler,

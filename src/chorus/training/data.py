@@ -102,7 +102,7 @@ def training_root(config: TrainConfig, run: Path, *, is_main: bool) -> Path:
     return path
 
 
-def build_data(config: TrainConfig, root: Path, horizon: int, *, rank: int, world_size: int) -> TrainData:
+def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
     source = open_source(root)
     stats_path = Path(root) / NORM_STATS_NAME
     if not stats_path.is_file():

@@ -219,7 +219,7 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
     else:
         base, src = build_base(cfg, device)
     model_cfg = base.config
-    data = build_data(cfg, root, model_cfg.action_horizon, rank=info.rank, world_size=info.world_size)
+    data = build_data(cfg, root, model_cfg.action_horizon)
     warn_unused_robots(data)
     tok_file = _tokenizer_file(model_cfg, src)
     inputs = ModelInputs(model_cfg, make_tokenizer(model_cfg, tok_file))
