@@ -67,9 +67,10 @@ def test_play_writes_a_video_of_every_view(capsys, tmp_path: Path) -> None:
     assert not np.array_equal(frames[10, :, 320:480], frames[10, :, 480:])
 
 
-def test_tasks_lists_both(capsys) -> None:
+def test_tasks_lists_every_task(capsys) -> None:
     code, out, _ = run(capsys, "sim", "tasks")
-    assert code == 0 and all(t in out for t in ("basket_lift", "handover", "tape_measure")) and "30 Hz" in out
+    tasks = ("basket_lift", "handover", "tape_measure", "three_robot_transport")
+    assert code == 0 and all(t in out for t in tasks) and "30 Hz" in out
 
 
 def test_perturbation_moves_the_book_and_the_scripted_kinova_recovers(capsys, tmp_path: Path) -> None:

@@ -53,7 +53,7 @@ def trained_state(run: Path, step: int) -> dict[str, torch.Tensor]:
 # ------------------------------------------------------------------------------------ presets and CLI
 def test_paper_presets_carry_the_appendix_table() -> None:
     presets = list_presets()
-    for task in ("basket_lift", "handover", "tape_measure"):
+    for task in ("basket_lift", "handover", "tape_measure", "three_robot_transport"):
         assert task in presets and f"pi05_{task}" in presets
         c = get_preset(f"pi05_{task}")
         o = c.optim
@@ -61,7 +61,10 @@ def test_paper_presets_carry_the_appendix_table() -> None:
         assert (o.peak_lr, o.decay_lr, o.warmup_steps, o.decay_steps) == (2.5e-5, 2.5e-6, 1000, 30_000)
         assert (o.b1, o.b2, o.weight_decay, o.clip_grad_norm) == (0.9, 0.95, 1e-10, 1.0)
         assert (c.lora.vlm_rank, c.lora.expert_rank) == (16, 32)
-        assert c.data.weighting == "uniform" and not c.data.robot_weights
+        assert c.data.weighting == "uniform"
+        # §3.2: the three-robot team upweights the Kinova 2x; two-robot teams sample uniformly
+        assert c.data.robot_weights == ({"kinova": 2.0} if task == "three_robot_transport" else {})
+        assert get_preset(task).data.robot_weights == c.data.robot_weights
     from chorus.models.config import get_model_config
 
     assert get_model_config("pi05").action_horizon == 50  # the paper's training chunk size

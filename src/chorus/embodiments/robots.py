@@ -23,7 +23,7 @@ _BASE = (
 _EE_POS = (
     Dim("ee_x", "ee_pos", -1.0, 1.0, unit="m"),
     Dim("ee_y", "ee_pos", -1.0, 1.0, unit="m"),
-    Dim("ee_z", "ee_pos", -0.2, 1.5, unit="m"),
+    Dim("ee_z", "ee_pos", -0.8, 1.5, unit="m"),  # mounts sit ~0.6 m up: down to the floor
 )
 _EE_QUAT = tuple(Dim(f"ee_q{c}", "ee_rot", -1.0, 1.0, unit="quat") for c in "xyzw")
 _EE_EULER = tuple(Dim(f"ee_{c}", "ee_rot", -math.pi, math.pi, unit="rad") for c in ("roll", "pitch", "yaw"))

@@ -4,19 +4,25 @@ Each robot's stream holds what its own cameras and state showed at its own contr
 command its operator sent. Only successful demonstrations are kept (as with human teleoperation); the
 success rate and the collection rule (every robot keeps its teammates and the workspace in view) are
 reported. Episodes are simulated in worker processes and written in seed order by this one.
+
+``short_streams`` reproduces the paper's asymmetric three-robot data (App. B: part of the Kinova's
+door-opening recordings were lost): in that fraction of kept episodes the named robot's stream stops
+early (after 30-70 % of its frames, drawn per episode), while its teammates' streams are whole.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from chorus.data.team import TeamWriter
 from chorus.errors import ChorusError, require_new_dir
 from chorus.sim.tasks import TaskConfig, get_task
-from chorus.sim.team import EpisodeResult, SimTeam, run_episode, scripted_controllers
+from chorus.sim.team import EpisodeResult, Recording, SimTeam, run_episode, scripted_controllers
 
 VISIBILITY_EVERY = 5  # check the collection rule on every 5th control tick of each robot
 
@@ -30,6 +36,7 @@ class CollectReport:
     failed_seeds: list[int] = field(default_factory=list)
     visibility: dict[str, float] = field(default_factory=dict)  # mean over kept episodes, per robot
     sim_seconds: float = 0.0
+    shortened: dict[str, list[int]] = field(default_factory=dict)  # robot -> kept episodes cut short
 
     @property
     def success_rate(self) -> float:
@@ -69,12 +76,17 @@ def collect(
     seed: int = 0,
     image_hw: tuple[int, int] = (64, 64),
     max_attempts: int | None = None,
+    short_streams: Mapping[str, float] | None = None,
     progress=None,
 ) -> CollectReport:
-    """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset."""
+    """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset.
+
+    ``short_streams`` = {robot: fraction}: in that fraction of the kept episodes (chosen from ``seed``),
+    the robot's recording stops early, as when part of a robot's data is lost."""
     if episodes < 1:
         raise ChorusError("episodes must be at least 1")
     task = get_task(task_name, TaskConfig(image_hw))
+    short = check_short_streams(short_streams or {}, [p.name for p in task.robots()])
     out = Path(out)
     require_new_dir(out)
     placements = task.robots()
@@ -82,12 +94,12 @@ def collect(
     writer = TeamWriter.create(
         out, team=task.name, task=task.task_text, robots=[(p.name, p.spec, roles[p.name]) for p in placements]
     )
-    report = CollectReport(task_name, out)
+    report = CollectReport(task_name, out, shortened={r: [] for r in short})
     limit = max_attempts or max(episodes + 5, int(episodes * 1.5))
     vis_sum = {p.name: 0.0 for p in placements}
     results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers)
     try:
-        _record(results, writer, report, vis_sum, episodes, progress)
+        _record(results, writer, report, vis_sum, episodes, progress, _Shortener(short, seed))
     finally:
         results.close()  # stops the worker pool once enough episodes are kept
     writer.finalize()
@@ -100,8 +112,38 @@ def collect(
     return report
 
 
+def check_short_streams(short: Mapping[str, float], robots: list[str]) -> dict[str, float]:
+    unknown = sorted(set(short) - set(robots))
+    if unknown:
+        raise ChorusError(f"short streams for {unknown}: the team has {robots}")
+    bad = {r: f for r, f in short.items() if not 0.0 <= f <= 1.0}
+    if bad:
+        raise ChorusError(f"short-stream fractions must lie in [0, 1], got {bad}")
+    return dict(short)
+
+
+class _Shortener:
+    """Decides, per kept episode and robot, whether (and where) the robot's stream stops early."""
+
+    def __init__(self, short: dict[str, float], seed: int) -> None:
+        self.short = short
+        self.rng = np.random.default_rng([seed, 7919])
+
+    def cut(self, robot: str, rec: Recording) -> Recording:
+        if robot not in self.short or self.rng.random() >= self.short[robot]:
+            return rec
+        n = max(1, int(len(rec.times) * self.rng.uniform(0.3, 0.7)))
+        return Recording(rec.times[:n], rec.states[:n], rec.actions[:n], rec.images[:n])
+
+
 def _record(
-    results, writer: TeamWriter, report: CollectReport, vis_sum: dict[str, float], episodes: int, progress
+    results,
+    writer: TeamWriter,
+    report: CollectReport,
+    vis_sum: dict[str, float],
+    episodes: int,
+    progress,
+    shortener: _Shortener,
 ) -> None:
     for res in results:
         report.attempts += 1
@@ -109,7 +151,10 @@ def _record(
         if res.score >= 1.0:
             ep = writer.start_episode()
             for name, rec in res.recordings.items():
-                rec.write_to(ep[name])
+                kept = shortener.cut(name, rec)
+                if len(kept.times) < len(rec.times):
+                    report.shortened[name].append(report.kept)
+                kept.write_to(ep[name])
             writer.save_episode(ep, start_time={n: rec.times[0] for n, rec in res.recordings.items()})
             report.kept += 1
             for n, v in res.visibility.items():

@@ -47,13 +47,17 @@ class SimCollect:
     workers: int = 1  # simulation processes
     seed: int = 0  # first episode seed (episode i uses seed + i)
     image_size: int = 64  # camera resolution (square), px
+    #: ROBOT=FRACTION: in that fraction of episodes the robot's stream stops early (the paper's
+    #: three-robot data: ``--short-streams kinova=0.47`` leaves the Kinova 18 whole streams of 34)
+    short_streams: tuple[str, ...] = ()
 
     def run(self) -> None:
-        from chorus.sim.collect import collect
+        from chorus.sim.collect import check_short_streams, collect
         from chorus.sim.tasks import get_task
 
         hw = _hw(self.image_size)
-        get_task(self.task)  # a bad name fails before the progress bar starts
+        task = get_task(self.task)  # a bad name fails before the progress bar starts
+        short = check_short_streams(_parse_fractions(self.short_streams), [p.name for p in task.robots()])
         if self.episodes < 1:
             raise ChorusError("episodes must be at least 1")
         require_new_dir(self.out)
@@ -65,7 +69,14 @@ class SimCollect:
                 bar.update(job, completed=r.kept, description=f"collecting {self.task} ({r.attempts} tried)")
 
             report = collect(
-                self.task, self.episodes, self.out, workers=self.workers, seed=self.seed, image_hw=hw, progress=update
+                self.task,
+                self.episodes,
+                self.out,
+                workers=self.workers,
+                seed=self.seed,
+                image_hw=hw,
+                short_streams=short,
+                progress=update,
             )
         wall = time.perf_counter() - t0
         console.print(
@@ -77,6 +88,21 @@ class SimCollect:
         console.print(f"collection rule (teammates and workspace in view at checked ticks): {vis}")
         if report.failed_seeds:
             console.print(f"failed seeds (discarded): {report.failed_seeds}")
+        for robot, eps in report.shortened.items():
+            console.print(f"{robot}: stream cut short in {len(eps)} of {report.kept} episodes {eps}")
+
+
+def _parse_fractions(items: tuple[str, ...]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise ChorusError(f"'{item}' is not ROBOT=FRACTION (e.g. kinova=0.47)")
+    return out
 
 
 @dataclass(frozen=True)

@@ -66,7 +66,8 @@ class SimTeam:
         self.rng = np.random.default_rng(seed)
         task.configure_episode(self.rng)
         self.placements = task.robots()
-        self.world = SimWorld(scene_xml(task.scene(self.rng), self.placements), self.placements)
+        xml = scene_xml(task.scene(self.rng), self.placements, overview=task.overview)
+        self.world = SimWorld(xml, self.placements)
         self.world.settle()
         task.reset_outcome()
         self.handles = {p.name: RobotHandle(self, p) for p in self.placements}
@@ -104,13 +105,14 @@ class SimTeam:
         return self.world.collisions(static=static, margin=margin)
 
     def visible(self, robot: str) -> dict[str, bool]:
-        """Whether each teammate, and the task's workspace, shows in at least one of ``robot``'s cameras."""
+        """Whether each teammate ``robot`` watches (``Task.watches``), and the task's workspace, shows in at least
+        one of its cameras."""
         seen: set[int] = set()
         for c in self.handles[robot].spec.cameras:
             seg = self.world.render(f"{robot}/{c.name}", c.height, c.width, segmentation=True)
             ids, kinds = seg[..., 0], seg[..., 1]
             seen |= set(np.unique(ids[kinds == int(mujoco.mjtObj.mjOBJ_GEOM)]).tolist())
-        out = {m: bool(seen & self.world.robot_geoms(m)) for m in self.handles if m != robot}
+        out = {m: bool(seen & self.world.robot_geoms(m)) for m in self.task.watches(robot, list(self.handles))}
         out["workspace"] = bool(seen & self.task.workspace_geoms(self.world))
         return out
 

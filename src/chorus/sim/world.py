@@ -29,7 +29,8 @@ from chorus.sim.robots import (
 PHYSICS_DT = 0.002
 CONTROL_EVERY = 5  # physics steps per low-level control update (100 Hz)
 MAX_RENDER = 512
-OVERVIEW_POS = (1.45, -1.1, 1.55)  # the third-person camera used for videos
+OVERVIEW_POS = (1.45, -1.1, 1.55)  # the third-person camera used for videos (tasks may move it)
+OVERVIEW_TARGET = (0.0, 0.0, 0.5)
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,14 @@ class RobotPlacement:
     spec: EmbodimentSpec
     pos: tuple[float, float]
     yaw: float
+
+
+#: The hand pointing straight down with its fingers closing along the mount's y axis, in the mount frame.
+#: Robots that command roll-pitch-yaw express the hand's rotation relative to it: the raw angles of a
+#: down-pointing hand sit exactly at the gimbal lock (pitch 90°), where measured roll and yaw are noise
+#: (std 0.7-1.0 rad across frames of one steady grasp); relative to it working poses have pitch ~0 and
+#: roll = the twist about the approach axis (±90° for a robot facing along ±y).
+EULER_REFERENCE = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 
 class ActionCodec:
@@ -62,7 +71,7 @@ class ActionCodec:
 
     def decode(self, a: np.ndarray, base_now: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         base = a[self.base] if self.base else base_now
-        r = quat_to_mat(a[self.rot]) if self.quat else euler_to_mat(a[self.rot])
+        r = quat_to_mat(a[self.rot]) if self.quat else EULER_REFERENCE @ euler_to_mat(a[self.rot])
         return base, a[self.pos], r, float(a[self.grip[0]])
 
     def encode(self, base: np.ndarray, pos: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
@@ -70,7 +79,7 @@ class ActionCodec:
         if self.base:
             out[self.base] = base
         out[self.pos] = pos
-        out[self.rot] = mat_to_quat(rot) if self.quat else mat_to_euler(rot)
+        out[self.rot] = mat_to_quat(rot) if self.quat else mat_to_euler(EULER_REFERENCE.T @ rot)
         out[self.grip] = grip
         return out
 
@@ -85,7 +94,15 @@ def lookat_xyaxes(pos: tuple[float, float, float], target: tuple[float, float, f
     return " ".join(f"{v:.4f}" for v in (*x, *y))
 
 
-def scene_xml(bodies: str, robots: list[RobotPlacement], *, extra_assets: str = "") -> str:
+def scene_xml(
+    bodies: str,
+    robots: list[RobotPlacement],
+    *,
+    extra_assets: str = "",
+    overview: tuple[tuple[float, float, float], tuple[float, float, float]] = (OVERVIEW_POS, OVERVIEW_TARGET),
+) -> str:
+    """The whole MJCF: scene ``bodies``, every robot, and the third-person ``overview`` (camera position, target)."""
+    cam_pos, cam_target = overview
     parts = [robot_mjcf(r.name, r.kind, r.pos, r.yaw) for r in robots]
     return f"""
 <mujoco model="chorus_team">
@@ -100,7 +117,7 @@ def scene_xml(bodies: str, robots: list[RobotPlacement], *, extra_assets: str = 
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1" castshadow="false" diffuse="0.3 0.3 0.3" directional="true"/>
     <geom name="floor" type="plane" size="3 3 1.5" rgba="0.82 0.8 0.76 1" contype="1" conaffinity="1"/>
-    <camera name="overview" pos="{" ".join(map(str, OVERVIEW_POS))}" xyaxes="{lookat_xyaxes(OVERVIEW_POS, (0, 0, 0.5))}"
+    <camera name="overview" pos="{" ".join(map(str, cam_pos))}" xyaxes="{lookat_xyaxes(cam_pos, cam_target)}"
             fovy="50"/>
     {bodies}
     {"".join(b for b, _, _ in parts)}

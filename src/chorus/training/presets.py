@@ -25,10 +25,15 @@ TINY_BASE = "assets/pi05_tiny_base"
 #: Where the real π0.5 base goes (openpi's or LeRobot's PyTorch export with paligemma_tokenizer.model).
 PI05_BASE = "checkpoints/pi05_base"
 #: The team tasks of the simulation benchmark, with the paper's per-robot sampling weights: uniform
-#: over tuples for two robots whose rates differ by at most 2x. The three-robot team (when its task is
-#: registered) takes ``{"kinova": 2.0}``: the two YAMs generate ~4x the Kinova's tuples (§3.2).
-TEAM_TASKS: dict[str, dict[str, float]] = {"basket_lift": {}, "handover": {}, "tape_measure": {}}
+#: over tuples for two robots whose rates differ by at most 2x; the three-robot team upweights the
+#: Kinova 2x, since the two 30 Hz YAMs generate ~4x its tuples (§3.2).
 THREE_ROBOT_WEIGHTS = {"kinova": 2.0}
+TEAM_TASKS: dict[str, dict[str, float]] = {
+    "basket_lift": {},
+    "handover": {},
+    "tape_measure": {},
+    "three_robot_transport": THREE_ROBOT_WEIGHTS,
+}
 
 _PRESETS: dict[str, tuple[TrainConfig, str]] = {}
 RESERVED = ("export", "list")

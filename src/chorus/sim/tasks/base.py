@@ -11,7 +11,7 @@ import numpy as np
 
 from chorus.embodiments import Camera, EmbodimentSpec, get_embodiment
 from chorus.errors import ChorusError, did_you_mean
-from chorus.sim.world import RobotPlacement, SimWorld
+from chorus.sim.world import OVERVIEW_POS, OVERVIEW_TARGET, RobotPlacement, SimWorld
 
 TABLE_Z = 0.45  # table top height, m
 TABLE_HALF = (0.45, 0.22)  # table half extents (x, y), m: narrow enough for both arms to reach across
@@ -23,6 +23,41 @@ def table_xml(rgba: str = "0.62 0.47 0.33 1") -> str:
         f'<body name="table" pos="0 0 {TABLE_Z / 2}"><geom name="table" type="box" size="{hx} {hy} {TABLE_Z / 2}" '
         f'rgba="{rgba}" contype="1" conaffinity="1" friction="0.8 0.01 0.001"/></body>'
     )
+
+
+def basket_xml(
+    pos: tuple[float, float, float],
+    half: tuple[float, float, float],
+    *,
+    handles: tuple[str, str] = ("handle_neg", "handle_pos"),
+    handle_out: float = 0.06,
+    handle_z: float = 0.08,
+    bottom_mass: float = 0.25,
+) -> str:
+    """A free basket body: bottom, four walls (half extents ``half``: x, y, wall half height) and a handle
+    bar beyond each y wall (geoms named ``handles`` = (-y side, +y side)), each on two struts."""
+    hx, hy, hz = half
+    wall = 0.006
+    parts = ""
+    for name, sgn in zip(handles, (-1, 1), strict=True):
+        strut_y = sgn * (hy + handle_out / 2)
+        parts += f"""
+  <geom name="{name}" type="box" size="0.05 0.011 0.011" pos="0 {sgn * (hy + handle_out)} {handle_z}"
+        rgba="0.95 0.95 0.2 1" mass="0.05" friction="1.5 0.02 0.002" condim="4"/>"""
+        for sx in (0.045, -0.045):
+            parts += f"""
+  <geom type="box" size="0.008 {handle_out / 2} 0.008" pos="{sx} {strut_y} {handle_z}" rgba="0.9 0.9 0.2 1"
+        mass="0.01"/>"""
+    c = "0.6 0.35 0.18 1"
+    return f"""
+<body name="basket" pos="{pos[0]} {pos[1]} {pos[2]}">
+  <freejoint/>
+  <geom name="basket_bottom" type="box" size="{hx} {hy} 0.006" pos="0 0 0" rgba="0.55 0.3 0.15 1" mass="{bottom_mass}"/>
+  <geom name="basket_wall_n" type="box" size="{hx} {wall} {hz}" pos="0 {hy} {hz}" rgba="{c}" mass="0.05"/>
+  <geom name="basket_wall_s" type="box" size="{hx} {wall} {hz}" pos="0 {-hy} {hz}" rgba="{c}" mass="0.05"/>
+  <geom name="basket_wall_e" type="box" size="{wall} {hy} {hz}" pos="{hx} 0 {hz}" rgba="{c}" mass="0.04"/>
+  <geom name="basket_wall_w" type="box" size="{wall} {hy} {hz}" pos="{-hx} 0 {hz}" rgba="{c}" mass="0.04"/>{parts}
+</body>"""
 
 
 def sim_spec(
@@ -54,6 +89,8 @@ class Task(ABC):
     #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; the basket task runs 30 at 10 Hz).
     execution_s: float = 4.0 / 3.0
     perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
+    #: The video's third-person camera: (position, target), world frame, m.
+    overview: tuple[tuple[float, float, float], tuple[float, float, float]] = (OVERVIEW_POS, OVERVIEW_TARGET)
 
     def __init__(self, config: TaskConfig | None = None) -> None:
         self.config = config or TaskConfig()
@@ -99,6 +136,10 @@ class Task(ABC):
     def workspace_geoms(self, world: SimWorld) -> set[int]:
         """Geoms of the task objects a robot's views must keep in sight."""
         return set()
+
+    def watches(self, robot: str, team: list[str]) -> list[str]:
+        """The teammates ``robot``'s operator keeps in view (the collection rule): all of them by default."""
+        return [m for m in team if m != robot]
 
     def reset_outcome(self) -> None:
         self.outcome = {}

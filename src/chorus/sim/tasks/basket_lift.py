@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
+from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
 from chorus.sim.teleop import Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
@@ -44,19 +44,6 @@ class BasketLift(Task):
         by = float(rng.uniform(-0.02, 0.02))
         self.start = (bx, by)
         self.mat = (bx + MAT_DX, 0.0)
-        hx, hy, hz = BASKET_HALF
-        wall = 0.006
-        hy_out = hy + HANDLE_OUT
-        handles = ""
-        for side, sgn in (("neg", -1), ("pos", 1)):
-            y = sgn * hy_out
-            handles += f"""
-  <geom name="handle_{side}" type="box" size="0.05 0.011 0.011" pos="0 {y} {HANDLE_Z}" rgba="0.95 0.95 0.2 1"
-        mass="0.05" friction="1.5 0.02 0.002" condim="4"/>
-  <geom type="box" size="0.008 {HANDLE_OUT / 2} 0.008" pos="0.045 {sgn * (hy + HANDLE_OUT / 2)} {HANDLE_Z}"
-        rgba="0.9 0.9 0.2 1" mass="0.01"/>
-  <geom type="box" size="0.008 {HANDLE_OUT / 2} 0.008" pos="-0.045 {sgn * (hy + HANDLE_OUT / 2)} {HANDLE_Z}"
-        rgba="0.9 0.9 0.2 1" mass="0.01"/>"""
         clutter = ""
         if self.config.distractors:  # clothing-like pieces lying in the basket
             for i, (dx, dy, rgba) in enumerate(((-0.05, 0.02, "0.8 0.2 0.6 1"), (0.05, -0.03, "0.2 0.6 0.8 1"))):
@@ -67,15 +54,7 @@ class BasketLift(Task):
 {table_xml()}
 <geom name="mat" type="box" size="{MAT_HALF[0]} {MAT_HALF[1]} 0.002" pos="{self.mat[0]} {self.mat[1]} {TABLE_Z + 0.002}"
       rgba="0.2 0.35 0.75 1" contype="1" conaffinity="1"/>
-<body name="basket" pos="{bx} {by} {TABLE_Z + 0.01}">
-  <freejoint/>
-  <geom name="basket_bottom" type="box" size="{hx} {hy} 0.006" pos="0 0 0" rgba="0.55 0.3 0.15 1" mass="0.25"/>
-  <geom name="basket_wall_n" type="box" size="{hx} {wall} {hz}" pos="0 {hy} {hz}" rgba="0.6 0.35 0.18 1" mass="0.05"/>
-  <geom name="basket_wall_s" type="box" size="{hx} {wall} {hz}" pos="0 {-hy} {hz}" rgba="0.6 0.35 0.18 1" mass="0.05"/>
-  <geom name="basket_wall_e" type="box" size="{wall} {hy} {hz}" pos="{hx} 0 {hz}" rgba="0.6 0.35 0.18 1" mass="0.04"/>
-  <geom name="basket_wall_w" type="box" size="{wall} {hy} {hz}" pos="{-hx} 0 {hz}" rgba="0.6 0.35 0.18 1" mass="0.04"/>
-  {handles}
-</body>
+{basket_xml((bx, by, TABLE_Z + 0.01), BASKET_HALF, handle_out=HANDLE_OUT, handle_z=HANDLE_Z)}
 {clutter}"""
 
     # ------------------------------------------------------------------------------------------- state
