@@ -1,37 +1,43 @@
+"""`make demo`: demonstrations -> LoRA finetune -> server -> decentralized rollouts -> table, video, report."""
+
+from __future__ import annotations
+
 import json
 
 import pytest
-from PIL import Image
 
-from chorus.demo import MARKER, run_demo
+from chorus.data.video import decode_all
+from chorus.demo import MARKER, DemoSettings, run_demo
 from chorus.errors import ChorusError
 
 
-def test_demo_runs_end_to_end_and_shows_its_work(tmp_path):
+def test_demo_runs_every_stage_and_reports(tmp_path) -> None:
     out = tmp_path / "demo"
-    summary = run_demo(out, episodes=2, batch_size=8, num_workers=0)
-    assert summary["robot_counts"] == {"kinova": 120, "yam": 240}  # 2 episodes x 4 s at 15 and 30 Hz
-    assert summary["shares"] == {"kinova": 0.5, "yam": 0.5}
-    assert sum(summary["drawn"].values()) == 64
-    assert summary["centralized_samples"]["upsample"] > summary["centralized_samples"]["downsample"]
-    for name in ("batch.png", "timeline.png"):
-        with Image.open(out / name) as img:
-            assert img.size[0] > 300
-            assert img.size[1] > 300
-    assert json.loads((out / "summary.json").read_text())["tuples"] == 360
-    # A second run replaces its own earlier output...
-    run_demo(out, episodes=1, batch_size=4, num_workers=0)
-    # ...but never a directory it did not write.
+    summary = run_demo(DemoSettings(out, episodes=2, steps=2, rollouts=1, workers=1))
+    assert set(summary["timings_s"]) == {
+        "pretrained base",
+        "scripted demonstrations of basket_lift",
+        "LoRA finetuning",
+        "serving + decentralized rollouts",
+    }
+    assert summary["collected"]["kept"] == 2 and len(summary["scores"]) == 1
+    assert set(summary["val"]) == {"arx", "kinova"}  # per-robot validation on held-out episodes
+    results = json.loads((out / "results.json").read_text())
+    assert results["episodes"][0]["seed"] == 1000  # unseen scene
+    robots = results["episodes"][0]["robots"]
+    assert set(robots) == {"arx", "kinova"} and all(r["requests"] > 0 and r["errors"] == 0 for r in robots.values())
+    assert len(decode_all(out / "rollout.mp4")) > 100  # 22 s at 10 Hz
+    report = (out / "report.md").read_text()
+    assert "decentralized" in report.lower() and "| 1000 |" in report and "total" in report
+    # its own output is replaced on a rerun, any other directory is refused
     (out / MARKER).unlink()
     with pytest.raises(ChorusError, match="not written by `chorus demo`"):
-        run_demo(out, episodes=1, batch_size=4, num_workers=0)
+        run_demo(DemoSettings(out, episodes=1, steps=1, rollouts=1, workers=1))
 
 
-@pytest.mark.slow
-def test_make_demo_configuration_with_worker_processes(tmp_path):
-    """What `make demo` runs: 8 episodes, batches of 32 through two DataLoader workers."""
-    summary = run_demo(tmp_path / "demo", episodes=8, batch_size=32, num_workers=2)
-    assert summary["robot_counts"] == {"kinova": 480, "yam": 960}
-    drawn = summary["drawn"]
-    assert sum(drawn.values()) == 256
-    assert abs(drawn["kinova"] / 256 - 0.5) < 0.1  # balanced sampler across a 15 Hz and a 30 Hz robot
+def test_demo_refuses_bad_settings(tmp_path) -> None:
+    with pytest.raises(ChorusError, match="--steps must be at least 1"):
+        run_demo(DemoSettings(tmp_path / "d", steps=0))
+    with pytest.raises(ChorusError, match="not a complete checkpoint"):
+        (tmp_path / "half").mkdir()
+        run_demo(DemoSettings(tmp_path / "d2", base=tmp_path / "half"))

@@ -1,7 +1,7 @@
 """The `chorus` command line: `chorus <group> <command> [args]` (tyro).
 
 Groups and commands:
-  data info | validate | stats | team-create | synth    team datasets
+  data info | validate | stats | team-create | synth | tour   team datasets
   embodiments list | show                               registered robots
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
   sim tasks | collect | play | perturb | collect-pretrain   simulated teams (MuJoCo)
@@ -169,12 +169,31 @@ class DataSynth:
         console.print(f"ok: toy team written to {self.out}")
 
 
+@dataclass(frozen=True)
+class DataTour:
+    """The data layer end to end on a toy team: record, check, stats, per-robot tuples through the robot
+    sampler, the centralized view, pictures of a batch and of the streams' timeline."""
+
+    out: Path = Path("outputs/data_tour")  # output directory (recreated if it holds an earlier tour)
+    episodes: int = 8  # team episodes to record
+    batch_size: int = 32
+    num_workers: int = 2  # DataLoader worker processes
+
+    def run(self) -> None:
+        from chorus.data.tour import run_tour
+
+        run_tour(
+            self.out, episodes=self.episodes, batch_size=self.batch_size, num_workers=self.num_workers, console=console
+        )
+
+
 DataCommand = (
     Annotated[DataInfo, tyro.conf.subcommand("info")]
     | Annotated[DataValidate, tyro.conf.subcommand("validate")]
     | Annotated[DataStats, tyro.conf.subcommand("stats")]
     | Annotated[DataTeamCreate, tyro.conf.subcommand("team-create")]
     | Annotated[DataSynth, tyro.conf.subcommand("synth")]
+    | Annotated[DataTour, tyro.conf.subcommand("tour")]
 )
 
 
@@ -256,19 +275,20 @@ class Embodiments:
 # ------------------------------------------------------------------------------------------------ demo
 @dataclass(frozen=True)
 class Demo:
-    """The main job, end to end: record a toy team, check it, compute stats, batch per-robot tuples, plot."""
+    """The main job: scripted basket_lift demonstrations -> LoRA finetune of the pretrained tiny base ->
+    policy server -> decentralized rollouts through the client package -> results table, video, report."""
 
     out: Path = Path("outputs/demo")  # output directory (recreated if it holds an earlier demo)
-    episodes: int = 8  # team episodes to record
-    batch_size: int = 32
-    num_workers: int = 2  # DataLoader worker processes
+    episodes: int = 60  # scripted demonstrations to record
+    steps: int = 600  # LoRA finetuning steps
+    rollouts: int = 10  # decentralized evaluation episodes (unseen seeds)
+    workers: int = 2  # simulation processes while collecting
+    base: Path = Path("assets/pi05_tiny_base")  # the pretrained tiny backbone (pretrained first if missing)
 
     def run(self) -> None:
-        from chorus.demo import run_demo
+        from chorus.demo import DemoSettings, run_demo
 
-        run_demo(
-            self.out, episodes=self.episodes, batch_size=self.batch_size, num_workers=self.num_workers, console=console
-        )
+        run_demo(DemoSettings(self.out, self.episodes, self.steps, self.rollouts, self.workers, self.base))
 
 
 Command = (

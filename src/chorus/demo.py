@@ -1,32 +1,42 @@
-"""`chorus demo` / `make demo`: the most complete path CHORUS runs today, on an embedded toy team.
+"""`chorus demo` / `make demo`: the main job, end to end, on the embedded default.
 
-Records a two-robot team at different rates (Kinova 15 Hz, YAM 30 Hz), validates it, computes per-robot
-norm stats, draws batches of single-robot tuples with the balanced robot sampler through worker
-processes, builds the centralized view both ways, and writes pictures of what a batch holds.
+1. scripted demonstrations of the two-robot ``basket_lift`` task (ARX-like + Kinova-like, 10 Hz), one
+   LeRobot v3 dataset per robot, and their per-robot norm stats;
+2. LoRA finetuning of the pretrained tiny backbone (``assets/pi05_tiny_base``; pretrained here first if
+   it is missing, which takes about an hour on two cores);
+3. the policy server on localhost, one client per robot (the robot-side package), decentralized
+   rollouts on unseen scenes, each robot at its own rate seeing only its own cameras;
+4. a results table, ``results.json``, a video of the first rollout and ``report.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
-from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-from rich.console import Console
-from rich.table import Table
-
-from chorus.data.centralized import CentralizedConfig, CentralizedTeamDataset
-from chorus.data.sampler import make_dataloader
-from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
-from chorus.data.synthetic import write_synthetic_team
-from chorus.data.team import TeamDataset
-from chorus.data.tuples import TeamTupleDataset, TupleConfig
-from chorus.data.validate import validate_team
+from chorus.console import console, progress, table
 from chorus.errors import ChorusError
 
 MARKER = ".chorus-demo"
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    out: Path = Path("outputs/demo")
+    episodes: int = 60  # scripted demonstrations
+    steps: int = 600  # LoRA finetuning steps
+    rollouts: int = 10  # evaluation episodes
+    workers: int = 2  # simulation processes while collecting
+    base: Path = Path("assets/pi05_tiny_base")
+    task: str = "basket_lift"
+    seed: int = 0  # demonstrations use seeds seed.., evaluation eval_seed..
+    eval_seed: int = 1000
+    pretrain_episodes_per_task: int = 40  # only when the base has to be pretrained
 
 
 def _prepare(out: Path) -> None:
@@ -38,146 +48,183 @@ def _prepare(out: Path) -> None:
     (out / MARKER).write_text("written by chorus demo; safe to delete\n")
 
 
-def plot_batch(batch: dict, path: Path, max_items: int = 6) -> None:
-    """One row per tuple: its camera slots and its normalised action chunk, titled with its prompt."""
-    import matplotlib
+def _stage(name: str, timings: dict[str, float]):
+    class _Timer:
+        def __enter__(self):
+            self.t0 = time.perf_counter()
+            console.print(f"[bold]{len(timings) + 1}. {name}[/]")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        def __exit__(self, *exc):
+            timings[name] = time.perf_counter() - self.t0
+            return False
 
-    slots = list(batch["images"])
-    n = min(max_items, len(batch["robot"]))
-    fig, axes = plt.subplots(n, len(slots) + 1, figsize=(3 * (len(slots) + 1), 2.4 * n), squeeze=False)
-    for i in range(n):
-        for j, slot in enumerate(slots):
-            ax = axes[i, j]
-            ax.imshow(batch["images"][slot][i].numpy())
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_title(f"{slot}{'' if batch['image_masks'][slot][i] else ' (absent)'}", fontsize=8)
-        ax = axes[i, -1]
-        acts = batch["actions"][i].numpy()
-        real = batch["action_dim_mask"][i].numpy()
-        pad = batch["action_is_pad"][i].numpy()
-        ax.plot(acts[:, real], linewidth=1)
-        if pad.any():
-            ax.axvspan(int(np.argmax(pad)), len(pad) - 1, color="0.85", label="past episode end")
-            ax.legend(fontsize=6, loc="lower left")
-        ax.set_ylim(-1.6, 1.6)
-        ax.set_title(f"A_r: {int(real.sum())} of 32 dims, H={len(acts)}", fontsize=8)
-        axes[i, 0].set_ylabel(
-            f"{batch['robot'][i]}\nep {int(batch['episode_index'][i])} t={int(batch['frame_index'][i])}", fontsize=8
+    return _Timer()
+
+
+def _collect(task: str, episodes: int, out: Path, workers: int, seed: int) -> dict[str, Any]:
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+    from chorus.sim.collect import collect
+
+    with progress() as bar:
+        job = bar.add_task(f"collecting {task}", total=episodes)
+        report = collect(
+            task,
+            episodes,
+            out,
+            workers=workers,
+            seed=seed,
+            progress=lambda r: bar.update(job, completed=r.kept, description=f"collecting {task} ({r.attempts} tried)"),
         )
-    fig.suptitle("one batch of single-robot tuples (each row: one robot's own views and action chunk)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_stats(out / NORM_STATS_NAME, compute_team_stats(TeamDataset(out)))
+    console.print(f"   {report.kept} demonstrations kept of {report.attempts} tried -> {out}")
+    return {"kept": report.kept, "attempts": report.attempts}
 
 
-def plot_timeline(team: TeamDataset, episode: int, path: Path) -> None:
-    """Each robot's gripper command and end-effector x on the shared clock: frames at their own rates."""
-    import matplotlib
+def ensure_base(settings: DemoSettings) -> Path:
+    """The pretrained tiny base: the cached checkpoint, or pretrain it (corpus + `pretrain_tiny`) and cache it."""
+    from chorus.training.checkpoints import COMPLETE, export_checkpoint
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    base = settings.base
+    if (base / COMPLETE).exists():
+        return base
+    if base.exists():
+        raise ChorusError(f"{base}: exists but is not a complete checkpoint; remove it to pretrain a new base")
+    console.print(f"[yellow]no pretrained base at {base}: pretraining one first (about an hour on two cores)[/]")
+    from chorus.data.corpus import SoloCorpus
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.sim.pretrain import collect_pretrain
+    from chorus.training.presets import get_preset
+    from chorus.training.trainer import train
 
-    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
-    for r in team.robots:
-        ep = r.dataset.episode(episode)
-        t = team.start_time(episode, r.name) + ep.timestamps
-        g = r.spec.action_names.index("gripper")
-        x = r.spec.action_names.index("ee_x")
-        ax0.step(t, ep.action[:, g], where="post", label=f"{r.name} ({r.fps} Hz)")
-        ax1.plot(t, ep.action[:, x], ".", markersize=3, label=f"{r.name} ({r.fps} Hz)")
-    ax0.set_ylabel("gripper (1 = closed)")
-    ax1.set_ylabel("ee_x command (m)")
-    ax1.set_xlabel("shared clock (s)")
-    ax0.legend(fontsize=8)
-    ax0.set_title(
-        f"team episode {episode}: each robot's own stream, aligned by the manifest's start times", fontsize=10
+    corpus = settings.out / "pretrain_data"
+    with progress() as bar:
+        job = bar.add_task("collecting the single-robot corpus", total=None)
+        n = settings.pretrain_episodes_per_task
+        collect_pretrain(corpus, episodes_per_task=n, progress=lambda *_: bar.advance(job))
+    save_stats(corpus / NORM_STATS_NAME, compute_team_stats(SoloCorpus(corpus)))
+    cfg = get_preset("pretrain_tiny")
+    cfg = dataclasses.replace(
+        cfg, exp_name="base", runs_dir=str(settings.out / "runs"), data=dataclasses.replace(cfg.data, path=str(corpus))
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    result = train(cfg)
+    export_checkpoint(result.run, base)
+    return base
 
 
-def run_demo(
-    out: Path, *, episodes: int = 8, batch_size: int = 32, num_workers: int = 2, console: Console | None = None
-) -> dict:
-    console = console or Console()
-    out = Path(out)
+def finetune_config(settings: DemoSettings, data: Path, base: Path):
+    """The task's preset, shortened to ``settings.steps`` (warmup and cosine scaled with it)."""
+    from chorus.training.presets import get_preset
+
+    cfg = get_preset(settings.task)
+    steps = settings.steps
+    warmup = min(cfg.optim.warmup_steps, max(1, steps // 10))
+    optim = dataclasses.replace(cfg.optim, warmup_steps=warmup, decay_steps=steps)
+    return dataclasses.replace(
+        cfg,
+        exp_name="demo",
+        runs_dir=str(settings.out / "runs"),
+        init=str(base),
+        num_steps=steps,
+        save_every=steps,
+        val_every=max(1, steps // 3),
+        optim=optim,
+        data=dataclasses.replace(cfg.data, path=str(data)),
+    )
+
+
+def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
+    from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
+    from chorus.runtime.rollout import mean_ci, write_results
+    from chorus.sim.tasks import get_task
+    from chorus.training.trainer import train
+
+    get_task(settings.task)
+    for name in ("episodes", "steps", "rollouts", "workers"):
+        if getattr(settings, name) < 1:
+            raise ChorusError(f"--{name} must be at least 1")
+    out = settings.out
     _prepare(out)
     timings: dict[str, float] = {}
-
-    t = time.perf_counter()
-    root = write_synthetic_team(out / "team", episodes=episodes, seconds=4.0, image_size=64, seed=0)
-    timings["record_s"] = time.perf_counter() - t
-    console.print(f"[bold]1. recorded[/] {episodes} team episodes -> {root} (one LeRobot v3.0 dataset per robot)")
-
-    t = time.perf_counter()
-    report = validate_team(root)
-    timings["validate_s"] = time.perf_counter() - t
-    console.print(
-        f"[bold]2. validated[/] every stream ({sum(v['decoded_frames'] for v in report.robots.values())} "
-        "frames decoded)"
-    )
-
-    team = TeamDataset(root)
-    stats = compute_team_stats(team)
-    save_stats(root / NORM_STATS_NAME, stats)
-    console.print(f"[bold]3. norm stats[/] per robot -> {root / NORM_STATS_NAME}")
-
-    ds = TeamTupleDataset(team, stats, TupleConfig(horizon=50, image_hw=(64, 64)))
-    ds.preload(show_progress=False)
-    loader = make_dataloader(
-        ds, batch_size=batch_size, weighting="balanced", num_samples=batch_size * 8, num_workers=num_workers, seed=0
-    )
-    t = time.perf_counter()
-    seen: Counter[str] = Counter()
-    first = None
-    for batch in loader:
-        first = first or batch
-        seen.update(batch["robot"])
-    timings["batches_s"] = time.perf_counter() - t
-    assert first is not None
-    shares = loader.sampler.shares()
-    table = Table(title=f"4. robot sampler (balanced): {len(ds)} pooled tuples, {sum(seen.values())} drawn")
-    for col in ("robot", "Hz", "tuples", "expected share", "drawn share", "prompt c_r"):
-        table.add_column(col)
-    for r in team.robots:
-        table.add_row(
-            r.name,
-            str(r.fps),
-            str(ds.robot_counts()[r.name]),
-            f"{shares[r.name]:.1%}",
-            f"{seen[r.name] / sum(seen.values()):.1%}",
-            r.prompt,
+    t0 = time.perf_counter()
+    with _stage("pretrained base", timings):
+        base = ensure_base(settings)
+        console.print(f"   {base}")
+    with _stage(f"scripted demonstrations of {settings.task}", timings):
+        collected = _collect(settings.task, settings.episodes, out / "data", settings.workers, settings.seed)
+    with _stage("LoRA finetuning", timings):
+        result = train(finetune_config(settings, out / "data", base))
+        console.print(f"   {result.steps} steps, final loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
+    with (
+        _stage("serving + decentralized rollouts", timings),
+        serve_checkpoints(result.run) as connect,
+        progress() as bar,
+    ):
+        job = bar.add_task(f"rollouts {settings.task}", total=settings.rollouts)
+        reports = evaluate(
+            settings.task,
+            connect,
+            EvalSettings(episodes=settings.rollouts, seed=settings.eval_seed),
+            video=out / "rollout.mp4",
+            on_episode=lambda _: bar.advance(job),
         )
-    console.print(table)
-    shapes = {k: tuple(v.shape) for k, v in first.items() if hasattr(v, "shape")}
-    shapes.update({f"images.{k}": tuple(v.shape) for k, v in first["images"].items()})
-    console.print("batch: " + ", ".join(f"{k} {v}" for k, v in shapes.items()))
-
-    central = {
-        mode: len(CentralizedTeamDataset(team, stats, CentralizedConfig(rate=mode, horizon=25, image_hw=(64, 64))))
-        for mode in ("downsample", "upsample")
-    }
-    console.print(
-        f"[bold]5. centralized view[/]: {central['downsample']} team samples at 15 Hz (downsample), "
-        f"{central['upsample']} at 30 Hz (upsample)"
-    )
-
-    plot_batch(first, out / "batch.png")
-    plot_timeline(team, 0, out / "timeline.png")
+    total = time.perf_counter() - t0
+    mean, ci = mean_ci([r.score for r in reports])
+    t = table(f"decentralized CHORUS on {settings.task}", "seed", "score", "outcome")
+    for r in reports:
+        t.add_row(str(r.seed), f"{r.score:.1f}", " ".join(f"{k}={int(v)}" for k, v in r.outcome.items()))
+    console.print(t)
+    console.print(f"mean score {mean:.2f} ± {ci:.2f} (95%) over {len(reports)} episodes; {total / 60:.1f} min in all")
+    meta = {"task": settings.task, "checkpoint": str(result.checkpoint), "settings": _jsonable(settings)}
+    write_results(out / "results.json", {**meta, "timings_s": timings, "total_s": total}, reports)
+    if (result.run / "loss_curve.png").exists():
+        shutil.copy(result.run / "loss_curve.png", out / "loss_curve.png")
     summary = {
-        "team": str(root),
-        "tuples": len(ds),
-        "robot_counts": ds.robot_counts(),
-        "shares": shares,
-        "drawn": dict(seen),
-        "centralized_samples": central,
+        "mean_score": mean,
+        "ci95": ci,
+        "scores": [r.score for r in reports],
         "timings_s": timings,
+        "total_s": total,
+        "collected": collected,
+        "final_loss": result.final_loss,
+        "val": result.val,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    console.print(f"[bold]6. pictures[/]: {out / 'batch.png'}, {out / 'timeline.png'}; summary: {out / 'summary.json'}")
+    write_report(out / "report.md", settings, summary, reports)
+    console.print(f"report: {out / 'report.md'}; video: {out / 'rollout.mp4'}")
     return summary
+
+
+def _jsonable(settings: DemoSettings) -> dict[str, Any]:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(settings).items()}
+
+
+def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) -> None:
+    lines = [
+        f"# CHORUS demo: {s.task}",
+        "",
+        f"Decentralized CHORUS scores **{summary['mean_score']:.2f} ± {summary['ci95']:.2f}** (mean, 95% interval) "
+        f"over {len(reports)} rollouts on unseen scenes (seeds {s.eval_seed}–{s.eval_seed + len(reports) - 1}), "
+        f"half credit as in the paper. Every robot ran its own client at its own rate and saw only its own cameras.",
+        "",
+        "| stage | minutes |",
+        "|---|---|",
+        *[f"| {k} | {v / 60:.1f} |" for k, v in summary["timings_s"].items()],
+        f"| **total** | **{summary['total_s'] / 60:.1f}** |",
+        "",
+        f"- demonstrations: {summary['collected']['kept']} kept of {summary['collected']['attempts']} scripted "
+        f"(seeds {s.seed}..)",
+        f"- finetuning: LoRA on `{s.base}`, {s.steps} steps, final training loss {summary['final_loss']:.4f}; "
+        "validation loss per robot " + ", ".join(f"{k} {v:.4f}" for k, v in summary["val"].items()),
+        "- command: `make demo` (`chorus demo "
+        f"--episodes {s.episodes} --steps {s.steps} --rollouts {s.rollouts} --workers {s.workers}`)",
+        "",
+        "| seed | score | outcome |",
+        "|---|---|---|",
+        *[f"| {r.seed} | {r.score:.1f} | {' '.join(f'{k}={int(v)}' for k, v in r.outcome.items())} |" for r in reports],
+        "",
+        "Video of the first rollout: `rollout.mp4` (overview | each robot's own top and wrist views). "
+        "Training loss: `loss_curve.png`. Raw results: `results.json`.",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+    (path.parent / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

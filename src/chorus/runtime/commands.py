@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,8 @@ class Rollout:
     def run(self) -> None:
         from chorus_client import PolicyClient
 
-        from chorus.runtime.rollout import LatencyModel, mean_ci, run_rollout, write_results
+        from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
+        from chorus.runtime.rollout import LatencyModel, mean_ci, write_results
         from chorus.sim.tasks import get_task
         from chorus.training.checkpoints import resolve_checkpoint
 
@@ -55,41 +57,20 @@ class Rollout:
         if self.episodes < 1:
             raise ChorusError("--episodes must be at least 1")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
-        server = None
-        if self.server is None:
-            from chorus.policy import Policy
-            from chorus.serving.server import PolicyServer
+        settings = EvalSettings(self.episodes, self.seed, latency, self.realtime, self.distractors, self.execution_s)
+        with contextlib.ExitStack() as stack:
+            if self.server is None:
+                connect = stack.enter_context(serve_checkpoints(self.checkpoint, device=self.device))
+            else:
+                host, _, p = self.server.rpartition(":")
+                host = host or "127.0.0.1"
 
-            server = PolicyServer(Policy.load(self.checkpoint, device=self.device), port=0)
-            host, port = "127.0.0.1", server.start_in_thread()
-        else:
-            host, _, p = self.server.rpartition(":")
-            host, port = host or "127.0.0.1", int(p)
-        reports = []
-        try:
-            with progress() as bar:
-                task = bar.add_task(f"rollouts {self.task}", total=self.episodes)
-                for i in range(self.episodes):
-                    sink, enc = self._video_sink() if (self.video is not None and i == 0) else (None, None)
-                    try:
-                        rep = run_rollout(
-                            self.task,
-                            lambda robot: PolicyClient(host, port, robot=robot, api_key=self.api_key),
-                            seed=self.seed + i,
-                            latency=latency,
-                            realtime=self.realtime,
-                            distractors=self.distractors,
-                            execution_s=self.execution_s,
-                            frame_sink=sink,
-                        )
-                    finally:
-                        if enc is not None:
-                            enc.close()
-                    reports.append(rep)
-                    bar.advance(task)
-        finally:
-            if server is not None:
-                server.stop()
+                def connect(robot: str) -> PolicyClient:
+                    return PolicyClient(host, int(p), robot=robot, api_key=self.api_key)
+
+            bar = stack.enter_context(progress())
+            job = bar.add_task(f"rollouts {self.task}", total=self.episodes)
+            reports = evaluate(self.task, connect, settings, video=self.video, on_episode=lambda _: bar.advance(job))
         t = table(
             f"decentralized rollouts: {self.task}",
             "seed",
@@ -117,23 +98,3 @@ class Rollout:
                 "realtime": self.realtime, "distractors": self.distractors}  # fmt: skip
         write_results(out, meta, reports)
         err_console.print(f"results: {out}" + (f"; video: {self.video}" if self.video else ""))
-
-    def _video_sink(self):
-        from chorus.data.video import VideoEncoder
-        from chorus.sim.play import compose
-
-        state: dict = {"enc": None}
-
-        class _Enc:
-            def close(self) -> None:
-                if state["enc"] is not None:
-                    state["enc"].close()
-
-        def sink(team, views, t) -> None:
-            frame = compose(team, views, f"{self.task} (decentralized) t={t:5.2f}s score {team.task.score():.1f}")
-            if state["enc"] is None:
-                fps = int(max(h.control_hz for h in team.handles.values()))
-                state["enc"] = VideoEncoder(self.video, height=frame.shape[0], width=frame.shape[1], fps=fps)
-            state["enc"].add(frame)
-
-        return sink, _Enc()

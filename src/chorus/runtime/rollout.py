@@ -98,23 +98,39 @@ def run_rollout(
     distractors: bool = False,
     image_hw: tuple[int, int] | None = None,
     execution_s: float | None = None,
+    perturb: str | None = None,
+    scripted: tuple[str, ...] = (),
     frame_sink: Callable[[SimTeam, dict[str, dict[str, np.ndarray]], float], None] | None = None,
 ) -> EpisodeReport:
     """One decentralized episode. ``connect(robot)`` gives that robot its own client. Cameras render at
-    the size the policy was trained with (from the server's metadata) unless ``image_hw`` is given."""
+    the size the policy was trained with (from the server's metadata) unless ``image_hw`` is given.
+
+    ``scripted`` robots are driven by the task's scripted operator instead of a policy (the teammate
+    perturbation protocol: a scripted YAM moves the book, the policy under test drives the Kinova);
+    ``perturb`` selects the task's perturbation."""
     t_wall = time.perf_counter()
     clients: dict[str, PolicyClient] = {}
     team: SimTeam | None = None
     try:
-        for p in get_task(task_name).robots():
-            clients[p.name] = connect(p.name)
+        names = [p.name for p in get_task(task_name).robots()]
+        unknown = sorted(set(scripted) - set(names))
+        if unknown:
+            raise ChorusError(f"scripted robots {unknown} are not in task '{task_name}' (robots: {names})")
+        for name in names:
+            if name not in scripted:
+                clients[name] = connect(name)
+        if not clients:
+            raise ChorusError("every robot is scripted: nothing to evaluate")
         if image_hw is None:
             cams = next(iter(clients.values())).spec["cameras"]
             image_hw = tuple(next(iter(cams.values())))  # type: ignore[assignment]
-        task = get_task(task_name, TaskConfig(image_hw, distractors=distractors))
+        task = get_task(task_name, TaskConfig(image_hw, distractors=distractors, perturb=perturb))
         team = SimTeam(task, seed=seed)
+        operators = task.operators(team.world, team.rng) if scripted else {}
         execs, reqs = {}, {}
         for name, h in team.handles.items():
+            if name in scripted:
+                continue
             spec = clients[name].spec
             hz = float(spec["control_hz"])
             if abs(hz - h.control_hz) > 1e-6:
@@ -139,12 +155,15 @@ def run_rollout(
         rates = {n: h.control_hz for n, h in team.handles.items()}
         views = {n: h.observe()["images"] for n, h in team.handles.items()}
         t0 = time.perf_counter()
-        for t, names in tick_schedule(rates, task.horizon_s):
+        for t, ticking in tick_schedule(rates, task.horizon_s):
             if realtime:
                 time.sleep(max(0.0, t - (time.perf_counter() - t0)))
             team.advance_to(t)
-            for name in names:
+            for name in ticking:
                 h = team.handles[name]
+                if name in operators and name in scripted:
+                    h.act(operators[name].action(t))  # type: ignore[attr-defined]
+                    continue
                 cmd = execs[name].tick(lambda h=h: _robot_obs(h))
                 if cmd is not None:
                     h.act(cmd)
@@ -153,7 +172,7 @@ def run_rollout(
                     if isinstance(r, SimRequester):
                         r.join()
             if frame_sink is not None:
-                for name in names:
+                for name in ticking:
                     views[name] = team.handles[name].observe()["images"]
                 frame_sink(team, views, t)
         team.advance_to(task.horizon_s)

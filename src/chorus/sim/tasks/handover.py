@@ -23,6 +23,8 @@ PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left
 PERTURB_SPEED = 0.05  # m/s along that set trajectory
 GRASP_DX = 0.04  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
 REACH_TOL = 0.06  # the Kinova "reached" when its end effector came this close to its grasp point
+REACHING = 0.25  # the YAM sees the Kinova reaching once its hand is this close to its grasp point, m
+HOLD_BEFORE_RELEASE = 1.1  # s the Kinova holds the book before the YAM lets go
 
 
 @register_task
@@ -119,7 +121,7 @@ class Handover(Task):
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
         yam = _YamScript(self, world, Operator(world, "yam", random_style(rng), rng))
         kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng), rng))
-        yam.peer, kin.peer = kin, yam
+        kin.peer = yam
         return {"yam": yam, "kinova": kin}
 
 
@@ -129,11 +131,23 @@ class _YamScript:
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
-        self.peer: _KinovaScript | None = None
         self.shift: float | None = None
+        self._held_since: float | None = None
 
     def peer_reaching(self) -> bool:
-        return self.peer is not None and self.peer.op.phase in ("approach", "descend")
+        """The Kinova's hand is coming for the book (read from the world, so whatever drives the Kinova —
+        its scripted operator or a policy under test — triggers the perturbation the same way)."""
+        ee, _ = self.world.controllers["kinova"].ee_world(self.world.data)
+        return float(np.linalg.norm(ee - self.task.grasp_point(self.world, "kinova"))) < REACHING
+
+    def peer_holds(self, t: float) -> bool:
+        """The Kinova has held the book for a moment."""
+        if not self.world.grasping("kinova", {self.world.geom_id("book")}):
+            self._held_since = None
+            return False
+        if self._held_since is None:
+            self._held_since = t
+        return t - self._held_since > HOLD_BEFORE_RELEASE
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
@@ -159,11 +173,7 @@ class _YamScript:
             self.shift = -PERTURB_DX if task.config.perturb == "left" else PERTURB_DX
             op.style.speed = PERTURB_SPEED
             op.aim(op.goal + off(self.shift, 0, 0))
-        elif (
-            op.phase == "present"
-            and self.world.grasping("kinova", {w.geom_id("book")})
-            and (self.peer is not None and self.peer.op.phase == "hold" and self.peer.op.elapsed(t) > 0.3)
-        ):
+        elif op.phase == "present" and self.peer_holds(t):
             op.grip = 0.2
             op.set_phase("release", t)
         elif op.phase == "release" and op.elapsed(t) > 0.5:
