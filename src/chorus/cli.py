@@ -8,6 +8,7 @@ Groups and commands:
   train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
   serve CHECKPOINT [--host 127.0.0.1] [--port 8000] [--robot NAME]   the policy server
   rollout CHECKPOINT TASK --episodes N [--latency-ms R=MS] [--video out.mp4]   decentralized sim rollouts
+  experiment q1|q2|q3|q4|table1|all [--seeds 1] [--rollouts 10]   the paper's questions, with reports
   demo                                                  the main job, end to end
 """
 
@@ -24,6 +25,7 @@ from chorus.console import console, err_console
 from chorus.console import progress as _progress
 from chorus.console import table as _table
 from chorus.errors import ChorusError
+from chorus.experiments.commands import ExperimentCommand
 from chorus.models.commands import Model
 from chorus.runtime.commands import Rollout
 from chorus.serving.commands import Serve
@@ -298,6 +300,7 @@ Command = (
     | Annotated[Sim, tyro.conf.subcommand("sim")]
     | Annotated[Serve, tyro.conf.subcommand("serve")]
     | Annotated[Rollout, tyro.conf.subcommand("rollout")]
+    | Annotated[ExperimentCommand, tyro.conf.subcommand("experiment")]
     | Annotated[Demo, tyro.conf.subcommand("demo")]
 )
 

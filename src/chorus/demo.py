@@ -112,31 +112,11 @@ def ensure_base(settings: DemoSettings) -> Path:
     return base
 
 
-def finetune_config(settings: DemoSettings, data: Path, base: Path):
-    """The task's preset, shortened to ``settings.steps`` (warmup and cosine scaled with it)."""
-    from chorus.training.presets import get_preset
-
-    cfg = get_preset(settings.task)
-    steps = settings.steps
-    warmup = min(cfg.optim.warmup_steps, max(1, steps // 10))
-    optim = dataclasses.replace(cfg.optim, warmup_steps=warmup, decay_steps=steps)
-    return dataclasses.replace(
-        cfg,
-        exp_name="demo",
-        runs_dir=str(settings.out / "runs"),
-        init=str(base),
-        num_steps=steps,
-        save_every=steps,
-        val_every=max(1, steps // 3),
-        optim=optim,
-        data=dataclasses.replace(cfg.data, path=str(data)),
-    )
-
-
 def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
     from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
     from chorus.runtime.rollout import mean_ci, write_results
     from chorus.sim.tasks import get_task
+    from chorus.training.presets import shortened_finetune
     from chorus.training.trainer import train
 
     get_task(settings.task)
@@ -153,7 +133,10 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
     with _stage(f"scripted demonstrations of {settings.task}", timings):
         collected = _collect(settings.task, settings.episodes, out / "data", settings.workers, settings.seed)
     with _stage("LoRA finetuning", timings):
-        result = train(finetune_config(settings, out / "data", base))
+        cfg = shortened_finetune(
+            settings.task, data=out / "data", runs_dir=out / "runs", exp_name="demo", steps=settings.steps, init=base
+        )
+        result = train(cfg)
         console.print(f"   {result.steps} steps, final loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
     with (
         _stage("serving + decentralized rollouts", timings),

@@ -20,6 +20,8 @@ from chorus.errors import DataError
 DEFAULT_CODEC = "libx264"  # recorded as "h264" in info.json; LeRobot decodes it with PyAV or torchcodec
 GOP_SIZE = 2  # keyframe every 2 frames, as LeRobot encodes, for cheap random access
 CRF = 18  # visually lossless
+#: For videos people watch (rollouts, reports) rather than train on: sparse keyframes, smaller files.
+PREVIEW = {"gop": 60, "crf": 26}
 
 
 def codec_label(codec: str) -> str:
@@ -38,7 +40,17 @@ class VideoEncoder:
     (3, 16, 16, 3)
     """
 
-    def __init__(self, path: str | Path, *, height: int, width: int, fps: int, codec: str = DEFAULT_CODEC) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        height: int,
+        width: int,
+        fps: int,
+        codec: str = DEFAULT_CODEC,
+        gop: int = GOP_SIZE,
+        crf: int = CRF,
+    ) -> None:
         if height % 2 or width % 2:
             raise DataError(path, "video", f"yuv420p needs even frame sizes, got {height}x{width}")
         self.path = Path(path)
@@ -49,9 +61,9 @@ class VideoEncoder:
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = "yuv420p"
         self._stream.time_base = Fraction(1, fps)
-        options = {"g": str(GOP_SIZE)}
+        options = {"g": str(gop)}
         if codec == "libx264":
-            options.update(crf=str(CRF), preset="veryfast", tune="zerolatency")
+            options.update(crf=str(crf), preset="veryfast", tune="zerolatency")
         self._stream.options = options
 
     def add(self, frame: np.ndarray) -> None:

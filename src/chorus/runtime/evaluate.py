@@ -97,7 +97,7 @@ def evaluate(
 
 def video_sink(path: Path, task: str, caption: str):
     """-> (frame_sink for ``run_rollout``, close): every robot's views tiled beside the overview, as mp4."""
-    from chorus.data.video import VideoEncoder
+    from chorus.data.video import PREVIEW, VideoEncoder
     from chorus.sim.play import compose
 
     state: dict = {"enc": None}
@@ -107,7 +107,7 @@ def video_sink(path: Path, task: str, caption: str):
         if state["enc"] is None:
             path.parent.mkdir(parents=True, exist_ok=True)
             fps = int(max(h.control_hz for h in team.handles.values()))
-            state["enc"] = VideoEncoder(path, height=frame.shape[0], width=frame.shape[1], fps=fps)
+            state["enc"] = VideoEncoder(path, height=frame.shape[0], width=frame.shape[1], fps=fps, **PREVIEW)
         state["enc"].add(frame)
 
     def close() -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from chorus.data.video import VideoEncoder
+from chorus.data.video import PREVIEW, VideoEncoder
 from chorus.sim.team import Controller, SimTeam, run_episode, scripted_controllers
 
 TILE = 160  # px per robot view in the video
@@ -57,7 +57,7 @@ def play(
     fps = int(max(h.control_hz for h in team.handles.values()))
     latest: dict[str, dict[str, np.ndarray]] = {n: h.observe()["images"] for n, h in team.handles.items()}
     size = compose(team, latest, "").shape
-    enc = VideoEncoder(Path(out), height=size[0], width=size[1], fps=fps)
+    enc = VideoEncoder(Path(out), height=size[0], width=size[1], fps=fps, **PREVIEW)
     every = {n: round(fps / h.control_hz) for n, h in team.handles.items()}
     tick = {"k": 0}
 

@@ -30,6 +30,7 @@ class DataConfig:
     norm_mode: NormMode = "quantile"
     weighting: Literal["uniform", "balanced"] = "uniform"  # per-tuple, or every robot equally often
     robot_weights: dict[str, float] = field(default_factory=dict)  # multiply a robot's tuples (Kinova x2)
+    robots: tuple[str, ...] = ()  # train on these robots' tuples only (a policy per robot); () = every robot
     val_fraction: float = 0.1  # whole episodes held out for the per-robot validation loss
     frame_source: Literal["video", "memory"] = "memory"  # decode every episode once, or per tuple
     num_workers: int = 2  # DataLoader worker processes

@@ -111,6 +111,13 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
     d = config.data
     tcfg = TupleConfig(horizon=horizon, image_hw=d.image_hw, norm_mode=d.norm_mode, frame_source=d.frame_source)
     train_eps, val_eps = split_source(source, d.val_fraction, config.seed)
+    if d.robots:
+        names = [r.name for r in source.robots]
+        unknown = sorted(set(d.robots) - set(names))
+        if unknown:
+            raise ChorusError(f"data.robots {unknown} are not in {root} (robots: {names})")
+        train_eps = {r: (e if r in d.robots else []) for r, e in train_eps.items()}
+        val_eps = {r: (e if r in d.robots else []) for r, e in val_eps.items()}
     train = TeamTupleDataset(source, stats, tcfg, episodes=train_eps)
     has_val = any(val_eps.values())
     val = TeamTupleDataset(source, stats, tcfg, episodes=val_eps) if has_val and config.val_every > 0 else None

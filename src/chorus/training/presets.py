@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import os
+from pathlib import Path
 
 from chorus.errors import ChorusError, did_you_mean
 from chorus.models.lora import LoraSettings
@@ -154,4 +155,33 @@ for _task, _weights in TEAM_TASKS.items():
         f"pi05_{_task}",
         dataclasses.replace(_PI05_FINETUNE, data=dataclasses.replace(_data, augment_shift=0, num_workers=4)),
         f"the paper's recipe on π0.5 (GPU), {_task} team",
+    )
+
+
+def shortened_finetune(
+    task: str,
+    *,
+    data: str | Path,
+    runs_dir: str | Path,
+    exp_name: str,
+    steps: int,
+    init: str | Path = TINY_BASE,
+    seed: int = 0,
+    robots: tuple[str, ...] = (),
+) -> TrainConfig:
+    """The task's tiny LoRA preset cut to ``steps`` (warmup and cosine scaled with it), on ``data``: what the
+    demo and the experiment harness train. ``robots`` restricts training to those robots (a policy per robot)."""
+    cfg = get_preset(task)
+    warmup = min(cfg.optim.warmup_steps, max(1, steps // 10))
+    return dataclasses.replace(
+        cfg,
+        exp_name=exp_name,
+        runs_dir=str(runs_dir),
+        init=str(init),
+        num_steps=steps,
+        save_every=steps,
+        val_every=max(1, steps // 3),
+        seed=seed,
+        optim=dataclasses.replace(cfg.optim, warmup_steps=warmup, decay_steps=steps),
+        data=dataclasses.replace(cfg.data, path=str(data), robots=robots),
     )

@@ -385,7 +385,10 @@ def _check_inputs(data: TrainData, inputs: ModelInputs) -> None:
 
 
 def _policy_meta(data: TrainData, cfg: TrainConfig) -> ck.PolicyMeta:
-    robots = tuple(ck.RobotCard(r.name, r.spec, r.entry.role, r.identity, r.task) for r in data.source.robots)
+    trained = set(cfg.data.robots) if cfg.data.robots else {r.name for r in data.source.robots}
+    robots = tuple(
+        ck.RobotCard(r.name, r.spec, r.entry.role, r.identity, r.task) for r in data.source.robots if r.name in trained
+    )  # a policy serves only the robots it was trained for
     return ck.PolicyMeta(
         robots,
         data.train.slots,

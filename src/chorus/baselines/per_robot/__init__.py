@@ -1,0 +1,27 @@
+"""CHORUS w/o weight sharing (the paper's Q2 ablation): the same pretrained initialisation and recipe as
+CHORUS, but one LoRA policy per robot, trained only on that robot's tuples, each deployed on its robot
+(decentralized). Deployment is ``{robot: checkpoint}``: each robot's client connects to the server
+holding its own policy (``chorus.runtime.evaluate.serve_checkpoints``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from chorus.data.team import TeamDataset
+from chorus.training.presets import TINY_BASE, shortened_finetune
+from chorus.training.trainer import train
+
+
+def train_per_robot(
+    task: str, data: str | Path, runs_dir: str | Path, *, steps: int, init: str | Path = TINY_BASE, seed: int = 0
+) -> dict[str, str]:
+    """One LoRA policy per robot of the team in ``data``; -> {robot: run directory}."""
+    robots = TeamDataset(data, check_videos=False).robot_names
+    out = {}
+    for robot in robots:
+        cfg = shortened_finetune(
+            task, data=data, runs_dir=runs_dir, exp_name=robot, steps=steps, init=init, seed=seed, robots=(robot,)
+        )
+        out[robot] = str(train(dataclasses.replace(cfg, overwrite=True)).run)
+    return out

@@ -1,0 +1,44 @@
+"""`chorus experiment q1|q2|q3|q4|table1|all`: the paper's questions rerun in simulation, with reports."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from chorus.console import console
+from chorus.errors import ChorusError
+
+
+@dataclass(frozen=True)
+class ExperimentCommand:
+    """Train (or reuse cached) models per task, method and seed, evaluate decentralized rollouts, and write
+    reports/<experiment>/report.md with tables, a bar chart and rollout videos. Interrupted runs resume."""
+
+    name: tyro.conf.Positional[str]  # q1 | q2 | q3 | q4 | table1 | all
+    seeds: int = 1  # training seeds per (task, method)
+    rollouts: int = 10  # per task (a third with distractors), or per side under perturbation
+    steps: int = 600  # LoRA finetuning steps per policy
+    demos: int | None = None  # demonstrations per task (default: 60; the three-robot task 34, as the paper)
+    reports: Path = Path("reports")
+    work: Path = Path("outputs/experiments")  # demonstrations and models (large, not committed)
+    workers: int = 2
+
+    def run(self) -> None:
+        from chorus.experiments.harness import ALL, HarnessSettings, get_experiment, run_experiment
+        from chorus.experiments.methods import Budget
+
+        names = list(ALL) if self.name == "all" else [self.name]
+        for n in names:
+            if n != "table1":
+                get_experiment(n)  # a typo fails before anything runs
+        for k in ("seeds", "rollouts", "steps", "workers"):
+            if getattr(self, k) < 1:
+                raise ChorusError(f"--{k} must be at least 1")
+        s = HarnessSettings(
+            self.reports, self.work, self.seeds, self.rollouts, Budget(steps=self.steps), self.demos, self.workers
+        )
+        for n in names:
+            report = run_experiment(n, s)
+            console.print(f"ok: {report}")

@@ -1,0 +1,259 @@
+"""The paper's four questions (and Table 1) rerun in simulation, resumable.
+
+For each experiment: collect (or reuse) each task's scripted demonstrations, train (or reuse) every
+(task, method, seed) model, evaluate every (task, method, seed, protocol) cell with decentralized
+rollouts, and cache each cell's result as JSON as soon as it exists. An interrupted run, rerun with
+the same command, skips what is cached; later sessions continue it. Models live under
+``<work>/models/<task>/<method>/seed<k>/`` (large, not committed); results under
+``<reports>/cache/<task>/<method>/seed<k>/<protocol>.json`` (small, committed with the reports).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from chorus.console import console, progress
+from chorus.errors import ChorusError, did_you_mean
+from chorus.experiments.methods import Budget, get_method
+
+#: Demonstrations per task (the paper collected 25-45; the three-robot count is the paper's, with the
+#: Kinova's stream cut short in 16 of the 34, as its door-opening data was partly lost).
+DEMOS = {"basket_lift": 60, "handover": 60, "tape_measure": 60, "three_robot_transport": 34}
+SHORT_STREAMS = {"three_robot_transport": {"kinova": 16 / 34}}
+PENDING_DIFFUSION = "the network is built (chorus.baselines.diffusion); its training and serving are not yet"
+PENDING_CENTRALIZED = (
+    "the centralized view of the data is built (chorus.data.centralized); the centralized policy's training "
+    "and the runtime that gathers every robot's observation are not yet"
+)
+EVAL_SEED = 1000  # clean evaluation scenes: seeds 1000..; with distractors: 2000..
+DISTRACTOR_SEED = 2000
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """How a cell is evaluated."""
+
+    name: str
+    episodes: int
+    distractor_episodes: int = 0  # of ``episodes``, this many with distractors
+    perturb: str | None = None
+    scripted: tuple[str, ...] = ()  # teammates driven by the scripted operator
+    success: str = "score"  # "score": mean score with half credit; "recovered": count of full successes
+
+
+def standard(rollouts: int) -> tuple[Protocol, ...]:
+    """The paper's evaluation: 10-18 rollouts, a third of them with distractors."""
+    return (Protocol("standard", rollouts, distractor_episodes=rollouts // 3),)
+
+
+def perturbation(rollouts: int) -> tuple[Protocol, ...]:
+    """Q2: the scripted YAM shifts the book left or right; the Kinova runs the policy (10 + 10 trials)."""
+    return tuple(
+        Protocol(f"perturb_{side}", rollouts, perturb=side, scripted=("yam",), success="recovered")
+        for side in ("left", "right")
+    )
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    question: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    protocols: Callable[[int], tuple[Protocol, ...]]
+    pending: dict[str, str] = field(default_factory=dict)  # paper methods not built yet -> what they need
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment(
+            "q1",
+            "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
+            ("basket_lift", "tape_measure", "handover"),
+            ("chorus", "wo_ws"),
+            standard,
+            pending={"diffusion": PENDING_DIFFUSION},
+        ),
+        Experiment(
+            "q2",
+            "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
+            ("handover",),
+            ("chorus", "wo_ws"),
+            perturbation,
+        ),
+        Experiment(
+            "q3",
+            "How does CHORUS compare with a centralized VLA conditioned on the whole team?",
+            ("basket_lift", "tape_measure", "handover"),
+            ("chorus",),
+            standard,
+            pending={"centralized": PENDING_CENTRALIZED},
+        ),
+        Experiment(
+            "q4",
+            "Does the same recipe scale to a three-robot team?",
+            ("three_robot_transport",),
+            ("chorus",),
+            standard,
+        ),
+    )
+}
+ALL = (*EXPERIMENTS, "table1")
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise ChorusError(f"unknown experiment '{name}'{did_you_mean(name, ALL)}; experiments: {', '.join(ALL)}")
+    return EXPERIMENTS[name]
+
+
+@dataclass(frozen=True)
+class HarnessSettings:
+    reports: Path = Path("reports")
+    work: Path = Path("outputs/experiments")  # demonstrations and models (large; not committed)
+    seeds: int = 1
+    rollouts: int = 10
+    budget: Budget = field(default_factory=Budget)
+    demos: int | None = None  # per task; default DEMOS
+    workers: int = 2
+    videos: bool = True  # a video of each (task, method)'s first rollout
+
+
+# ------------------------------------------------------------------------------------------------ cache
+def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
+    return s.reports / "cache" / task / method / f"seed{seed}" / f"{protocol}.json"
+
+
+def read_cell(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> dict[str, Any] | None:
+    p = cell_path(s, task, method, seed, protocol)
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)  # a cell exists whole or not at all
+
+
+# ------------------------------------------------------------------------------------------------ stages
+def ensure_data(s: HarnessSettings, task: str) -> Path:
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+    from chorus.sim.collect import collect
+
+    root = s.work / "data" / task
+    if (root / NORM_STATS_NAME).is_file():
+        return root
+    if root.exists():  # an interrupted collection: start it again
+        import shutil
+
+        shutil.rmtree(root)
+    n = s.demos or DEMOS[task]
+    with progress() as bar:
+        job = bar.add_task(f"collecting {task}", total=n)
+        collect(
+            task,
+            n,
+            root,
+            workers=s.workers,
+            seed=0,
+            short_streams=SHORT_STREAMS.get(task),
+            progress=lambda r: bar.update(job, completed=r.kept),
+        )
+    save_stats(root / NORM_STATS_NAME, compute_team_stats(TeamDataset(root)))
+    return root
+
+
+def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
+    """{robots: {robot: checkpoint}, train_s}: trained once, then read from ``models.json``."""
+    out = s.work / "models" / task / method / f"seed{seed}"
+    done = out / "models.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    data = ensure_data(s, task)
+    t0 = time.perf_counter()
+    robots = get_method(method).train(task, data, out, seed, s.budget)
+    info = {"robots": robots, "train_s": time.perf_counter() - t0, "budget": asdict(s.budget), "demos": str(data)}
+    _write_json(done, info)
+    return info
+
+
+def evaluate_cell(
+    s: HarnessSettings, task: str, method: str, seed: int, protocol: Protocol, models: dict[str, Any]
+) -> dict[str, Any]:
+    from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
+
+    video = s.reports / "videos" / f"{task}_{method}_{protocol.name}.mp4" if s.videos and seed == 0 else None
+    t0 = time.perf_counter()
+    robots = {r: c for r, c in models["robots"].items() if r not in protocol.scripted}
+    clean = protocol.episodes - protocol.distractor_episodes
+    runs = [
+        EvalSettings(clean, EVAL_SEED, perturb=protocol.perturb, scripted=protocol.scripted),
+        EvalSettings(
+            protocol.distractor_episodes, DISTRACTOR_SEED, distractors=True, perturb=protocol.perturb,
+            scripted=protocol.scripted,
+        ),
+    ]  # fmt: skip
+    episodes = []
+    with serve_checkpoints(robots) as connect, progress() as bar:
+        job = bar.add_task(f"{task} / {method} / seed {seed} / {protocol.name}", total=protocol.episodes)
+        for i, es in enumerate(runs):
+            if es.episodes == 0:
+                continue
+            reports = evaluate(
+                task,
+                connect,
+                es,
+                video=video if i == 0 else None,
+                caption=get_method(method).label,
+                on_episode=lambda _: bar.advance(job),
+            )
+            episodes += [{**asdict(r), "distractors": es.distractors} for r in reports]
+    scores = [e["score"] for e in episodes]
+    cell = {
+        "task": task,
+        "method": method,
+        "seed": seed,
+        "protocol": asdict(protocol),
+        "scores": scores,
+        "recovered": sum(1 for x in scores if x >= 1.0),
+        "eval_s": time.perf_counter() - t0,
+        "train_s": models.get("train_s"),
+        "video": str(video) if video is not None and video.exists() else None,
+        "episodes": episodes,
+    }
+    _write_json(cell_path(s, task, method, seed, protocol.name), cell)
+    return cell
+
+
+def run_experiment(name: str, s: HarnessSettings) -> Path:
+    """Fill every missing cell of an experiment, then write its report. Returns the report's path."""
+    from chorus.experiments.report import write_report
+
+    if name == "table1":
+        from chorus.experiments.table1 import write_table1
+
+        return write_table1(s.reports / "table1")
+    exp = get_experiment(name)
+    t0 = time.perf_counter()
+    for task in exp.tasks:
+        for method in exp.methods:
+            for seed in range(s.seeds):
+                protocols = exp.protocols(s.rollouts)
+                missing = [p for p in protocols if read_cell(s, task, method, seed, p.name) is None]
+                if not missing:
+                    console.print(f"cached: {task} / {method} / seed {seed}")
+                    continue
+                models = ensure_models(s, task, method, seed)
+                for p in missing:
+                    cell = evaluate_cell(s, task, method, seed, p, models)
+                    console.print(f"{task} / {method} / seed {seed} / {p.name}: scores {cell['scores']}")
+    console.print(f"{name}: cells filled in {(time.perf_counter() - t0) / 60:.1f} min")
+    return write_report(exp, s)

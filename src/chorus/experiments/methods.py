@@ -1,0 +1,72 @@
+"""The methods the paper compares, trained and deployed by one harness.
+
+Each method turns a team dataset into deployable checkpoints and says how the team is served:
+
+- ``chorus``: one LoRA policy on the pretrained tiny base, trained on every robot's tuples, one copy
+  per robot at deployment (decentralized, shared weights).
+- ``wo_ws`` (CHORUS w/o weight sharing, ``chorus.baselines.per_robot``): the same initialisation and
+  recipe, one LoRA policy per robot trained only on that robot's tuples; decentralized.
+
+A trained method is ``{robot: checkpoint}`` (the same checkpoint for every robot under weight sharing),
+which ``chorus.runtime.evaluate.serve_checkpoints`` serves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from chorus.errors import ChorusError, did_you_mean
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much each trained model gets (the CPU-sized defaults; the paper's recipe is the pi05 presets)."""
+
+    steps: int = 600  # LoRA finetuning steps per policy
+    base: str = "assets/pi05_tiny_base"
+
+
+Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    label: str  # as in the paper's figures
+    train: Trainer  # (task, data dir, model dir, seed, budget) -> {robot: checkpoint}
+    decentralized: bool = True
+
+
+def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.data.team import TeamDataset
+    from chorus.training.presets import shortened_finetune
+    from chorus.training.trainer import train
+
+    steps, base = budget.steps, budget.base
+    cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=steps, init=base, seed=seed)
+    run = train(dataclasses.replace(cfg, overwrite=True)).run
+    return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
+
+
+def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.baselines.per_robot import train_per_robot
+
+    return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed)
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("chorus", "CHORUS", train_chorus),
+        Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+    )
+}
+
+
+def get_method(name: str) -> Method:
+    if name not in METHODS:
+        raise ChorusError(f"unknown method '{name}'{did_you_mean(name, METHODS)}; methods: {', '.join(METHODS)}")
+    return METHODS[name]

@@ -1,0 +1,58 @@
+"""The experiment harness: cells cached as they finish, reruns reuse them, reports in the paper's layout."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from chorus.cli import main
+from chorus.experiments.harness import HarnessSettings, cell_path, run_experiment
+from chorus.experiments.methods import Budget
+from chorus.experiments.table1 import measure
+
+
+@pytest.mark.timeout(1200)
+def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None:
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, rollouts=1, budget=Budget(steps=2), demos=2)
+    report = run_experiment("q2", s)
+    for method in ("chorus", "wo_ws"):
+        for side in ("left", "right"):
+            cell = json.loads(cell_path(s, "handover", method, 0, f"perturb_{side}").read_text())
+            assert len(cell["scores"]) == 1 and cell["protocol"]["scripted"] == ["yam"]
+            ep = cell["episodes"][0]
+            assert set(ep["robots"]) == {"kinova"}  # only the Kinova runs the policy; the YAM is scripted
+            assert ep["robots"]["kinova"]["requests"] > 0 and ep["robots"]["kinova"]["errors"] == 0
+    models = json.loads((s.work / "models/handover/wo_ws/seed0/models.json").read_text())["robots"]
+    assert models["yam"] != models["kinova"]  # one policy per robot without weight sharing
+    shared = json.loads((s.work / "models/handover/chorus/seed0/models.json").read_text())["robots"]
+    assert shared["yam"] == shared["kinova"]
+    text = report.read_text()
+    assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
+    assert (report.parent / "q2.png").is_file()
+    assert any(p.name.startswith("handover_chorus_perturb_left") for p in (s.reports / "videos").iterdir())
+    # A rerun finds every cell cached: nothing is trained or evaluated again.
+    stamp = {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")}
+    capsys.readouterr()
+    run_experiment("q2", s)
+    assert "cached: handover / chorus / seed 0" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")} == stamp
+
+
+def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:
+    rows = {r["robots"]: r for r in measure((2, 3))}
+    for n, r in rows.items():
+        p, c = r["params"]["pi05"], r["context"]["pi05"]
+        assert p["wo_ws"] == n * p["chorus"] and p["centralized"] == p["chorus"]
+        assert 3.0e9 < p["chorus"] < 3.6e9  # π0.5: ~3 B as the paper says
+    c2, c3 = rows[2]["context"]["pi05"], rows[3]["context"]["pi05"]
+    assert c3["centralized"] > c2["centralized"] > 1.8 * c2["decentralized_max"]
+    assert abs(c3["decentralized_max"] - c2["decentralized_max"]) < 0.05 * c2["decentralized_max"]  # ~C for any N
+
+
+def test_cli_refuses_unknown_experiments(capsys) -> None:
+    assert main(["experiment", "q5"]) == 2
+    assert "unknown experiment 'q5'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["experiment"])
