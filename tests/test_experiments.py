@@ -43,7 +43,7 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:
     rows = {r["robots"]: r for r in measure((2, 3))}
     for n, r in rows.items():
-        p, c = r["params"]["pi05"], r["context"]["pi05"]
+        p = r["params"]["pi05"]
         assert p["wo_ws"] == n * p["chorus"] and p["centralized"] == p["chorus"]
         assert 3.0e9 < p["chorus"] < 3.6e9  # π0.5: ~3 B as the paper says
     c2, c3 = rows[2]["context"]["pi05"], rows[3]["context"]["pi05"]

@@ -8,6 +8,7 @@ import pytest
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.tasks.base import TABLE_Z
 from chorus.sim.team import SimTeam
+from tests.helpers import place_free_body
 
 
 @pytest.mark.parametrize(
@@ -43,31 +44,20 @@ def test_handover_credit(outcome: dict, score: float) -> None:
     assert task.score() == score
 
 
-def _place(team: SimTeam, body: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
-    import mujoco
-
-    w = team.world
-    adr = w.model.jnt_qposadr[w.model.body_jntadr[w.body_id(body)]]
-    w.data.qpos[adr : adr + 3] = pos
-    w.data.qpos[adr + 3 : adr + 7] = quat
-    w.data.qvel[:] = 0
-    mujoco.mj_forward(w.model, w.data)
-
-
 def test_basket_on_mat_from_physical_state() -> None:
     team = SimTeam(get_task("basket_lift", TaskConfig((32, 32))), seed=0)
     task = team.task
     try:
         assert not task.on_mat(team.world)  # the start pose is off the mat
         mx, my = task.mat
-        _place(team, "basket", (mx, my, TABLE_Z + 0.01))
+        place_free_body(team, "basket", (mx, my, TABLE_Z + 0.01))
         assert task.on_mat(team.world)
-        _place(team, "basket", (mx + 0.1, my, TABLE_Z + 0.01))  # hanging over the mat's edge
+        place_free_body(team, "basket", (mx + 0.1, my, TABLE_Z + 0.01))  # hanging over the mat's edge
         assert not task.on_mat(team.world)
-        _place(team, "basket", (mx, my, TABLE_Z + 0.15))  # held above it, not resting
+        place_free_body(team, "basket", (mx, my, TABLE_Z + 0.15))  # held above it, not resting
         assert not task.on_mat(team.world)
         tilt = (np.cos(0.3), np.sin(0.3), 0.0, 0.0)  # rolled 34 degrees about x
-        _place(team, "basket", (mx, my, TABLE_Z + 0.01), tilt)
+        place_free_body(team, "basket", (mx, my, TABLE_Z + 0.01), tilt)
         assert not task.on_mat(team.world)
         team.task.track(team.world)  # nobody grasped: zero credit even on the mat
         assert team.score() == 0.0

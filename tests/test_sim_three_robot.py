@@ -16,6 +16,7 @@ from chorus.sim.collect import collect
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.tasks.three_robot_transport import BASKET_HALF, WALL_HALF_T, WALL_Y
 from chorus.sim.team import SimTeam, run_episode
+from tests.helpers import place_free_body
 
 TASK = "three_robot_transport"
 DONE = {"door_opened": True, "kinova_cleared": True, "yam1_grasped": True, "yam2_grasped": True, "delivered": True}
@@ -46,15 +47,6 @@ def team():
     t.close()
 
 
-def _set_free(team: SimTeam, body: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
-    w = team.world
-    adr = w.model.jnt_qposadr[w.model.body_jntadr[w.body_id(body)]]
-    w.data.qpos[adr : adr + 3] = pos
-    w.data.qpos[adr + 3 : adr + 7] = quat
-    w.data.qvel[:] = 0
-    mujoco.mj_forward(w.model, w.data)
-
-
 def _move_base(team: SimTeam, robot: str, dx: float, dy: float) -> None:
     """Shift a robot's base by (dx, dy) in its own odometry frame."""
     w = team.world
@@ -68,14 +60,14 @@ def test_delivered_from_physical_state(team: SimTeam) -> None:
     task, w = team.task, team.world
     assert not task.delivered(w)  # the start: in the first room
     far = WALL_Y + WALL_HALF_T + BASKET_HALF[1] + 0.05
-    _set_free(team, "basket", (0.0, far, 0.01))
+    place_free_body(team, "basket", (0.0, far, 0.01))
     assert task.delivered(w)
-    _set_free(team, "basket", (0.0, WALL_Y + WALL_HALF_T + 0.02, 0.01))  # straddling the door line
+    place_free_body(team, "basket", (0.0, WALL_Y + WALL_HALF_T + 0.02, 0.01))  # straddling the door line
     assert not task.delivered(w)
-    _set_free(team, "basket", (0.0, far, 0.3))  # still carried, not put down
+    place_free_body(team, "basket", (0.0, far, 0.3))  # still carried, not put down
     assert not task.delivered(w)
     tilt = (np.cos(0.4), 0.0, np.sin(0.4), 0.0)  # tipped over on its side
-    _set_free(team, "basket", (0.0, far, 0.01), tilt)
+    place_free_body(team, "basket", (0.0, far, 0.01), tilt)
     assert not task.delivered(w)
 
 

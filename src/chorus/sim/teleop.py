@@ -119,3 +119,39 @@ class Operator:
         pos_local = r.T @ (self._pos - o)
         rot_local = r.T @ self.rot
         return self.world.codecs[self.robot].encode(self.base, pos_local, rot_local, self.grip)
+
+
+#: The phases of carrying an object by two handles, in order (teammates compare how far each got).
+CARRY_PHASES = (
+    "wait",
+    "approach",
+    "descend",
+    "close",
+    "lift",
+    "lifted",
+    "carry",
+    "carried",
+    "lower",
+    "lowered",
+    "release",
+    "retreat",
+)
+
+
+def grasp_from_above(op: Operator, t: float, target: np.ndarray, approach_z: float) -> bool:
+    """wait (the style's delay) -> approach above ``target`` (up and over) -> descend -> close the gripper.
+    Returns whether it changed the phase this tick (scripts make one transition per tick)."""
+    if op.phase == "wait" and t >= op.style.delay:
+        op.grip = 0.5
+        above = target + off(0, 0, approach_z)
+        op.aim(above, via_height=above[2])
+        op.set_phase("approach", t)
+    elif op.phase == "approach" and op.at_goal():
+        op.aim(target + off(0, 0, 0.002))
+        op.set_phase("descend", t)
+    elif op.phase == "descend" and op.at_goal(0.006):
+        op.grip = 1.0
+        op.set_phase("close", t)
+    else:
+        return False
+    return True

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
-from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.teleop import CARRY_PHASES, Operator, grasp_from_above, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
@@ -119,20 +119,7 @@ class _BasketScript:
 
     LIFT = 0.12
     CARRY_SPEED = 0.12
-    ORDER = (
-        "wait",
-        "approach",
-        "descend",
-        "close",
-        "lift",
-        "lifted",
-        "carry",
-        "carried",
-        "lower",
-        "lowered",
-        "release",
-        "retreat",
-    )
+    ORDER = CARRY_PHASES
 
     def __init__(self, task: BasketLift, world: SimWorld, op: Operator, mate: str) -> None:
         self.task, self.world, self.op, self.mate = task, world, op, mate
@@ -147,17 +134,8 @@ class _BasketScript:
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.5
-            above = task.handle_pos(w, op.robot) + off(0, 0, self.approach_z)
-            op.aim(above, via_height=above[2])
-            op.set_phase("approach", t)
-        elif op.phase == "approach" and op.at_goal():
-            op.aim(task.handle_pos(w, op.robot) + off(0, 0, 0.002))
-            op.set_phase("descend", t)
-        elif op.phase == "descend" and op.at_goal(0.006):
-            op.grip = 1.0
-            op.set_phase("close", t)
+        if grasp_from_above(op, t, task.handle_pos(w, op.robot), self.approach_z):
+            pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
             op.style.speed = self.CARRY_SPEED
             self.lift_from = op.goal.copy()

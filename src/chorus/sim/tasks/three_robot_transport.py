@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import Task, basket_xml, register_task
-from chorus.sim.teleop import DOWN_Y, Operator, off, random_style
+from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, Operator, grasp_from_above, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 WALL_Y = 1.10  # the wall's centre line, m; the start room is y < WALL_Y, the other room beyond
@@ -222,17 +222,8 @@ class _DoorScript:
         op, task, w = self.op, self.task, self.world
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.5
-            above = handle_at(0.0)[0] + off(0, 0, 0.09)
-            op.aim(above, via_height=above[2])
-            op.set_phase("approach", t)
-        elif op.phase == "approach" and op.at_goal():
-            op.aim(handle_at(0.0)[0] + off(0, 0, 0.002))
-            op.set_phase("descend", t)
-        elif op.phase == "descend" and op.at_goal(0.006):
-            op.grip = 1.0
-            op.set_phase("close", t)
+        if grasp_from_above(op, t, handle_at(0.0)[0], 0.09):
+            pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("push", t)
         elif op.phase == "push":
@@ -280,20 +271,7 @@ class _CarryScript:
     starts when YAM-2 does and keeps its base moving exactly as much as YAM-2's, as two people do who
     carry a basket between them (each feels the other through it)."""
 
-    ORDER = (
-        "wait",
-        "approach",
-        "descend",
-        "close",
-        "lift",
-        "lifted",
-        "carry",
-        "carried",
-        "lower",
-        "lowered",
-        "release",
-        "retreat",
-    )
+    ORDER = CARRY_PHASES
 
     def __init__(self, task: ThreeRobotTransport, world: SimWorld, op: Operator, lead: _CarryScript | None) -> None:
         self.task, self.world, self.op, self.lead = task, world, op, lead
@@ -334,17 +312,8 @@ class _CarryScript:
         op, task, w = self.op, self.task, self.world
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.5
-            above = task.handle_pos(w, op.robot) + off(0, 0, self.approach_z)
-            op.aim(above, via_height=above[2])
-            op.set_phase("approach", t)
-        elif op.phase == "approach" and op.at_goal():
-            op.aim(task.handle_pos(w, op.robot) + off(0, 0, 0.002))
-            op.set_phase("descend", t)
-        elif op.phase == "descend" and op.at_goal(0.006):
-            op.grip = 1.0
-            op.set_phase("close", t)
+        if grasp_from_above(op, t, task.handle_pos(w, op.robot), self.approach_z):
+            pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
             op.style.speed = 0.12
             op.aim(op.goal + off(0, 0, LIFT))
