@@ -24,9 +24,9 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
             ep = cell["episodes"][0]
             assert set(ep["robots"]) == {"kinova"}  # only the Kinova runs the policy; the YAM is scripted
             assert ep["robots"]["kinova"]["requests"] > 0 and ep["robots"]["kinova"]["errors"] == 0
-    models = json.loads((s.work / "models/handover/wo_ws/seed0/models.json").read_text())["robots"]
+    models = json.loads((s.work / "models/handover/wo_ws/steps2-demos2/seed0/models.json").read_text())["robots"]
     assert models["yam"] != models["kinova"]  # one policy per robot without weight sharing
-    shared = json.loads((s.work / "models/handover/chorus/seed0/models.json").read_text())["robots"]
+    shared = json.loads((s.work / "models/handover/chorus/steps2-demos2/seed0/models.json").read_text())["robots"]
     assert shared["yam"] == shared["kinova"]
     text = report.read_text()
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
@@ -38,6 +38,10 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
     run_experiment("q2", s)
     assert "cached: handover / chorus / seed 0" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")} == stamp
+    # Another budget is another cell: never answered from this one's cache.
+    more = HarnessSettings(s.reports, s.work, seeds=1, rollouts=1, budget=Budget(steps=3), demos=2)
+    cell = ("handover", "chorus", 0, "perturb_left")
+    assert cell_path(more, *cell) != cell_path(s, *cell)
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:

@@ -131,8 +131,8 @@ def test_scripted_team_coordinates_like_the_paper() -> None:
 
 
 def test_asymmetric_streams_cut_the_kinova_only(tmp_path: Path) -> None:
-    report = collect(TASK, 2, tmp_path / "team", image_hw=(32, 32), short_streams={"kinova": 1.0}, workers=2)
-    assert report.shortened == {"kinova": [0, 1]}
+    report = collect(TASK, 2, tmp_path / "team", image_hw=(32, 32), short_streams={"kinova": 0.5}, workers=2)
+    assert len(report.shortened["kinova"]) == 1  # exactly round(0.5 x 2) episodes cut
     assert report.success_rate == 1.0
     assert report.visibility == {"kinova": 1.0, "yam1": 1.0, "yam2": 1.0}  # each sees what it watches
     validate_team(tmp_path / "team")
@@ -142,7 +142,8 @@ def test_asymmetric_streams_cut_the_kinova_only(tmp_path: Path) -> None:
         full = round(horizon * r.spec.control_hz)
         lengths = [r.dataset.episode(i).length for i in range(2)]
         if r.name == "kinova":
-            assert all(0.3 * full <= n <= 0.7 * full + 1 for n in lengths), lengths
+            cut = report.shortened["kinova"][0]
+            assert 0.3 * full <= lengths[cut] <= 0.7 * full + 1 and lengths[1 - cut] == full, lengths
         else:
             assert lengths == [full, full]
     with pytest.raises(ChorusError, match="the team has"):

@@ -4,8 +4,9 @@ For each experiment: collect (or reuse) each task's scripted demonstrations, tra
 (task, method, seed) model, evaluate every (task, method, seed, protocol) cell with decentralized
 rollouts, and cache each cell's result as JSON as soon as it exists. An interrupted run, rerun with
 the same command, skips what is cached; later sessions continue it. Models live under
-``<work>/models/<task>/<method>/seed<k>/`` (large, not committed); results under
-``<reports>/cache/<task>/<method>/seed<k>/<protocol>.json`` (small, committed with the reports).
+``<work>/models/<task>/<method>/<budget>/seed<k>/`` (large, not committed); results under
+``<reports>/cache/<task>/<method>/<budget>/seed<k>/<protocol>.json`` (small, committed with the reports),
+where ``<budget>`` = ``steps<N>-demos<M>``.
 """
 
 from __future__ import annotations
@@ -126,8 +127,13 @@ class HarnessSettings:
 
 
 # ------------------------------------------------------------------------------------------------ cache
+def budget_tag(s: HarnessSettings, task: str) -> str:
+    """Cells and models are cached per budget: a run with more steps or demonstrations never reuses them."""
+    return f"steps{s.budget.steps}-demos{s.demos or DEMOS[task]}"
+
+
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
-    return s.reports / "cache" / task / method / f"seed{seed}" / f"{protocol}.json"
+    return s.reports / "cache" / task / method / budget_tag(s, task) / f"seed{seed}" / f"{protocol}.json"
 
 
 def read_cell(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> dict[str, Any] | None:
@@ -148,7 +154,7 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
     from chorus.data.team import TeamDataset
     from chorus.sim.collect import collect
 
-    root = s.work / "data" / task
+    root = s.work / "data" / f"{task}-demos{s.demos or DEMOS[task]}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again
@@ -173,7 +179,7 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
 
 def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     """{robots: {robot: checkpoint}, train_s}: trained once, then read from ``models.json``."""
-    out = s.work / "models" / task / method / f"seed{seed}"
+    out = s.work / "models" / task / method / budget_tag(s, task) / f"seed{seed}"
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())

@@ -76,6 +76,7 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
     if exp.pending:
         lines += ["", "Not run yet (the paper's comparison needs them):"]
         lines += [f"- `{m}`: {why}" for m, why in exp.pending.items()]
+    lines += ["", *_outcome_table(exp, s, protocols)]
     lines += ["", "| task | method | seeds done | train (min) | eval (min) |", "|---|---|---|---|---|"]
     for task in exp.tasks:
         for method in exp.methods:
@@ -95,6 +96,20 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
     report = out / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return report
+
+
+def _outcome_table(exp: Experiment, s: HarnessSettings, protocols: list[str]) -> list[str]:
+    """How often each scored event happened, per (task, method): where the episodes failed."""
+    lines = ["Events per rollout (fraction of episodes in which each happened):", ""]
+    for task in exp.tasks:
+        for method in exp.methods:
+            eps = [e for p in protocols for c in cells(exp, s, task, method, p) for e in c["episodes"]]
+            if not eps:
+                continue
+            keys = sorted({k for e in eps for k in e["outcome"]})
+            frac = ", ".join(f"{k} {sum(bool(e['outcome'].get(k)) for e in eps)}/{len(eps)}" for k in keys)
+            lines.append(f"- {task}, {get_method(method).label}: {frac}")
+    return lines
 
 
 def _score_table(exp: Experiment, s: HarnessSettings, protocol: str) -> list[str]:
@@ -169,4 +184,4 @@ def _chart(exp: Experiment, s: HarnessSettings, protocols: list[str], out: Path)
 
 def load_cells(root: Path) -> list[dict[str, Any]]:
     """Every cached cell under ``root`` (for tools and tests)."""
-    return [json.loads(p.read_text()) for p in sorted(root.glob("cache/*/*/seed*/*.json"))]
+    return [json.loads(p.read_text()) for p in sorted(root.glob("cache/*/*/*/seed*/*.json"))]

@@ -81,8 +81,8 @@ def collect(
 ) -> CollectReport:
     """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset.
 
-    ``short_streams`` = {robot: fraction}: in that fraction of the kept episodes (chosen from ``seed``),
-    the robot's recording stops early, as when part of a robot's data is lost."""
+    ``short_streams`` = {robot: fraction}: in round(fraction x episodes) of the kept episodes (chosen from
+    ``seed``), the robot's recording stops early, as when part of a robot's data is lost."""
     if episodes < 1:
         raise ChorusError("episodes must be at least 1")
     task = get_task(task_name, TaskConfig(image_hw))
@@ -99,7 +99,7 @@ def collect(
     vis_sum = {p.name: 0.0 for p in placements}
     results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers)
     try:
-        _record(results, writer, report, vis_sum, episodes, progress, _Shortener(short, seed))
+        _record(results, writer, report, vis_sum, episodes, progress, _Shortener(short, seed, episodes))
     finally:
         results.close()  # stops the worker pool once enough episodes are kept
     writer.finalize()
@@ -123,14 +123,17 @@ def check_short_streams(short: Mapping[str, float], robots: list[str]) -> dict[s
 
 
 class _Shortener:
-    """Decides, per kept episode and robot, whether (and where) the robot's stream stops early."""
+    """Decides, per kept episode and robot, whether (and where) the robot's stream stops early: exactly
+    round(fraction x episodes) of the kept episodes, chosen from ``seed``."""
 
-    def __init__(self, short: dict[str, float], seed: int) -> None:
-        self.short = short
+    def __init__(self, short: dict[str, float], seed: int, episodes: int) -> None:
         self.rng = np.random.default_rng([seed, 7919])
+        self.cut_episodes = {
+            r: set(self.rng.permutation(episodes)[: round(f * episodes)].tolist()) for r, f in short.items()
+        }
 
-    def cut(self, robot: str, rec: Recording) -> Recording:
-        if robot not in self.short or self.rng.random() >= self.short[robot]:
+    def cut(self, robot: str, episode: int, rec: Recording) -> Recording:
+        if episode not in self.cut_episodes.get(robot, ()):
             return rec
         n = max(1, int(len(rec.times) * self.rng.uniform(0.3, 0.7)))
         return Recording(rec.times[:n], rec.states[:n], rec.actions[:n], rec.images[:n])
@@ -151,7 +154,7 @@ def _record(
         if res.score >= 1.0:
             ep = writer.start_episode()
             for name, rec in res.recordings.items():
-                kept = shortener.cut(name, rec)
+                kept = shortener.cut(name, report.kept, rec)
                 if len(kept.times) < len(rec.times):
                     report.shortened[name].append(report.kept)
                 kept.write_to(ep[name])
