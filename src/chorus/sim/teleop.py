@@ -155,3 +155,19 @@ def grasp_from_above(op: Operator, t: float, target: np.ndarray, approach_z: flo
     else:
         return False
     return True
+
+
+def put_down(op: Operator, t: float, mate_lowered: bool, *, tol: float, retreat_up: float) -> bool:
+    """lower (already aimed) -> lowered -> release once the teammate has lowered too -> retreat upward.
+    Returns whether it changed the phase this tick."""
+    if op.phase == "lower" and op.at_goal(tol):
+        op.set_phase("lowered", t)
+    elif op.phase == "lowered" and mate_lowered and op.elapsed(t) > 0.4:
+        op.grip = 0.3
+        op.set_phase("release", t)
+    elif op.phase == "release" and op.elapsed(t) > 0.6:
+        op.aim(op.goal + off(0, 0, retreat_up))
+        op.set_phase("retreat", t)
+    else:
+        return False
+    return True

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
-from chorus.sim.teleop import CARRY_PHASES, Operator, grasp_from_above, off, random_style
+from chorus.sim.teleop import CARRY_PHASES, Operator, grasp_from_above, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
@@ -151,12 +151,6 @@ class _BasketScript:
         elif op.phase == "carried" and self.mate_reached("carried") and op.elapsed(t) > 0.3:
             op.aim(op.goal + off(0, 0, -self.LIFT + 0.004))
             op.set_phase("lower", t)
-        elif op.phase == "lower" and op.at_goal(0.006):
-            op.set_phase("lowered", t)
-        elif op.phase == "lowered" and self.mate_reached("lowered") and op.elapsed(t) > 0.4:
-            op.grip = 0.3
-            op.set_phase("release", t)
-        elif op.phase == "release" and op.elapsed(t) > 0.6:
-            op.aim(op.goal + off(0, 0, 0.1))
-            op.set_phase("retreat", t)
+        else:
+            put_down(op, t, self.mate_reached("lowered"), tol=0.006, retreat_up=0.1)
         return op.action(t)

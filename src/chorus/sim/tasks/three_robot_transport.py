@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import Task, basket_xml, register_task
-from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, Operator, grasp_from_above, off, random_style
+from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, Operator, grasp_from_above, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 WALL_Y = 1.10  # the wall's centre line, m; the start room is y < WALL_Y, the other room beyond
@@ -331,14 +331,8 @@ class _CarryScript:
             op.hold_local = False
             op.aim(op.world.controllers[op.robot].ee_world(w.data)[0] + off(0, 0, -LIFT + 0.004))
             op.set_phase("lower", t)
-        elif op.phase == "lower" and op.at_goal(0.008):
-            op.set_phase("lowered", t)
-        elif op.phase == "lowered" and self.reached("lowered") and op.elapsed(t) > 0.4:
-            op.grip = 0.3
-            op.set_phase("release", t)
-        elif op.phase == "release" and op.elapsed(t) > 0.6:
-            op.aim(op.goal + off(0, 0, 0.12))
-            op.set_phase("retreat", t)
+        else:
+            put_down(op, t, self.reached("lowered"), tol=0.008, retreat_up=0.12)
         return op.action(t)
 
     def _may_go(self, t: float) -> bool:
