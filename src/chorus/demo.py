@@ -11,10 +11,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,35 +50,21 @@ def _prepare(out: Path) -> None:
     (out / MARKER).write_text("written by chorus demo; safe to delete\n")
 
 
-def _stage(name: str, timings: dict[str, float]):
-    class _Timer:
-        def __enter__(self):
-            self.t0 = time.perf_counter()
-            console.print(f"[bold]{len(timings) + 1}. {name}[/]")
-
-        def __exit__(self, *exc):
-            timings[name] = time.perf_counter() - self.t0
-            return False
-
-    return _Timer()
+@contextlib.contextmanager
+def _stage(name: str, timings: dict[str, float]) -> Iterator[None]:
+    """Print the stage's number and name; record its wall time in ``timings``."""
+    console.print(f"[bold]{len(timings) + 1}. {name}[/]")
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[name] = time.perf_counter() - t0
 
 
 def _collect(task: str, episodes: int, out: Path, workers: int, seed: int) -> dict[str, Any]:
-    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
-    from chorus.data.team import TeamDataset
-    from chorus.sim.collect import collect
+    from chorus.sim.collect import collect_with_stats
 
-    with progress() as bar:
-        job = bar.add_task(f"collecting {task}", total=episodes)
-        report = collect(
-            task,
-            episodes,
-            out,
-            workers=workers,
-            seed=seed,
-            progress=lambda r: bar.update(job, completed=r.kept, description=f"collecting {task} ({r.attempts} tried)"),
-        )
-    save_stats(out / NORM_STATS_NAME, compute_team_stats(TeamDataset(out)))
+    report = collect_with_stats(task, episodes, out, workers=workers, seed=seed)
     console.print(f"   {report.kept} demonstrations kept of {report.attempts} tried -> {out}")
     return {"kept": report.kept, "attempts": report.attempts}
 

@@ -44,7 +44,6 @@ class Protocol:
     distractor_episodes: int = 0  # of ``episodes``, this many with distractors
     perturb: str | None = None
     scripted: tuple[str, ...] = ()  # teammates driven by the scripted operator
-    success: str = "score"  # "score": mean score with half credit; "recovered": count of full successes
 
 
 def standard(rollouts: int) -> tuple[Protocol, ...]:
@@ -54,10 +53,7 @@ def standard(rollouts: int) -> tuple[Protocol, ...]:
 
 def perturbation(rollouts: int) -> tuple[Protocol, ...]:
     """Q2: the scripted YAM shifts the book left or right; the Kinova runs the policy (10 + 10 trials)."""
-    return tuple(
-        Protocol(f"perturb_{side}", rollouts, perturb=side, scripted=("yam",), success="recovered")
-        for side in ("left", "right")
-    )
+    return tuple(Protocol(f"perturb_{side}", rollouts, perturb=side, scripted=("yam",)) for side in ("left", "right"))
 
 
 @dataclass(frozen=True)
@@ -150,30 +146,18 @@ def _write_json(path: Path, obj: Any) -> None:
 
 # ------------------------------------------------------------------------------------------------ stages
 def ensure_data(s: HarnessSettings, task: str) -> Path:
-    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
-    from chorus.data.team import TeamDataset
-    from chorus.sim.collect import collect
+    import shutil
+
+    from chorus.data.stats import NORM_STATS_NAME
+    from chorus.sim.collect import collect_with_stats
 
     root = s.work / "data" / f"{task}-demos{s.demos or DEMOS[task]}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again
-        import shutil
-
         shutil.rmtree(root)
     n = s.demos or DEMOS[task]
-    with progress() as bar:
-        job = bar.add_task(f"collecting {task}", total=n)
-        collect(
-            task,
-            n,
-            root,
-            workers=s.workers,
-            seed=0,
-            short_streams=SHORT_STREAMS.get(task),
-            progress=lambda r: bar.update(job, completed=r.kept),
-        )
-    save_stats(root / NORM_STATS_NAME, compute_team_stats(TeamDataset(root)))
+    collect_with_stats(task, n, root, workers=s.workers, seed=0, short_streams=SHORT_STREAMS.get(task))
     return root
 
 

@@ -37,7 +37,6 @@ class Method:
     name: str
     label: str  # as in the paper's figures
     train: Trainer  # (task, data dir, model dir, seed, budget) -> {robot: checkpoint}
-    decentralized: bool = True
 
 
 def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:

@@ -3,7 +3,6 @@ bar charts with 95% intervals, and links to a rollout video per method."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -180,8 +179,3 @@ def _chart(exp: Experiment, s: HarnessSettings, protocols: list[str], out: Path)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-def load_cells(root: Path) -> list[dict[str, Any]]:
-    """Every cached cell under ``root`` (for tools and tests)."""
-    return [json.loads(p.read_text()) for p in sorted(root.glob("cache/*/*/*/seed*/*.json"))]

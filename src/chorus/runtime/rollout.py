@@ -161,7 +161,7 @@ def run_rollout(
             team.advance_to(t)
             for name in ticking:
                 h = team.handles[name]
-                if name in operators and name in scripted:
+                if name in scripted:
                     h.act(operators[name].action(t))  # type: ignore[attr-defined]
                     continue
                 cmd = execs[name].tick(lambda h=h: _robot_obs(h))

@@ -168,3 +168,34 @@ def _record(
             progress(report)
         if report.kept >= episodes:
             break
+
+
+def collect_with_stats(
+    task_name: str,
+    episodes: int,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    seed: int = 0,
+    short_streams: Mapping[str, float] | None = None,
+) -> CollectReport:
+    """``collect`` with a progress bar, then the team's per-robot norm stats (ready to train on)."""
+    from chorus.console import progress
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+
+    with progress() as bar:
+        job = bar.add_task(f"collecting {task_name}", total=episodes)
+        report = collect(
+            task_name,
+            episodes,
+            out,
+            workers=workers,
+            seed=seed,
+            short_streams=short_streams,
+            progress=lambda r: bar.update(
+                job, completed=r.kept, description=f"collecting {task_name} ({r.attempts} tried)"
+            ),
+        )
+    save_stats(Path(out) / NORM_STATS_NAME, compute_team_stats(TeamDataset(out)))
+    return report
