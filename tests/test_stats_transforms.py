@@ -123,3 +123,65 @@ def test_team_stats_are_per_robot(toy_team):
 def test_missing_stats_file_names_the_command(tmp_path):
     with pytest.raises(DataError, match="chorus data stats"):
         load_stats(tmp_path / "nope.json")
+
+
+# ------------------------------------------------------------------------------------ delta actions
+def _mobile_stats(spec, n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(n, spec.state_dim))
+    a = s + rng.normal(scale=0.01, size=(n, spec.action_dim))
+    return RobotStats(ArrayStats.compute(s), ArrayStats.compute(a))
+
+
+def test_delta_actions_are_relative_to_the_state_and_come_back_absolute():
+    spec = get_embodiment("kinova/mobile")  # base (3) + ee_pos (3) + quat (4) + gripper
+    p = RobotPipeline(spec, _mobile_stats(spec), slots=("top", "wrist"), image_hw=(8, 8), delta_groups=("base", "ee_pos"))
+    state = np.arange(11, dtype=np.float64) / 10 + 0.5
+    actions = np.tile(state, (4, 1)) + np.linspace(0, 0.03, 4)[:, None]
+    out = p.inputs({"state": state, "actions": actions, "images": {}})
+    raw = p.action_norm.unnormalize(out["actions"][:, :11])
+    assert np.allclose(raw[:, :6], np.linspace(0, 0.03, 4)[:, None], atol=1e-5)  # base + ee: offsets
+    assert np.allclose(raw[:, 6:], actions[:, 6:], atol=1e-5)  # rotation and gripper stay absolute
+    back = p.outputs(out["actions"], state, clip=False)
+    assert np.allclose(back, actions, atol=1e-5)
+    with pytest.raises(ChorusError, match="needs the query's state"):
+        p.outputs(out["actions"])
+
+
+def test_delta_heading_takes_the_short_way_round():
+    from chorus.transforms import DeltaActions
+
+    d = DeltaActions(get_embodiment("kinova/mobile"), ("base",))
+    state = np.zeros(11)
+    state[2] = 3.1
+    a = np.zeros((1, 11))
+    a[0, 2] = -3.1  # 0.083 rad further on, across +-pi
+    rel = d.to_delta(a, state)
+    assert rel[0, 2] == pytest.approx(2 * np.pi - 6.2)
+    assert d.to_absolute(rel, state)[0, 2] == pytest.approx(-3.1)
+
+
+def test_delta_stats_describe_chunk_offsets(toy_team):
+    from chorus.data.stats import delta_action_stats
+
+    team = TeamDataset(toy_team)
+    raw = compute_team_stats(team)
+    stats = delta_action_stats(team, raw, ("ee_pos",), horizon=4)
+    for r in team.robots:
+        e = r.dataset.episode(team.episodes_of(r.name)[0])
+        idx = [i for i, d in enumerate(r.spec.action) if d.group == "ee_pos"]
+        assert stats[r.name].state == raw[r.name].state
+        off = e.action[1:4, idx] - e.state[0, idx]  # offsets of frame 0's chunk lie inside the stats
+        assert np.all(off >= stats[r.name].action.min[idx] - 1e-9) and np.all(off <= stats[r.name].action.max[idx])
+        other = [i for i in range(r.spec.action_dim) if i not in idx]
+        assert np.array_equal(stats[r.name].action.min[other], raw[r.name].action.min[other])
+        # offsets spread less than the absolute targets, which cross the workspace
+        assert stats[r.name].action.std[idx].sum() < 0.5 * raw[r.name].action.std[idx].sum()
+
+
+def test_delta_group_without_a_matching_state_dim_is_refused():
+    from chorus.embodiments.spec import Camera, Dim, EmbodimentSpec
+
+    spec = EmbodimentSpec("odd", "v", "<Odd>", 10.0, (Dim("x", "ee_pos"),), (Dim("y", "ee_pos"),), (Camera("top", 8, 8),))
+    with pytest.raises(ChorusError, match="no dim of that name"):
+        RobotPipeline(spec, _mobile_stats(spec), slots=("top",), image_hw=(8, 8), delta_groups=("ee_pos",))

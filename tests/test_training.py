@@ -3,6 +3,7 @@ data-parallel runs in two processes, and one-line errors for bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -287,3 +288,26 @@ def test_corrupt_checkpoint_on_resume_is_one_line(tmp_path: Path, capsys) -> Non
     (res.checkpoint / "COMPLETE").unlink()  # an interrupted save is not a checkpoint
     code, _, err = run(capsys, *args)
     assert code == 2 and "nothing to resume" in err
+
+
+def test_delta_action_policy_serves_absolute_targets(tmp_path: Path) -> None:
+    """Trained with delta ee/base actions, a checkpoint answers with state + offset, in absolute units."""
+    from chorus.policy import Policy
+
+    data = dataclasses.replace(get_preset("debug").data, delta_groups=("base", "ee_pos"))
+    res = train(debug(tmp_path, num_steps=1, data=data), show_progress=False)
+    policy = Policy.load(res.checkpoint)
+    assert policy.meta.delta_groups == ("base", "ee_pos")
+    spec = policy.robots["kinova"].spec
+    obs = {"images": {c.name: np.zeros((c.height, c.width, 3), np.uint8) for c in spec.cameras}}
+    noise = torch.zeros(1, policy.horizon, 32)
+    ee = [i for i, d in enumerate(spec.action) if d.group == "ee_pos"]
+    s0 = np.zeros(spec.state_dim, np.float32)
+    s1 = s0.copy()
+    s1[ee] += 0.05  # the arm has moved 5 cm; nothing else changed
+    a0 = policy.infer("kinova", {**obs, "state": s0}, noise=noise)
+    a1 = policy.infer("kinova", {**obs, "state": s1}, noise=noise)
+    # the state also enters the model, so the offsets may change a little; the targets follow the arm
+    assert np.abs((a1[:, ee] - a0[:, ee]).mean() - 0.05) < 0.02
+    with pytest.raises(ChorusError, match="not dim groups"):
+        train(debug(tmp_path, "bad", data=dataclasses.replace(data, delta_groups=("elbow",))), show_progress=False)

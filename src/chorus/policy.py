@@ -50,6 +50,7 @@ class Policy:
                 slots=self.meta.slots,
                 image_hw=self.meta.image_hw,
                 norm_mode=self.meta.norm_mode,
+                delta_groups=self.meta.delta_groups,
             )
             for r in self.meta.robots
         }
@@ -146,7 +147,10 @@ class Policy:
         batch = default_collate([self._item(q) for q in queries])
         obs = self.inputs.observation(batch).to(self.device)
         actions = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()
-        return [self.pipelines[q.robot].outputs(a) for q, a in zip(queries, actions, strict=True)]
+        return [
+            self.pipelines[q.robot].outputs(a, np.asarray(q.obs["state"], np.float64))
+            for q, a in zip(queries, actions, strict=True)
+        ]
 
     def infer(self, robot: str, obs: Mapping[str, Any], *, noise: torch.Tensor | None = None) -> np.ndarray:
         return self.infer_batch([Query(robot, obs)], noise=noise)[0]

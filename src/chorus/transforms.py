@@ -1,8 +1,13 @@
 """The per-robot transform pipeline shared by training and serving.
 
-Inputs go ``repack (cameras -> image slots) -> normalise -> pad to 32``; outputs go back
-``unpad -> unnormalise -> clip to the embodiment's limits``. The model only ever sees the padded,
-normalised, slot-keyed form; nothing robot-specific crosses into it.
+Inputs go ``repack (cameras -> image slots) -> delta actions -> normalise -> pad to 32``; outputs go
+back ``unpad -> unnormalise -> absolute actions -> clip to the embodiment's limits``. The model only
+ever sees the padded, normalised, slot-keyed form; nothing robot-specific crosses into it.
+
+Delta actions (``delta_groups``, as openpi's ``DeltaActions``): the action dims of those groups are
+trained as offsets from the robot's current state, ``a[t+k] - s[t]`` over the whole chunk, and turned
+back into absolute targets with the state the query was made from. A base's odometry target (0 m at
+the start, 1.8 m after a carry) becomes "where to go from here", which the robot's own cameras show.
 
 >>> import numpy as np
 >>> from chorus.data.stats import ArrayStats, RobotStats
@@ -102,6 +107,65 @@ def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def delta_indices(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Action dims of ``groups`` and the state dims of the same names: ((k,) action idx, (k,) state idx).
+
+    A delta dim needs a state dim of its name to be relative to; an embodiment without one is an error.
+    """
+    if not groups:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    state_of = {n: i for i, n in enumerate(spec.state_names)}
+    a_idx, s_idx = [], []
+    for i, d in enumerate(spec.action):
+        if d.group not in groups:
+            continue
+        if d.name not in state_of:
+            raise ChorusError(
+                f"'{spec.key}': action dim '{d.name}' is in delta group '{d.group}' but the state has no dim of "
+                f"that name to be relative to (state: {spec.state_names})"
+            )
+        a_idx.append(i)
+        s_idx.append(state_of[d.name])
+    return np.asarray(a_idx, np.int64), np.asarray(s_idx, np.int64)
+
+
+def _wrap_angles(x: np.ndarray, is_angle: np.ndarray) -> np.ndarray:
+    """Wrap the columns flagged in ``is_angle`` (unit 'rad') to [-pi, pi): a heading's delta is the short way."""
+    if not is_angle.any():
+        return x
+    out = np.array(x, np.float64)
+    out[..., is_angle] = (out[..., is_angle] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+class DeltaActions:
+    """Absolute targets <-> offsets from the current state, for one robot's delta dims."""
+
+    def __init__(self, spec: EmbodimentSpec, groups: tuple[str, ...]) -> None:
+        self.groups = tuple(groups)
+        self.action_idx, self.state_idx = delta_indices(spec, self.groups)
+        self.is_angle = np.array([spec.action[i].unit == "rad" for i in self.action_idx], bool)
+
+    def __bool__(self) -> bool:
+        return len(self.action_idx) > 0
+
+    def to_delta(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """actions (..., action_dim) absolute, state (..., state_dim) broadcastable to them -> actions with
+        the delta dims relative to the state."""
+        out = np.array(actions, np.float64)
+        if self:
+            d = out[..., self.action_idx] - np.asarray(state, np.float64)[..., self.state_idx]
+            out[..., self.action_idx] = _wrap_angles(d, self.is_angle)
+        return out
+
+    def to_absolute(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        out = np.array(actions, np.float64)
+        if self:
+            a = out[..., self.action_idx] + np.asarray(state, np.float64)[..., self.state_idx]
+            out[..., self.action_idx] = _wrap_angles(a, self.is_angle)
+        return out
+
+
 def team_slots(specs: list[EmbodimentSpec]) -> tuple[str, ...]:
     """Image slots of a team: every robot's camera slots, in order of first appearance."""
     slots: list[str] = []
@@ -123,7 +187,10 @@ class RobotPipeline:
         slots: tuple[str, ...],
         image_hw: tuple[int, int],
         norm_mode: NormMode = "quantile",
+        delta_groups: tuple[str, ...] = (),
     ) -> None:
+        """``stats``: the action stats must describe what the model sees, i.e. the deltas of delta dims
+        (:func:`chorus.data.stats.delta_action_stats`)."""
         if stats.state.dim != spec.state_dim or stats.action.dim != spec.action_dim:
             raise ChorusError(
                 f"norm stats for '{spec.key}' have state/action dims {stats.state.dim}/"
@@ -138,6 +205,7 @@ class RobotPipeline:
         self.image_hw = tuple(image_hw)
         self.state_norm = Normalizer.from_stats(stats.state, norm_mode)
         self.action_norm = Normalizer.from_stats(stats.action, norm_mode)
+        self.delta = DeltaActions(spec, delta_groups)
         self._slot_of = {c.name: c.slot_name for c in spec.cameras}
 
     def inputs(self, raw: dict[str, Any]) -> dict[str, Any]:
@@ -145,7 +213,8 @@ class RobotPipeline:
         out: dict[str, Any] = {}
         out["state"], out["state_dim_mask"] = pad_dims(self.state_norm.normalize(raw["state"]))
         if "actions" in raw:
-            out["actions"], out["action_dim_mask"] = pad_dims(self.action_norm.normalize(raw["actions"]))
+            actions = self.delta.to_delta(raw["actions"], raw["state"])
+            out["actions"], out["action_dim_mask"] = pad_dims(self.action_norm.normalize(actions))
         else:
             out["action_dim_mask"] = pad_dims(np.zeros(self.spec.action_dim))[1]
         h, w = self.image_hw
@@ -160,7 +229,13 @@ class RobotPipeline:
         out["images"], out["image_masks"] = images, masks
         return out
 
-    def outputs(self, actions: np.ndarray, *, clip: bool = True) -> np.ndarray:
-        """Model actions (..., 32) normalised -> (..., action_dim) in the robot's own units (clipped to limits)."""
+    def outputs(self, actions: np.ndarray, state: np.ndarray | None = None, *, clip: bool = True) -> np.ndarray:
+        """Model actions (..., 32) normalised -> (..., action_dim) absolute, in the robot's own units
+        (clipped to limits). ``state``: the raw (state_dim,) state the query was made from (needed with
+        delta actions)."""
         a = self.action_norm.unnormalize(np.asarray(actions)[..., : self.spec.action_dim])
+        if self.delta:
+            if state is None:
+                raise ChorusError(f"'{self.spec.key}' predicts delta actions: outputs() needs the query's state")
+            a = self.delta.to_absolute(a, state).astype(np.float32)
         return self.spec.clip_action(a).astype(np.float32) if clip else a

@@ -95,6 +95,35 @@ def compute_team_stats(team: Any, progress: Callable[[str, int], None] | None = 
     return out
 
 
+def delta_action_stats(
+    team: Any, stats: dict[str, RobotStats], groups: tuple[str, ...], horizon: int, *, max_samples: int = 400_000
+) -> dict[str, RobotStats]:
+    """``stats`` with each robot's action stats replaced by those of what the model is trained on when the
+    dims of ``groups`` are deltas: ``a[t+k] - s[t]`` for k < ``horizon`` (edge-repeated at the episode end)
+    over every committed frame t. Absolute dims keep their values; the state stats are unchanged. At most
+    ``max_samples`` chunk rows per robot are used (frames strided evenly), so big datasets stay cheap."""
+    from chorus.transforms import DeltaActions
+
+    if not groups:
+        return dict(stats)
+    out = dict(stats)
+    for r in team.robots:
+        delta = DeltaActions(r.spec, tuple(groups))
+        if not delta:
+            continue
+        eps = [r.dataset.episode(i) for i in team.episodes_of(r.name)]
+        frames = sum(e.length for e in eps)
+        stride = max(1, -(-frames * horizon // max_samples))
+        rows = []
+        for e in eps:
+            t = np.arange(0, e.length, stride)
+            idx = np.minimum(t[:, None] + np.arange(horizon)[None], e.length - 1)  # (n, H)
+            a = delta.to_delta(e.action[idx], e.state[t][:, None, :])  # (n, H, action_dim)
+            rows.append(a.reshape(-1, a.shape[-1]))
+        out[r.name] = RobotStats(stats[r.name].state, ArrayStats.compute(np.concatenate(rows)))
+    return out
+
+
 def save_stats(path: str | Path, stats: dict[str, RobotStats]) -> None:
     atomic_write_json(
         Path(path),

@@ -41,6 +41,7 @@ class TupleConfig:
     horizon: int = 50  # H: action chunk length, in the robot's own control steps (the paper trains with 50)
     image_hw: tuple[int, int] | None = None  # (height, width) every image slot is resized to; None: largest camera
     norm_mode: NormMode = "quantile"  # quantile -> [-1, 1] (π0.5) or zscore
+    delta_groups: tuple[str, ...] = ()  # action groups relative to the state (stats must be delta stats)
     frame_source: FrameSource = "video"  # decode frames from mp4 per tuple, or decode every episode once into memory
     memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
 
@@ -118,7 +119,14 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         hw = config.image_hw or max(((c.height, c.width) for s in specs for c in s.cameras), key=lambda x: x[0] * x[1])
         self.image_hw = (int(hw[0]), int(hw[1]))
         self.pipelines = [
-            RobotPipeline(r.spec, stats[r.name], slots=self.slots, image_hw=self.image_hw, norm_mode=config.norm_mode)
+            RobotPipeline(
+                r.spec,
+                stats[r.name],
+                slots=self.slots,
+                image_hw=self.image_hw,
+                norm_mode=config.norm_mode,
+                delta_groups=config.delta_groups,
+            )
             for r in team.robots
         ]
         self.robot_episodes = self._episode_lists(episodes)

@@ -160,6 +160,7 @@ class PolicyMeta:
     norm_mode: str
     source: str  # "team" or "corpus"
     team: str
+    delta_groups: tuple[str, ...] = ()  # action groups predicted relative to the state (stats are of deltas)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -170,6 +171,7 @@ class PolicyMeta:
             "norm_mode": self.norm_mode,
             "source": self.source,
             "team": self.team,
+            "delta_groups": list(self.delta_groups),
         }
 
     @classmethod
@@ -181,6 +183,7 @@ class PolicyMeta:
             obj["norm_mode"],
             obj["source"],
             obj["team"],
+            tuple(obj.get("delta_groups", ())),
         )
 
 

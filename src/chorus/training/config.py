@@ -9,8 +9,9 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
+from chorus.embodiments.spec import DimGroup
 from chorus.errors import ChorusError
 from chorus.models.lora import LoraSettings
 from chorus.transforms import NormMode
@@ -28,6 +29,9 @@ class DataConfig:
     synthetic: bool = False  # generate a small toy team inside the run directory instead (debug)
     image_hw: tuple[int, int] | None = None  # every camera resized to this; None: the largest camera
     norm_mode: NormMode = "quantile"
+    #: action dim groups trained as offsets from the current state ("base", "ee_pos", ...; openpi's
+    #: DeltaActions); the policy adds the query's state back, so robots still receive absolute targets
+    delta_groups: tuple[str, ...] = ()
     weighting: Literal["uniform", "balanced"] = "uniform"  # per-tuple, or every robot equally often
     robot_weights: dict[str, float] = field(default_factory=dict)  # multiply a robot's tuples (Kinova x2)
     robots: tuple[str, ...] = ()  # train on these robots' tuples only (a policy per robot); () = every robot
@@ -142,4 +146,8 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError("strategy fsdp shards full finetuning; LoRA runs use ddp (the adapters are small)")
     if config.strategy == "fsdp" and config.ema_decay is not None:
         raise ChorusError("EMA is not kept under strategy fsdp; drop --ema-decay or use ddp")
+    groups = set(get_args(DimGroup))
+    unknown = [g for g in config.data.delta_groups if g not in groups]
+    if unknown:
+        raise ChorusError(f"data.delta_groups {unknown} are not dim groups (choose from {sorted(groups)})")
     micro_batch(config, 1)

@@ -21,7 +21,14 @@ from torch.utils.data import DataLoader, Sampler
 from chorus.console import err_console
 from chorus.data.corpus import TupleSource, open_source
 from chorus.data.sampler import ForkSafeDataLoader, RobotSampler
-from chorus.data.stats import NORM_STATS_NAME, RobotStats, compute_team_stats, load_stats, save_stats
+from chorus.data.stats import (
+    NORM_STATS_NAME,
+    RobotStats,
+    compute_team_stats,
+    delta_action_stats,
+    load_stats,
+    save_stats,
+)
 from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
 from chorus.errors import ChorusError
 from chorus.training.config import TrainConfig
@@ -107,9 +114,15 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
     stats_path = Path(root) / NORM_STATS_NAME
     if not stats_path.is_file():
         raise ChorusError(f"{root}: norm stats are missing; compute them with `chorus data stats {root}`")
-    stats = load_stats(stats_path)
     d = config.data
-    tcfg = TupleConfig(horizon=horizon, image_hw=d.image_hw, norm_mode=d.norm_mode, frame_source=d.frame_source)
+    stats = delta_action_stats(source, load_stats(stats_path), d.delta_groups, horizon)
+    tcfg = TupleConfig(
+        horizon=horizon,
+        image_hw=d.image_hw,
+        norm_mode=d.norm_mode,
+        frame_source=d.frame_source,
+        delta_groups=d.delta_groups,
+    )
     train_eps, val_eps = split_source(source, d.val_fraction, config.seed)
     if d.robots:
         names = [r.name for r in source.robots]

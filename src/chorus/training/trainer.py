@@ -396,6 +396,7 @@ def _policy_meta(data: TrainData, cfg: TrainConfig) -> ck.PolicyMeta:
         cfg.data.norm_mode,
         "team" if data.source.paired else "corpus",
         data.source.name,
+        tuple(cfg.data.delta_groups),
     )
 
 
