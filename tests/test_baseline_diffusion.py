@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import torch
 
 from chorus.baselines.diffusion.model import (
@@ -104,3 +106,81 @@ def test_padded_steps_do_not_count() -> None:
         pred = pol.unet(pol.schedule.add_noise(actions, noise, t), t, pol.condition(images, state))
     per_step = (pred - noise).square().mean(dim=-1)  # (2, 8)
     assert torch.allclose(loss, torch.stack([per_step[0, :5].mean(), per_step[1].mean()]), atol=1e-6)
+
+
+# ------------------------------------------------------------------------ data, checkpoint, serving
+@pytest.fixture
+def team_with_stats(toy_team):
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+
+    save_stats(toy_team / NORM_STATS_NAME, compute_team_stats(TeamDataset(toy_team)))
+    return toy_team
+
+
+def test_history_repeats_the_first_frame_and_follows_the_robot_rate(team_with_stats) -> None:
+    from chorus.baselines.diffusion.data import robot_datasets
+
+    train, _, stats = robot_datasets(
+        team_with_stats, "yam", horizon=8, image_size=16, n_obs_steps=2, val_fraction=0.0, seed=0
+    )
+    pipe = train.tuples.pipelines[train.tuples.team.robots[1].index]
+    ep = train.tuples.team.robots[1].dataset.episode(train.tuples.robot_episodes["yam"][0])
+    first, later = train[0], train[5]
+    assert first["images"]["top"].shape == (2, 3, 16, 16) and first["actions"].shape == (8, train.spec.action_dim)
+    assert torch.equal(first["state"][0], first["state"][1])  # before the episode: the first frame again
+    want = [pipe.state_norm.normalize(ep.state[k]) for k in (4, 5)]  # frames k-1, k of the YAM's own stream
+    assert torch.allclose(later["state"], torch.from_numpy(np.stack(want)))
+    assert float(later["images"]["top"].min()) >= -1.0 and float(later["images"]["top"].max()) <= 1.0
+    assert len(train) == ep.length * len(train.tuples.robot_episodes["yam"])  # only the YAM's own frames
+    assert stats.action.dim == train.spec.action_dim == 7  # the toy YAM: an arm without base
+
+
+def _history_obs(spec, n: int, rng) -> dict:
+    return {
+        "images": {c.name: rng.integers(0, 255, (n, c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras},
+        "state": rng.normal(size=(n, spec.state_dim)).astype(np.float32),
+    }
+
+
+def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tmp_path) -> None:
+    from chorus_client import ObservationHistory, PolicyClient
+
+    from chorus.baselines.diffusion.policy import DiffusionRobots
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, load_diffusion, train_diffusion
+    from chorus.errors import ChorusError
+    from chorus.policy import ObservationError, Query
+    from chorus.runtime.evaluate import load_served_policy
+    from chorus.serving.server import PolicyServer
+
+    cfg = DiffusionTrainConfig(steps=3, batch_size=4, image_size=16, horizon=8, warmup_steps=1, log_every=1)
+    ckpt = train_diffusion(team_with_stats, "kinova", tmp_path / "kinova", cfg)
+    _, card, _, meta = load_diffusion(ckpt)
+    assert card.name == "kinova" and meta["model"]["n_obs_steps"] == 2 and len(meta["losses"]) == 3
+    policy = load_served_policy(ckpt)
+    assert isinstance(policy, DiffusionRobots)
+    spec = card.spec
+    rng = np.random.default_rng(0)
+    obs = _history_obs(spec, 2, rng)
+    noise = torch.randn(1, 8, spec.action_dim, generator=torch.Generator().manual_seed(0))
+    a = policy.infer("kinova", obs, noise=noise)
+    assert a.shape == (8, spec.action_dim)
+    assert np.all(a <= spec.action_high + 1e-6) and np.all(a >= spec.action_low - 1e-6)  # clipped (float32)
+    with pytest.raises(ObservationError, match=r"must be uint8 \(2, "):  # one frame where two are due
+        policy.check("kinova", {"images": {k: v[0] for k, v in obs["images"].items()}, "state": obs["state"][0]})
+    server = PolicyServer(policy, port=0)
+    port = server.start_in_thread()
+    try:
+        with PolicyClient("127.0.0.1", port, robot="kinova") as c:
+            assert c.spec["n_obs_steps"] == 2 and c.spec["horizon"] == 8
+            hist = ObservationHistory(c.spec["n_obs_steps"])
+            hist.push({"images": {k: v[0] for k, v in obs["images"].items()}, "state": obs["state"][0]})
+            hist.push({"images": {k: v[1] for k, v in obs["images"].items()}, "state": obs["state"][1]})
+            served = c.request(hist.stacked())
+        batch = policy.infer_batch([Query("kinova", obs)] * 2)
+        assert served.shape == (8, spec.action_dim) and all(b.shape == served.shape for b in batch)
+    finally:
+        server.stop()
+    (ckpt / "COMPLETE").unlink()
+    with pytest.raises(ChorusError, match="not a complete diffusion-policy checkpoint"):
+        load_diffusion(ckpt)

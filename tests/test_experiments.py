@@ -60,3 +60,16 @@ def test_cli_refuses_unknown_experiments(capsys) -> None:
     assert "unknown experiment 'q5'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["experiment"])
+
+
+@pytest.mark.timeout(1200)
+def test_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path: Path) -> None:
+    from chorus.experiments.harness import Protocol, ensure_models, evaluate_cell
+
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", rollouts=1, budget=Budget(diffusion_steps=2), demos=2)
+    models = ensure_models(s, "basket_lift", "diffusion", 0)
+    assert set(models["robots"]) == {"arx", "kinova"} and models["robots"]["arx"] != models["robots"]["kinova"]
+    assert "steps2-demos2" in cell_path(s, "basket_lift", "diffusion", 0, "standard").as_posix()
+    cell = evaluate_cell(s, "basket_lift", "diffusion", 0, Protocol("standard", 1), models)
+    for name, r in cell["episodes"][0]["robots"].items():
+        assert r["requests"] > 0 and r["errors"] == 0, (name, r)  # each robot sent its 2-frame history

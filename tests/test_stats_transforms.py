@@ -135,7 +135,9 @@ def _mobile_stats(spec, n=300, seed=0):
 
 def test_delta_actions_are_relative_to_the_state_and_come_back_absolute():
     spec = get_embodiment("kinova/mobile")  # base (3) + ee_pos (3) + quat (4) + gripper
-    p = RobotPipeline(spec, _mobile_stats(spec), slots=("top", "wrist"), image_hw=(8, 8), delta_groups=("base", "ee_pos"))
+    p = RobotPipeline(
+        spec, _mobile_stats(spec), slots=("top", "wrist"), image_hw=(8, 8), delta_groups=("base", "ee_pos")
+    )
     state = np.arange(11, dtype=np.float64) / 10 + 0.5
     actions = np.tile(state, (4, 1)) + np.linspace(0, 0.03, 4)[:, None]
     out = p.inputs({"state": state, "actions": actions, "images": {}})
@@ -182,6 +184,8 @@ def test_delta_stats_describe_chunk_offsets(toy_team):
 def test_delta_group_without_a_matching_state_dim_is_refused():
     from chorus.embodiments.spec import Camera, Dim, EmbodimentSpec
 
-    spec = EmbodimentSpec("odd", "v", "<Odd>", 10.0, (Dim("x", "ee_pos"),), (Dim("y", "ee_pos"),), (Camera("top", 8, 8),))
+    spec = EmbodimentSpec(
+        "odd", "v", "<Odd>", 10.0, (Dim("x", "ee_pos"),), (Dim("y", "ee_pos"),), (Camera("top", 8, 8),)
+    )
     with pytest.raises(ChorusError, match="no dim of that name"):
         RobotPipeline(spec, _mobile_stats(spec), slots=("top",), image_hw=(8, 8), delta_groups=("ee_pos",))

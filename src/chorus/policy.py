@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.models.inputs import inputs_for_checkpoint
 from chorus.training.checkpoints import RobotCard, load_policy_model, read_meta
@@ -33,6 +34,57 @@ class ObservationError(ChorusError):
 class Query:
     robot: str
     obs: Mapping[str, Any]
+
+
+def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], *, history: int | None = None) -> None:
+    """Raise ObservationError unless ``obs`` is one observation of ``robot`` (embodiment ``spec``): its cameras
+    as uint8 (H, W, 3) at their recorded size, its state as finite (state_dim,) numbers. ``history`` n:
+    the last n observations stacked on a leading axis, oldest first ((n, H, W, 3) and (n, state_dim))."""
+    if not isinstance(obs, Mapping):
+        raise ObservationError("an observation is a map with 'images' and 'state'")
+    extra = set(obs) - {"images", "state", "task", "robot"}
+    if extra:
+        raise ObservationError(f"unexpected keys {sorted(extra)}")
+    images, state = obs.get("images"), obs.get("state")
+    if not isinstance(images, Mapping):
+        raise ObservationError("'images' must map camera names to arrays")
+    lead = () if history is None else (history,)
+    want = {c.name: (*lead, c.height, c.width, 3) for c in spec.cameras}
+    if set(images) != set(want):
+        raise ObservationError(f"{robot} sends cameras {sorted(want)}, got {sorted(images)}")
+    for cam, shape in want.items():
+        img = images[cam]
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != shape:
+            got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise ObservationError(f"camera '{cam}' must be uint8 {shape}, got {got}")
+    s_shape = (*lead, spec.state_dim)
+    if not isinstance(state, np.ndarray) or state.dtype.kind not in "fiu" or state.shape != s_shape:
+        got = f"{state.dtype} {state.shape}" if isinstance(state, np.ndarray) else type(state).__name__
+        raise ObservationError(f"'state' must be numeric {s_shape}, got {got}")
+    if not np.isfinite(state).all():
+        raise ObservationError("'state' holds NaN or inf")
+    task = obs.get("task")
+    if task is not None and (not isinstance(task, str) or len(task) > 500):
+        raise ObservationError("'task' must be a string of at most 500 characters")
+
+
+def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[str, Any]:
+    """One robot's entry of a server's metadata: rate, action layout and limits, cameras, prompt, horizon,
+    and how many consecutive observations each query carries (``n_obs_steps``)."""
+    s = card.spec
+    return {
+        "embodiment": s.key,
+        "control_hz": float(s.control_hz),
+        "action_dim": s.action_dim,
+        "state_dim": s.state_dim,
+        "action_names": s.action_names,
+        "action_low": s.action_low.astype(np.float32),
+        "action_high": s.action_high.astype(np.float32),
+        "cameras": {c.name: [c.height, c.width] for c in s.cameras},
+        "prompt": card.prompt,
+        "horizon": horizon,
+        "n_obs_steps": n_obs_steps,
+    }
 
 
 class Policy:
@@ -69,21 +121,7 @@ class Policy:
 
     def metadata(self) -> dict[str, Any]:
         """What a client needs to know: per robot its rate, action layout and limits, cameras, horizon."""
-        out = {}
-        for name, r in self.robots.items():
-            s = r.spec
-            out[name] = {
-                "embodiment": s.key,
-                "control_hz": float(s.control_hz),
-                "action_dim": s.action_dim,
-                "state_dim": s.state_dim,
-                "action_names": s.action_names,
-                "action_low": s.action_low.astype(np.float32),
-                "action_high": s.action_high.astype(np.float32),
-                "cameras": {c.name: [c.height, c.width] for c in s.cameras},
-                "prompt": r.prompt,
-                "horizon": self.horizon,
-            }
+        out = {name: robot_metadata(r, self.horizon) for name, r in self.robots.items()}
         return {"robots": out, "team": self.meta.team, "source": self.meta.source, "horizon": self.horizon}
 
     # ------------------------------------------------------------------------------------- validation
@@ -92,32 +130,8 @@ class Policy:
         (H, W, 3) at their recorded size, its state as finite (state_dim,) numbers."""
         if robot not in self.robots:
             raise ObservationError(f"unknown robot {robot!r}; this policy serves {sorted(self.robots)}")
-        spec = self.robots[robot].spec
-        if not isinstance(obs, Mapping):
-            raise ObservationError("an observation is a map with 'images' and 'state'")
-        extra = set(obs) - {"images", "state", "task", "robot"}
-        if extra:
-            raise ObservationError(f"unexpected keys {sorted(extra)}")
-        images, state = obs.get("images"), obs.get("state")
-        if not isinstance(images, Mapping):
-            raise ObservationError("'images' must map camera names to arrays")
-        want = {c.name: (c.height, c.width, 3) for c in spec.cameras}
-        if set(images) != set(want):
-            raise ObservationError(f"{robot} sends cameras {sorted(want)}, got {sorted(images)}")
-        for cam, shape in want.items():
-            img = images[cam]
-            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != shape:
-                got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
-                raise ObservationError(f"camera '{cam}' must be uint8 {shape}, got {got}")
-        if not isinstance(state, np.ndarray) or state.dtype.kind not in "fiu" or state.shape != (spec.state_dim,):
-            got = f"{state.dtype} {state.shape}" if isinstance(state, np.ndarray) else type(state).__name__
-            raise ObservationError(f"'state' must be numeric ({spec.state_dim},), got {got}")
-        if not np.isfinite(state).all():
-            raise ObservationError("'state' holds NaN or inf")
-        task = obs.get("task")
-        if task is not None and (not isinstance(task, str) or len(task) > 500):
-            raise ObservationError("'task' must be a string of at most 500 characters")
-        if self.meta.source == "corpus" and not task:
+        check_observation(robot, self.robots[robot].spec, obs)
+        if self.meta.source == "corpus" and not obs.get("task"):
             raise ObservationError("this policy was trained on single-robot tasks: send the 'task' text")
 
     # -------------------------------------------------------------------------------------- inference

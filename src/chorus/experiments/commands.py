@@ -20,6 +20,7 @@ class ExperimentCommand:
     seeds: int = 1  # training seeds per (task, method)
     rollouts: int = 10  # per task (a third with distractors), or per side under perturbation
     steps: int = 600  # LoRA finetuning steps per policy
+    diffusion_steps: int = 1500  # diffusion-policy steps per robot (from scratch)
     demos: int | None = None  # demonstrations per task (default: 60; the three-robot task 34, as the paper)
     reports: Path = Path("reports")
     work: Path = Path("outputs/experiments")  # demonstrations and models (large, not committed)
@@ -33,11 +34,17 @@ class ExperimentCommand:
         for n in names:
             if n != "table1":
                 get_experiment(n)  # a typo fails before anything runs
-        for k in ("seeds", "rollouts", "steps", "workers"):
+        for k in ("seeds", "rollouts", "steps", "diffusion_steps", "workers"):
             if getattr(self, k) < 1:
                 raise ChorusError(f"--{k} must be at least 1")
         s = HarnessSettings(
-            self.reports, self.work, self.seeds, self.rollouts, Budget(steps=self.steps), self.demos, self.workers
+            self.reports,
+            self.work,
+            self.seeds,
+            self.rollouts,
+            Budget(steps=self.steps, diffusion_steps=self.diffusion_steps),
+            self.demos,
+            self.workers,
         )
         for n in names:
             report = run_experiment(n, s)

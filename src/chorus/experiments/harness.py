@@ -26,7 +26,6 @@ from chorus.experiments.methods import Budget, get_method
 #: Kinova's stream cut short in 16 of the 34, as its door-opening data was partly lost).
 DEMOS = {"basket_lift": 60, "handover": 60, "tape_measure": 60, "three_robot_transport": 34}
 SHORT_STREAMS = {"three_robot_transport": {"kinova": 16 / 34}}
-PENDING_DIFFUSION = "the network is built (chorus.baselines.diffusion); its training and serving are not yet"
 PENDING_CENTRALIZED = (
     "the centralized view of the data is built (chorus.data.centralized); the centralized policy's training "
     "and the runtime that gathers every robot's observation are not yet"
@@ -73,9 +72,8 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q1",
             "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
             ("basket_lift", "tape_measure", "handover"),
-            ("chorus", "wo_ws"),
+            ("chorus", "wo_ws", "diffusion"),
             standard,
-            pending={"diffusion": PENDING_DIFFUSION},
         ),
         Experiment(
             "q2",
@@ -123,13 +121,13 @@ class HarnessSettings:
 
 
 # ------------------------------------------------------------------------------------------------ cache
-def budget_tag(s: HarnessSettings, task: str) -> str:
+def budget_tag(s: HarnessSettings, task: str, method: str) -> str:
     """Cells and models are cached per budget: a run with more steps or demonstrations never reuses them."""
-    return f"steps{s.budget.steps}-demos{s.demos or DEMOS[task]}"
+    return f"steps{get_method(method).steps(s.budget)}-demos{s.demos or DEMOS[task]}"
 
 
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
-    return s.reports / "cache" / task / method / budget_tag(s, task) / f"seed{seed}" / f"{protocol}.json"
+    return s.reports / "cache" / task / method / budget_tag(s, task, method) / f"seed{seed}" / f"{protocol}.json"
 
 
 def read_cell(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> dict[str, Any] | None:
@@ -163,7 +161,7 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
 
 def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     """{robots: {robot: checkpoint}, train_s}: trained once, then read from ``models.json``."""
-    out = s.work / "models" / task / method / budget_tag(s, task) / f"seed{seed}"
+    out = s.work / "models" / task / method / budget_tag(s, task, method) / f"seed{seed}"
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())

@@ -6,6 +6,8 @@ Each method turns a team dataset into deployable checkpoints and says how the te
   per robot at deployment (decentralized, shared weights).
 - ``wo_ws`` (CHORUS w/o weight sharing, ``chorus.baselines.per_robot``): the same initialisation and
   recipe, one LoRA policy per robot trained only on that robot's tuples; decentralized.
+- ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
+  robot's own cameras, state history (2 frames) and actions; decentralized.
 
 A trained method is ``{robot: checkpoint}`` (the same checkpoint for every robot under weight sharing),
 which ``chorus.runtime.evaluate.serve_checkpoints`` serves.
@@ -27,6 +29,7 @@ class Budget:
 
     steps: int = 600  # LoRA finetuning steps per policy
     base: str = "assets/pi05_tiny_base"
+    diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
 
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]
@@ -37,6 +40,7 @@ class Method:
     name: str
     label: str  # as in the paper's figures
     train: Trainer  # (task, data dir, model dir, seed, budget) -> {robot: checkpoint}
+    steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget (cache tag)
 
 
 def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
@@ -56,11 +60,27 @@ def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> 
     return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed)
 
 
+def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, chunk_horizon, train_diffusion
+    from chorus.data.team import TeamDataset
+    from chorus.sim.tasks import get_task
+
+    execution_s = get_task(task).execution_s
+    out_ckpts = {}
+    for r in TeamDataset(data, check_videos=False).robots:
+        cfg = DiffusionTrainConfig(
+            steps=budget.diffusion_steps, horizon=chunk_horizon(r.spec.control_hz, execution_s), seed=seed
+        )
+        out_ckpts[r.name] = str(train_diffusion(data, r.name, out / r.name, cfg))
+    return out_ckpts
+
+
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("chorus", "CHORUS", train_chorus),
         Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+        Method("diffusion", "Diffusion Policy", train_diffusion_baseline, steps=lambda b: b.diffusion_steps),
     )
 }
 

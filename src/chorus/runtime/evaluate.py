@@ -33,13 +33,26 @@ class EvalSettings:
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (perturbation protocol)
 
 
+def load_served_policy(path: str | Path, *, device: str = "cpu"):  # -> Policy | DiffusionRobots
+    """A CHORUS checkpoint (or run) as a :class:`chorus.policy.Policy`, a diffusion-policy checkpoint as
+    :class:`chorus.baselines.diffusion.policy.DiffusionRobots`: both serve through the same server."""
+    from chorus.baselines.diffusion.train import is_diffusion_checkpoint
+
+    if is_diffusion_checkpoint(path):
+        from chorus.baselines.diffusion.policy import DiffusionRobots
+
+        return DiffusionRobots.load(path, device=device)
+    from chorus.policy import Policy
+
+    return Policy.load(path, device=device)
+
+
 @contextlib.contextmanager
 def serve_checkpoints(
     checkpoints: str | Path | Mapping[str, str | Path], *, device: str = "cpu", api_key: str | None = None
 ) -> Iterator[Connect]:
     """Serve one checkpoint for the whole team, or ``{robot: checkpoint}``; yields ``connect(robot)``.
     Servers listen on 127.0.0.1 (free ports) and stop on exit."""
-    from chorus.policy import Policy
     from chorus.serving.server import PolicyServer
 
     per_robot = dict(checkpoints) if isinstance(checkpoints, Mapping) else None
@@ -47,7 +60,7 @@ def serve_checkpoints(
     servers: dict[str, tuple[PolicyServer, int]] = {}
     try:
         for path in paths:
-            server = PolicyServer(Policy.load(path, device=device), port=0, api_key=api_key)
+            server = PolicyServer(load_served_policy(path, device=device), port=0, api_key=api_key)
             servers[path] = (server, server.start_in_thread())
 
         def connect(robot: str) -> PolicyClient:

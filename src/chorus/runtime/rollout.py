@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from chorus_client import ChunkExecutor, PolicyClient, execution_chunk
 from chorus_client.executor import ThreadRequester
+from chorus_client.history import ObservationHistory
 
 from chorus.errors import ChorusError
 from chorus.sim.tasks import TaskConfig, get_task
@@ -152,6 +153,12 @@ def run_rollout(
                 expected_latency_s=(latency.inference_ms + latency.network_ms.get(name, 0.0)) / 1e3,
                 initial=team.world.current_action(name),
             )
+        # policies that condition on the last n observations (diffusion policy) get them from the robot side
+        histories = {
+            n: ObservationHistory(int(c.spec.get("n_obs_steps", 1)))
+            for n, c in clients.items()
+            if int(c.spec.get("n_obs_steps", 1)) > 1
+        }
         rates = {n: h.control_hz for n, h in team.handles.items()}
         views = {n: h.observe()["images"] for n, h in team.handles.items()}
         t0 = time.perf_counter()
@@ -164,7 +171,11 @@ def run_rollout(
                 if name in scripted:
                     h.act(operators[name].action(t))  # type: ignore[attr-defined]
                     continue
-                cmd = execs[name].tick(lambda h=h: _robot_obs(h))
+                if name in histories:
+                    histories[name].push(_robot_obs(h))  # every tick: the history is at the control rate
+                    cmd = execs[name].tick(histories[name].stacked)
+                else:
+                    cmd = execs[name].tick(lambda h=h: _robot_obs(h))
                 if cmd is not None:
                     h.act(cmd)
             if not realtime:

@@ -15,7 +15,7 @@ from chorus.console import console
 class Serve:
     """Serve a trained checkpoint over websockets (openpi's wire format), batching robots' queries."""
 
-    checkpoint: tyro.conf.Positional[Path]  # a checkpoint or run directory
+    checkpoint: tyro.conf.Positional[Path]  # a checkpoint or run directory (CHORUS or diffusion baseline)
     host: str = "127.0.0.1"  # bind address; localhost unless you mean to expose it
     port: int = 8000
     robot: str | None = None  # serve only this robot (one server per robot)
@@ -27,14 +27,14 @@ class Serve:
     def run(self) -> None:
         import logging
 
-        from chorus.policy import Policy
+        from chorus.runtime.evaluate import load_served_policy
         from chorus.serving.server import PolicyServer
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        policy = Policy.load(self.checkpoint, device=self.device)
+        policy = load_served_policy(self.checkpoint, device=self.device)
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=self.api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms)  # fmt: skip
         robots = ", ".join(server.metadata["robots"])
-        console.print(f"serving {policy.checkpoint} ({robots}) on ws://{self.host}:{self.port} (GET /healthz)")
+        console.print(f"serving {self.checkpoint} ({robots}) on ws://{self.host}:{self.port} (GET /healthz)")
         with contextlib.suppress(KeyboardInterrupt):
             server.serve_forever()

@@ -2,6 +2,16 @@
 
 from chorus_client.client import PolicyClient, PolicyError
 from chorus_client.executor import ChunkExecutor, ExecutorStats, execution_chunk
+from chorus_client.history import ObservationHistory
 from chorus_client.msgpack_numpy import packb, unpackb
 
-__all__ = ["ChunkExecutor", "ExecutorStats", "PolicyClient", "PolicyError", "execution_chunk", "packb", "unpackb"]
+__all__ = [
+    "ChunkExecutor",
+    "ExecutorStats",
+    "ObservationHistory",
+    "PolicyClient",
+    "PolicyError",
+    "execution_chunk",
+    "packb",
+    "unpackb",
+]
