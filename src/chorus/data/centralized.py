@@ -137,19 +137,31 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
             parts.append(resample_actions(ep.action, pos, r.spec.gripper_action_mask, self.config.interpolation))
         return np.concatenate(parts, axis=1), is_pad
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        e, k = (int(v) for v in self._index[i])
+    def raw_tick(self, e: int, k: int) -> dict[str, Any]:
+        """Tick k of episode e before normalisation: every robot's latest state and camera frames at or
+        before the tick (``state`` {robot: (state_dim,)}, ``images`` {robot: {camera: (H, W, 3)}}) and the
+        joint action chunk from the tick (``actions`` (H, sum of action dims), ``action_is_pad`` (H,))."""
         t0, _ = self.windows[e]
         tick = np.array([t0 + k / self.rate])
         actions, is_pad = self.joint_actions(e, k)
+        states, images = {}, {}
+        for r in self.team.robots:
+            ep = r.dataset.episode(e)
+            f = int(np.floor(self._positions(e, tick, r.name)[0] + 1e-6))  # latest frame at or before the tick
+            states[r.name] = ep.state[f]
+            images[r.name] = self._frames.get(r, ep, f)
+        return {"time": float(tick[0]), "state": states, "images": images, "actions": actions, "action_is_pad": is_pad}
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        e, k = (int(v) for v in self._index[i])
+        raw = self.raw_tick(e, k)
+        actions, is_pad = raw["actions"], raw["action_is_pad"]
         norm_parts, states, images, masks = [], [], {}, {}
         for r in self.team.robots:
             a, b = self.layout[r.name]
             norm_parts.append(self.action_norm[r.name].normalize(actions[:, a:b]))
-            ep = r.dataset.episode(e)
-            f = int(np.floor(self._positions(e, tick, r.name)[0] + 1e-6))  # latest frame at or before the tick
-            states.append(self.state_norm[r.name].normalize(ep.state[f]))
-            for cam, img in self._frames.get(r, ep, f).items():
+            states.append(self.state_norm[r.name].normalize(raw["state"][r.name]))
+            for cam, img in raw["images"][r.name].items():
                 images[f"{r.name}.{cam}"] = torch.from_numpy(resize_image(img, self.config.image_hw))
                 masks[f"{r.name}.{cam}"] = torch.tensor(True)
         state, state_mask = pad_dims(np.concatenate(states))
@@ -158,7 +170,7 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
         return {
             "episode_index": e,
             "tick": k,
-            "time": float(tick[0]),
+            "time": raw["time"],
             "prompt": f"Team: {names} {self.team.manifest.task}",
             "state": torch.from_numpy(state),
             "state_dim_mask": torch.from_numpy(state_mask),

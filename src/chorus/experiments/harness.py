@@ -26,10 +26,6 @@ from chorus.experiments.methods import Budget, get_method
 #: Kinova's stream cut short in 16 of the 34, as its door-opening data was partly lost).
 DEMOS = {"basket_lift": 60, "handover": 60, "tape_measure": 60, "three_robot_transport": 34}
 SHORT_STREAMS = {"three_robot_transport": {"kinova": 16 / 34}}
-PENDING_CENTRALIZED = (
-    "the centralized view of the data is built (chorus.data.centralized); the centralized policy's training "
-    "and the runtime that gathers every robot's observation are not yet"
-)
 EVAL_SEED = 1000  # clean evaluation scenes: seeds 1000..; with distractors: 2000..
 DISTRACTOR_SEED = 2000
 
@@ -62,7 +58,10 @@ class Experiment:
     tasks: tuple[str, ...]
     methods: tuple[str, ...]
     protocols: Callable[[int], tuple[Protocol, ...]]
-    pending: dict[str, str] = field(default_factory=dict)  # paper methods not built yet -> what they need
+    only: dict[str, tuple[str, ...]] = field(default_factory=dict)  # method -> the tasks it runs on (default all)
+
+    def runs(self, task: str, method: str) -> bool:
+        return task in self.only.get(method, self.tasks)
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -86,9 +85,9 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q3",
             "How does CHORUS compare with a centralized VLA conditioned on the whole team?",
             ("basket_lift", "tape_measure", "handover"),
-            ("chorus",),
+            ("chorus", "centralized_down", "centralized_up"),
             standard,
-            pending={"centralized": PENDING_CENTRALIZED},
+            only={"centralized_up": ("handover",)},  # the paper compares both rate reconciliations there (App. C)
         ),
         Experiment(
             "q4",
@@ -181,12 +180,13 @@ def evaluate_cell(
     video = s.reports / "videos" / f"{task}_{method}_{protocol.name}.mp4" if s.videos and seed == 0 else None
     t0 = time.perf_counter()
     robots = {r: c for r, c in models["robots"].items() if r not in protocol.scripted}
+    central = get_method(method).centralized
     clean = protocol.episodes - protocol.distractor_episodes
     runs = [
-        EvalSettings(clean, EVAL_SEED, perturb=protocol.perturb, scripted=protocol.scripted),
+        EvalSettings(clean, EVAL_SEED, perturb=protocol.perturb, scripted=protocol.scripted, centralized=central),
         EvalSettings(
             protocol.distractor_episodes, DISTRACTOR_SEED, distractors=True, perturb=protocol.perturb,
-            scripted=protocol.scripted,
+            scripted=protocol.scripted, centralized=central,
         ),
     ]  # fmt: skip
     episodes = []
@@ -232,7 +232,7 @@ def run_experiment(name: str, s: HarnessSettings) -> Path:
     exp = get_experiment(name)
     t0 = time.perf_counter()
     for task in exp.tasks:
-        for method in exp.methods:
+        for method in (m for m in exp.methods if exp.runs(task, m)):
             for seed in range(s.seeds):
                 protocols = exp.protocols(s.rollouts)
                 missing = [p for p in protocols if read_cell(s, task, method, seed, p.name) is None]

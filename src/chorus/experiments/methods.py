@@ -6,6 +6,9 @@ Each method turns a team dataset into deployable checkpoints and says how the te
   per robot at deployment (decentralized, shared weights).
 - ``wo_ws`` (CHORUS w/o weight sharing, ``chorus.baselines.per_robot``): the same initialisation and
   recipe, one LoRA policy per robot trained only on that robot's tuples; decentralized.
+- ``centralized_down`` / ``centralized_up`` (``chorus.baselines.centralized``): one LoRA policy on the
+  same base for the whole team, fed every robot's cameras and state, predicting the joint action at
+  the slowest (downsample) or fastest (upsample) robot's rate; the runtime gathers all observations.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -41,6 +44,7 @@ class Method:
     label: str  # as in the paper's figures
     train: Trainer  # (task, data dir, model dir, seed, budget) -> {robot: checkpoint}
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget (cache tag)
+    centralized: bool = False  # deployed as one controller fed every robot's observation
 
 
 def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
@@ -58,6 +62,16 @@ def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> 
     from chorus.baselines.per_robot import train_per_robot
 
     return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed)
+
+
+def _train_centralized(rate: str) -> Trainer:
+    def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+        from chorus.baselines.centralized import TEAM_ROBOT, train_centralized
+
+        run = train_centralized(task, data, out, rate=rate, steps=budget.steps, init=budget.base, seed=seed)  # type: ignore[arg-type]
+        return {TEAM_ROBOT: str(run)}
+
+    return trainer
 
 
 def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
@@ -80,6 +94,8 @@ METHODS: dict[str, Method] = {
     for m in (
         Method("chorus", "CHORUS", train_chorus),
         Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+        Method("centralized_down", "VLA Centralized (downsample)", _train_centralized("downsample"), centralized=True),
+        Method("centralized_up", "VLA Centralized (upsample)", _train_centralized("upsample"), centralized=True),
         Method("diffusion", "Diffusion Policy", train_diffusion_baseline, steps=lambda b: b.diffusion_steps),
     )
 }

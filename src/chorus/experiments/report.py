@@ -25,7 +25,7 @@ PAPER: dict[str, dict[str, Any]] = {
         "chorus": {"perturb_left": "8/10", "perturb_right": "9/10", "total": "17/20"},
         "wo_ws": {"perturb_left": "3/10", "perturb_right": "6/10", "total": "9/20"},
     },
-    "q3": {"note": Q3_NOTE},
+    "q3": {"note": Q3_NOTE, "handover": {"chorus": "0.833", "centralized_down": "0.611", "centralized_up": "0.611"}},
     "q4": {"three_robot_transport": {"chorus": "0.90 (9/10)"}},
 }
 
@@ -57,13 +57,18 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
     protocols = [p.name for p in exp.protocols(s.rollouts)]
     lines = [f"# {exp.name.upper()}: {exp.question}", ""]
     lines += [
-        "Simulated teams (`chorus.sim`), decentralized rollouts through the policy server and one client per "
-        "robot; scores with the paper's half credit; mean ± 95% interval over all rollouts of all seeds.",
+        "Simulated teams (`chorus.sim`), rollouts through the policy server: one client per robot (decentralized "
+        "methods) or one client gathering the whole team's observations (centralized); scores with the paper's "
+        "half credit; mean ± 95% interval over all rollouts of all seeds.",
         "",
-        f"- setup: LoRA on `{s.budget.base}`, {s.budget.steps} steps per policy, seeds {s.seeds}, "
+        f"- setup: LoRA on `{s.budget.base}`, {s.budget.steps} steps per VLA policy"
+        + (f", {s.budget.diffusion_steps} steps per diffusion policy" if "diffusion" in exp.methods else "")
+        + f", seeds {s.seeds}, "
         f"demonstrations per task {', '.join(f'{t} {s.demos or DEMOS[t]}' for t in exp.tasks)}",
         f"- command: `chorus experiment {exp.name} --seeds {s.seeds} --rollouts {s.rollouts} "
-        f"--steps {s.budget.steps}` (cached cells are reused; rerun to continue)",
+        f"--steps {s.budget.steps}"
+        + (f" --diffusion-steps {s.budget.diffusion_steps}" if "diffusion" in exp.methods else "")
+        + "` (cached cells are reused; rerun to continue)",
         "",
     ]
     if exp.name == "q2":
@@ -72,13 +77,10 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
         lines += _score_table(exp, s, protocols[0])
     if exp.name in PAPER and "note" in PAPER[exp.name]:
         lines += ["", f"Paper: {PAPER[exp.name]['note']}"]
-    if exp.pending:
-        lines += ["", "Not run yet (the paper's comparison needs them):"]
-        lines += [f"- `{m}`: {why}" for m, why in exp.pending.items()]
     lines += ["", *_outcome_table(exp, s, protocols)]
     lines += ["", "| task | method | seeds done | train (min) | eval (min) |", "|---|---|---|---|---|"]
     for task in exp.tasks:
-        for method in exp.methods:
+        for method in (m for m in exp.methods if exp.runs(task, m)):
             cs = [c for p in protocols for c in cells(exp, s, task, method, p)]
             lines.append(
                 f"| {task} | {get_method(method).label} | {len({c['seed'] for c in cs})}/{s.seeds} | "
@@ -119,8 +121,8 @@ def _score_table(exp: Experiment, s: HarnessSettings, protocol: str) -> list[str
         row = [task]
         for m in exp.methods:
             mean, ci, n = pooled(cells(exp, s, task, m, protocol))
-            row.append(f"{mean:.2f} ± {ci:.2f} (n={n})" if n else "—")
-        ref = paper.get(task, {})
+            row.append(f"{mean:.2f} ± {ci:.2f} (n={n})" if n else ("—" if exp.runs(task, m) else "n/a"))
+        ref = paper.get(task, {}) if isinstance(paper.get(task), dict) else {}
         row.append(", ".join(f"{get_method(k).label} {v}" for k, v in ref.items()) if ref else "")
         lines.append("| " + " | ".join(row) + " |")
     return lines

@@ -31,6 +31,7 @@ class EvalSettings:
     execution_s: float | None = None
     perturb: str | None = None
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (perturbation protocol)
+    centralized: bool = False  # one policy for the whole team, fed every robot's observation (a baseline)
 
 
 def load_served_policy(path: str | Path, *, device: str = "cpu"):  # -> Policy | DiffusionRobots
@@ -82,7 +83,8 @@ def evaluate(
     caption: str = "decentralized",
     on_episode: Callable[[EpisodeReport], None] | None = None,
 ) -> list[EpisodeReport]:
-    """Run ``settings.episodes`` decentralized episodes (seeds ``seed``, ``seed + 1``, ...)."""
+    """Run ``settings.episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), decentralized unless
+    ``settings.centralized``."""
     reports = []
     for i in range(settings.episodes):
         sink, close = video_sink(video, task, caption) if (video is not None and i == 0) else (None, None)
@@ -97,6 +99,7 @@ def evaluate(
                 execution_s=settings.execution_s,
                 perturb=settings.perturb,
                 scripted=settings.scripted,
+                centralized=settings.centralized,
                 frame_sink=sink,
             )
         finally:

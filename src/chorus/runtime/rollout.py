@@ -9,6 +9,10 @@ usable ``inference_ms + network latency (+ jitter)`` of *simulated* time after i
 does not depend on how fast this machine is. Queries issued at the same simulated instant travel
 concurrently, so the server batches them. ``realtime=True`` runs against the wall clock instead: the
 simulation keeps pace with real time and every latency is what it really is.
+
+The centralized baseline runs through the same loop with one controller for the whole team: at the
+policy's shared rate it gathers every robot's observation into one query, and each robot executes its
+slice of the latest joint command at its own ticks (held between the policy's ticks).
 """
 
 from __future__ import annotations
@@ -89,6 +93,50 @@ def _robot_obs(handle) -> dict[str, Any]:
     return {"images": o["images"], "state": np.asarray(o["state"], np.float32)}
 
 
+#: The client name a centralized policy serves: one controller for the whole team.
+TEAM = "team"
+
+
+@dataclass
+class _Controller:
+    """Who queries the policy: one robot (decentralized), or the whole team (centralized)."""
+
+    executor: ChunkExecutor
+    requester: ThreadRequester
+    observe: Callable[[], dict[str, Any]]  # the observation a query carries
+    slices: dict[str, np.ndarray]  # robot -> indices of the command that robot executes
+    history: ObservationHistory | None = None  # for policies that condition on the last n observations
+    last: np.ndarray | None = None  # the latest command
+
+    def tick(self) -> None:
+        if self.history is not None:
+            self.history.push(self.observe())  # every tick: the history is at the control rate
+            cmd = self.executor.tick(self.history.stacked)
+        else:
+            cmd = self.executor.tick(self.observe)
+        if cmd is not None:
+            self.last = cmd
+
+
+def _gather(handles: dict[str, Any]) -> dict[str, Any]:
+    """The centralized observation: every robot's cameras (``<robot>_<camera>``) and concatenated states."""
+    images, states = {}, []
+    for name, h in handles.items():
+        o = h.observe()
+        images |= {f"{name}_{cam}": img for cam, img in o["images"].items()}
+        states.append(np.asarray(o["state"], np.float32))
+    return {"images": images, "state": np.concatenate(states)}
+
+
+def _team_slices(spec: dict[str, Any], names: list[str]) -> dict[str, np.ndarray]:
+    """Which part of the joint action each robot executes (dims named ``<robot>.<dim>``)."""
+    out = {n: np.array([i for i, a in enumerate(spec["action_names"]) if a.startswith(f"{n}.")]) for n in names}
+    missing = [n for n, idx in out.items() if len(idx) == 0]
+    if missing:
+        raise ChorusError(f"the centralized policy has no actions for robot(s) {missing} of this task")
+    return out
+
+
 def run_rollout(
     task_name: str,
     connect: Callable[[str], PolicyClient],
@@ -101,6 +149,7 @@ def run_rollout(
     execution_s: float | None = None,
     perturb: str | None = None,
     scripted: tuple[str, ...] = (),
+    centralized: bool = False,
     frame_sink: Callable[[SimTeam, dict[str, dict[str, np.ndarray]], float], None] | None = None,
 ) -> EpisodeReport:
     """One decentralized episode. ``connect(robot)`` gives that robot its own client. Cameras render at
@@ -108,7 +157,9 @@ def run_rollout(
 
     ``scripted`` robots are driven by the task's scripted operator instead of a policy (the teammate
     perturbation protocol: a scripted YAM moves the book, the policy under test drives the Kinova);
-    ``perturb`` selects the task's perturbation."""
+    ``perturb`` selects the task's perturbation. ``centralized``: the centralized baseline instead — one
+    client (``connect("team")``) gathers every robot's observation at the policy's shared rate and each
+    robot executes its part of the joint action at its own ticks."""
     t_wall = time.perf_counter()
     clients: dict[str, PolicyClient] = {}
     team: SimTeam | None = None
@@ -117,7 +168,9 @@ def run_rollout(
         unknown = sorted(set(scripted) - set(names))
         if unknown:
             raise ChorusError(f"scripted robots {unknown} are not in task '{task_name}' (robots: {names})")
-        for name in names:
+        if centralized and scripted:
+            raise ChorusError("a centralized policy drives the whole team; scripted teammates need decentralized runs")
+        for name in [TEAM] if centralized else names:
             if name not in scripted:
                 clients[name] = connect(name)
         if not clients:
@@ -128,78 +181,88 @@ def run_rollout(
         task = get_task(task_name, TaskConfig(image_hw, distractors=distractors, perturb=perturb))
         team = SimTeam(task, seed=seed)
         operators = task.operators(team.world, team.rng) if scripted else {}
-        execs, reqs = {}, {}
-        for name, h in team.handles.items():
-            if name in scripted:
-                continue
-            spec = clients[name].spec
+        controllers: dict[str, _Controller] = {}
+        for cname, client in clients.items():
+            spec = client.spec
             hz = float(spec["control_hz"])
-            if abs(hz - h.control_hz) > 1e-6:
-                raise ChorusError(
-                    f"robot '{name}' runs at {h.control_hz:g} Hz here, the policy was trained at {hz:g} Hz"
-                )
+            if centralized:
+                slices = _team_slices(spec, names)
+                initial = np.concatenate([team.world.current_action(n) for n in names])
+                observe: Callable[[], dict[str, Any]] = lambda: _gather(team.handles)  # noqa: E731
+            else:
+                if abs(hz - team.handles[cname].control_hz) > 1e-6:
+                    raise ChorusError(
+                        f"robot '{cname}' runs at {team.handles[cname].control_hz:g} Hz here, "
+                        f"the policy was trained at {hz:g} Hz"
+                    )
+                slices = {cname: np.arange(int(spec["action_dim"]))}
+                initial = team.world.current_action(cname)
+                observe = lambda h=team.handles[cname]: _robot_obs(h)  # noqa: E731
             req = (
-                ThreadRequester(clients[name].request)
+                ThreadRequester(client.request)
                 if realtime
-                else SimRequester(clients[name], name, hz, latency, np.random.default_rng([seed, len(reqs)]))
+                else SimRequester(client, cname, hz, latency, np.random.default_rng([seed, len(controllers)]))
             )
-            reqs[name] = req
-            execs[name] = ChunkExecutor(
+            n_obs = int(spec.get("n_obs_steps", 1))
+            controllers[cname] = _Controller(
+                ChunkExecutor(
+                    req,
+                    hz=hz,
+                    execute=execution_chunk(hz, execution_s or task.execution_s),
+                    low=spec["action_low"],
+                    high=spec["action_high"],
+                    expected_latency_s=(latency.inference_ms + latency.network_ms.get(cname, 0.0)) / 1e3,
+                    initial=initial,
+                ),
                 req,
-                hz=hz,
-                execute=execution_chunk(hz, execution_s or task.execution_s),
-                low=spec["action_low"],
-                high=spec["action_high"],
-                expected_latency_s=(latency.inference_ms + latency.network_ms.get(name, 0.0)) / 1e3,
-                initial=team.world.current_action(name),
+                observe,
+                slices,
+                ObservationHistory(n_obs) if n_obs > 1 else None,
             )
-        # policies that condition on the last n observations (diffusion policy) get them from the robot side
-        histories = {
-            n: ObservationHistory(int(c.spec.get("n_obs_steps", 1)))
-            for n, c in clients.items()
-            if int(c.spec.get("n_obs_steps", 1)) > 1
-        }
+        driver = {robot: c for c in controllers.values() for robot in c.slices}
         rates = {n: h.control_hz for n, h in team.handles.items()}
+        if centralized:
+            rates[TEAM] = float(clients[TEAM].spec["control_hz"])
         views = {n: h.observe()["images"] for n, h in team.handles.items()}
         t0 = time.perf_counter()
         for t, ticking in tick_schedule(rates, task.horizon_s):
             if realtime:
                 time.sleep(max(0.0, t - (time.perf_counter() - t0)))
             team.advance_to(t)
+            for cname in ticking:
+                if cname in controllers:
+                    controllers[cname].tick()
             for name in ticking:
+                if name == TEAM and centralized:
+                    continue
                 h = team.handles[name]
                 if name in scripted:
                     h.act(operators[name].action(t))  # type: ignore[attr-defined]
-                    continue
-                if name in histories:
-                    histories[name].push(_robot_obs(h))  # every tick: the history is at the control rate
-                    cmd = execs[name].tick(histories[name].stacked)
-                else:
-                    cmd = execs[name].tick(lambda h=h: _robot_obs(h))
-                if cmd is not None:
-                    h.act(cmd)
+                elif driver[name].last is not None:
+                    h.act(driver[name].last[driver[name].slices[name]])
             if not realtime:
-                for r in reqs.values():  # the simulation waits for the server (simulated time)
-                    if isinstance(r, SimRequester):
-                        r.join()
+                for c in controllers.values():  # the simulation waits for the server (simulated time)
+                    if isinstance(c.requester, SimRequester):
+                        c.requester.join()
             if frame_sink is not None:
                 for name in ticking:
-                    views[name] = team.handles[name].observe()["images"]
+                    if name in team.handles:
+                        views[name] = team.handles[name].observe()["images"]
                 frame_sink(team, views, t)
         team.advance_to(task.horizon_s)
         robots = {}
-        for name, ex in execs.items():
-            s = ex.stats
-            server = getattr(reqs[name], "server_ms", [])
-            robots[name] = {
-                "requests": s.requests,
-                "chunks": s.chunks,
-                "held_ticks": s.held,
-                "dropped_actions": s.dropped,
-                "median_latency_ticks": float(np.median(s.latency_ticks)) if s.latency_ticks else float("nan"),
+        for cname, c in controllers.items():
+            st, req = c.executor.stats, c.requester
+            server = getattr(req, "server_ms", [])
+            robots[cname] = {
+                "requests": st.requests,
+                "chunks": st.chunks,
+                "held_ticks": st.held,
+                "dropped_actions": st.dropped,
+                "median_latency_ticks": float(np.median(st.latency_ticks)) if st.latency_ticks else float("nan"),
                 "median_server_ms": float(np.nanmedian(server)) if server else float("nan"),
-                "errors": len(reqs[name].errors),
-                "first_error": reqs[name].errors[0] if reqs[name].errors else None,
+                "errors": len(req.errors),
+                "first_error": req.errors[0] if req.errors else None,
             }
         return EpisodeReport(seed, team.score(), dict(task.outcome), robots, time.perf_counter() - t_wall)
     finally:

@@ -1,0 +1,45 @@
+"""Train the centralized policy: the task's CHORUS recipe, on the team resampled into one robot."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from chorus.baselines.centralized.data import write_centralized_team
+from chorus.console import progress
+from chorus.data.centralized import RateMode
+from chorus.data.stats import NORM_STATS_NAME
+from chorus.data.team import TeamDataset
+from chorus.training.presets import TINY_BASE, shortened_finetune
+
+
+def centralized_data(data: str | Path, rate: RateMode) -> Path:
+    """The centralized view of the team at ``data`` (written once beside it, then reused)."""
+    data = Path(data)
+    out = data.parent / f"{data.name}-centralized-{rate}"
+    if (out / NORM_STATS_NAME).is_file():
+        return out
+    with progress() as bar:
+        job = bar.add_task(f"resampling {data.name} ({rate})", total=TeamDataset(data, check_videos=False).num_episodes)
+        write_centralized_team(data, out, rate=rate, progress=lambda n: bar.advance(job, n))
+    return out
+
+
+def train_centralized(
+    task: str,
+    data: str | Path,
+    runs_dir: str | Path,
+    *,
+    rate: RateMode = "downsample",
+    steps: int,
+    init: str | Path = TINY_BASE,
+    seed: int = 0,
+) -> Path:
+    """One LoRA policy for the whole team (the same base and schedule as CHORUS); -> its run directory."""
+    from chorus.training.trainer import train
+
+    central = centralized_data(data, rate)
+    cfg = shortened_finetune(task, data=central, runs_dir=runs_dir, exp_name=f"centralized-{rate}", steps=steps,
+                             init=init, seed=seed)  # fmt: skip
+    cfg = dataclasses.replace(cfg, overwrite=True, data=dataclasses.replace(cfg.data, robot_weights={}))  # one robot
+    return train(cfg).run

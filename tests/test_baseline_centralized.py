@@ -1,0 +1,52 @@
+"""The centralized baseline: the team resampled into one robot, trained and served like CHORUS, deployed
+by a runtime that gathers every robot's observation for each query."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chorus.baselines.centralized import TEAM_ROBOT, write_centralized_team
+from chorus.data.centralized import CentralizedConfig, CentralizedTeamDataset
+from chorus.data.stats import compute_team_stats
+from chorus.data.team import TeamDataset
+
+
+@pytest.mark.parametrize(("rate", "hz"), [("downsample", 15), ("upsample", 30)])
+def test_the_team_becomes_one_robot_at_the_shared_rate(toy_team: Path, tmp_path: Path, rate: str, hz: int) -> None:
+    src = TeamDataset(toy_team)
+    out = write_centralized_team(toy_team, tmp_path / f"central-{rate}", rate=rate)
+    team = TeamDataset(out)
+    assert [r.name for r in team.robots] == [TEAM_ROBOT] and team.num_episodes == src.num_episodes
+    robot = team.robots[0]
+    spec = robot.spec
+    assert spec.control_hz == hz and robot.fps == hz
+    assert spec.action_names[:3] == [f"kinova.{n}" for n in src.robot("kinova").spec.action_names[:3]]
+    assert spec.action_dim == sum(r.spec.action_dim for r in src.robots)
+    assert sorted(spec.camera_names) == sorted(f"{r.name}_{c}" for r in src.robots for c in r.spec.camera_names)
+    view = CentralizedTeamDataset(src, compute_team_stats(src), CentralizedConfig(rate=rate, horizon=1))
+    ep = robot.dataset.episode(0)
+    for k in (0, 7):
+        raw = view.raw_tick(0, k)
+        assert np.allclose(ep.action[k], raw["actions"][0], atol=1e-6)  # the joint action of tick k
+        assert np.allclose(ep.state[k], np.concatenate([raw["state"][r.name] for r in src.robots]), atol=1e-6)
+    assert "kinova" in robot.prompt and "yam" in robot.prompt  # the prompt names every member
+
+
+@pytest.mark.timeout(1200)
+def test_centralized_policy_runs_the_whole_team_from_one_client(tmp_path: Path) -> None:
+    """Handover: Kinova 15 Hz, YAM 30 Hz. Upsampled to 30 Hz, one client gathers both robots' views."""
+    from chorus.experiments.harness import HarnessSettings, Protocol, ensure_models, evaluate_cell
+    from chorus.experiments.methods import Budget
+    from chorus.training.checkpoints import read_meta
+
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", rollouts=1, budget=Budget(steps=2), demos=2)
+    models = ensure_models(s, "handover", "centralized_up", 0)
+    assert list(models["robots"]) == [TEAM_ROBOT]
+    meta, _ = read_meta(Path(models["robots"][TEAM_ROBOT]) / "checkpoints" / "2")
+    assert meta.robots[0].spec.control_hz == 30 and len(meta.slots) == 4  # both robots' top + wrist cameras
+    cell = evaluate_cell(s, "handover", "centralized_up", 0, Protocol("standard", 1), models)
+    r = cell["episodes"][0]["robots"]
+    assert list(r) == [TEAM_ROBOT] and r[TEAM_ROBOT]["requests"] > 0 and r[TEAM_ROBOT]["errors"] == 0
