@@ -73,3 +73,14 @@ def test_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path: Pa
     cell = evaluate_cell(s, "basket_lift", "diffusion", 0, Protocol("standard", 1), models)
     for name, r in cell["episodes"][0]["robots"].items():
         assert r["requests"] > 0 and r["errors"] == 0, (name, r)  # each robot sent its 2-frame history
+
+
+def test_task_and_method_filters_are_checked(tmp_path: Path) -> None:
+    from chorus.errors import ChorusError
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", tasks=("basket_lift",), methods=("centralized",))
+    with pytest.raises(ChorusError, match=r"q3 has no method \['centralized'\].*centralized_down"):
+        run_experiment("q3", s)
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", tasks=("three_robot_transport",))
+    with pytest.raises(ChorusError, match="q1 has no task"):
+        run_experiment("q1", s)

@@ -25,6 +25,8 @@ class ExperimentCommand:
     reports: Path = Path("reports")
     work: Path = Path("outputs/experiments")  # demonstrations and models (large, not committed)
     workers: int = 2
+    tasks: tuple[str, ...] = ()  # run only these of the experiment's tasks (default: all)
+    methods: tuple[str, ...] = ()  # run only these of its methods (default: all); the report lists every cell
 
     def run(self) -> None:
         from chorus.experiments.harness import ALL, HarnessSettings, get_experiment, run_experiment

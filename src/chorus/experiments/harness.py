@@ -117,6 +117,8 @@ class HarnessSettings:
     demos: int | None = None  # per task; default DEMOS
     workers: int = 2
     videos: bool = True  # a video of each (task, method)'s first rollout
+    tasks: tuple[str, ...] = ()  # fill only these tasks' cells (default: all of the experiment's)
+    methods: tuple[str, ...] = ()  # fill only these methods' cells (default: all)
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -230,9 +232,13 @@ def run_experiment(name: str, s: HarnessSettings) -> Path:
 
         return write_table1(s.reports / "table1")
     exp = get_experiment(name)
+    for kind, chosen, have in (("task", s.tasks, exp.tasks), ("method", s.methods, exp.methods)):
+        bad = sorted(set(chosen) - set(have))
+        if bad:
+            raise ChorusError(f"{name} has no {kind} {bad} (its {kind}s: {', '.join(have)})")
     t0 = time.perf_counter()
-    for task in exp.tasks:
-        for method in (m for m in exp.methods if exp.runs(task, m)):
+    for task in (t for t in exp.tasks if not s.tasks or t in s.tasks):
+        for method in (m for m in exp.methods if exp.runs(task, m) and (not s.methods or m in s.methods)):
             for seed in range(s.seeds):
                 protocols = exp.protocols(s.rollouts)
                 missing = [p for p in protocols if read_cell(s, task, method, seed, p.name) is None]

@@ -44,6 +44,7 @@ class Rollout:
     video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
     out: Path | None = None  # results JSON; default <checkpoint>/rollouts/<task>.json
     device: str = "cpu"
+    centralized: bool = False  # the checkpoint is a centralized baseline: one client gathers the whole team
 
     def run(self) -> None:
         from chorus_client import PolicyClient
@@ -57,7 +58,15 @@ class Rollout:
         if self.episodes < 1:
             raise ChorusError("--episodes must be at least 1")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
-        settings = EvalSettings(self.episodes, self.seed, latency, self.realtime, self.distractors, self.execution_s)
+        settings = EvalSettings(
+            self.episodes,
+            self.seed,
+            latency,
+            self.realtime,
+            self.distractors,
+            self.execution_s,
+            centralized=self.centralized,
+        )
         with contextlib.ExitStack() as stack:
             if self.server is None:
                 connect = stack.enter_context(serve_checkpoints(self.checkpoint, device=self.device))
@@ -72,7 +81,7 @@ class Rollout:
             job = bar.add_task(f"rollouts {self.task}", total=self.episodes)
             reports = evaluate(self.task, connect, settings, video=self.video, on_episode=lambda _: bar.advance(job))
         t = table(
-            f"decentralized rollouts: {self.task}",
+            f"{'centralized' if self.centralized else 'decentralized'} rollouts: {self.task}",
             "seed",
             "score",
             "outcome",

@@ -144,8 +144,18 @@ _PI05_FINETUNE = TrainConfig(
     val_every=1000,
     log_every=50,
 )
+#: Base odometry targets are trained as offsets from the measured base pose: absolute targets are bimodal
+#: over a carry (0 m before, 1.8 m after) and a small model regresses to their middle, driving off before
+#: grasping. Arm targets stay absolute, as in the tiny base's pretraining.
+SIM_DELTA_GROUPS = ("base",)
 for _task, _weights in TEAM_TASKS.items():
-    _data = DataConfig(path=f"outputs/data/{_task}", robot_weights=dict(_weights), augment_shift=4, num_workers=0)
+    _data = DataConfig(
+        path=f"outputs/data/{_task}",
+        robot_weights=dict(_weights),
+        augment_shift=4,
+        num_workers=0,
+        delta_groups=SIM_DELTA_GROUPS,
+    )
     register_preset(
         _task,
         dataclasses.replace(_TINY_FINETUNE, data=_data),
