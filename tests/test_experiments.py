@@ -58,6 +58,9 @@ def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -
 def test_cli_refuses_unknown_experiments(capsys) -> None:
     assert main(["experiment", "q5"]) == 2
     assert "unknown experiment 'q5'" in capsys.readouterr().err
+    # the filter reaches the harness, which names the choices
+    assert main(["experiment", "q3", "--methods", "centralized", "--reports", "/nonexistent/r"]) == 2
+    assert "q3 has no method ['centralized']" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["experiment"])
 

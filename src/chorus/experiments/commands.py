@@ -47,6 +47,8 @@ class ExperimentCommand:
             Budget(steps=self.steps, diffusion_steps=self.diffusion_steps),
             self.demos,
             self.workers,
+            tasks=self.tasks,
+            methods=self.methods,
         )
         for n in names:
             report = run_experiment(n, s)
