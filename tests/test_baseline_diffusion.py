@@ -157,6 +157,7 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     ckpt = train_diffusion(team_with_stats, "kinova", tmp_path / "kinova", cfg)
     _, card, _, meta = load_diffusion(ckpt)
     assert card.name == "kinova" and meta["model"]["n_obs_steps"] == 2 and len(meta["losses"]) == 3
+    assert len((ckpt / "metrics.jsonl").read_text().splitlines()) == 3
     policy = load_served_policy(ckpt)
     assert isinstance(policy, DiffusionRobots)
     spec = card.spec

@@ -1,6 +1,7 @@
 """Train one robot's diffusion policy from scratch, and save it as a self-contained checkpoint.
 
-A checkpoint directory holds ``model.safetensors`` (the EMA weights, as diffusion_policy deploys),
+A checkpoint directory holds ``metrics.jsonl`` (the loss as it trains), ``model.safetensors`` (the EMA
+weights, as diffusion_policy deploys),
 ``diffusion.json`` (network config, the robot's card and embodiment, its norm stats, the training
 settings and losses) and ``COMPLETE`` once both are written. ``chorus.baselines.diffusion.policy``
 serves it through the same server and clients as CHORUS.
@@ -31,6 +32,7 @@ from chorus.training.schedule import warmup_cosine
 FORMAT = "chorus.diffusion/v1"
 META = "diffusion.json"
 WEIGHTS = "model.safetensors"
+METRICS = "metrics.jsonl"
 
 
 @dataclass(frozen=True)
@@ -123,6 +125,9 @@ def train_diffusion(
         f"diffusion policy for '{robot}': {n_params:,} parameters, {len(train)} samples, {config.steps} steps"
     )
     losses: list[tuple[int, float]] = []
+    out.mkdir(parents=True, exist_ok=True)
+    (out / COMPLETE).unlink(missing_ok=True)
+    (out / METRICS).unlink(missing_ok=True)
     t0 = time.perf_counter()
     running = 0.0
     with progress() as bar:
@@ -141,6 +146,8 @@ def train_diffusion(
                 k = (step + 1) % config.log_every or config.log_every
                 losses.append((step + 1, running / k))
                 running = 0.0
+                with (out / METRICS).open("a") as f:  # follow a long run: tail -f METRICS
+                    f.write(json.dumps({"step": step + 1, "loss": losses[-1][1], "lr": sched.get_last_lr()[0]}) + "\n")
                 bar.update(job, description=f"train diffusion {robot} loss {losses[-1][1]:.4f}")
             bar.advance(job)
     seconds = time.perf_counter() - t0
@@ -159,8 +166,6 @@ def train_diffusion(
         "train_s": seconds,
         "parameters": n_params,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / COMPLETE).unlink(missing_ok=True)
     save_file({k: v.contiguous() for k, v in ema.module.state_dict().items()}, str(out / WEIGHTS))
     (out / META).write_text(json.dumps(meta, indent=2) + "\n")
     (out / COMPLETE).write_text("")
