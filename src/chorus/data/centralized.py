@@ -22,7 +22,7 @@ import torch
 
 from chorus.data.stats import RobotStats
 from chorus.data.team import TeamDataset
-from chorus.data.tuples import EpisodeFrames
+from chorus.data.tuples import EpisodeFrames, FrameSource
 from chorus.embodiments import MAX_DIM
 from chorus.errors import ChorusError
 from chorus.transforms import Normalizer, NormMode, pad_dims, resize_image
@@ -79,7 +79,9 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
         config: CentralizedConfig = CentralizedConfig(),
         *,
         episodes: list[int] | None = None,
+        frame_source: FrameSource = "video",
     ) -> None:
+        """``frame_source``: decode frames per tick from video, or each episode once into memory."""
         self.team, self.config = team, config
         rates = [r.fps for r in team.robots]
         if config.rate not in ("downsample", "upsample"):
@@ -113,7 +115,7 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
         if not rows:
             raise ChorusError("no team episode has a time window that every robot covers")
         self._index = np.asarray(rows, dtype=np.int64)
-        self._frames = EpisodeFrames("video")
+        self.frames = EpisodeFrames(frame_source)
 
     def __len__(self) -> int:
         return len(self._index)
@@ -149,7 +151,7 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
             ep = r.dataset.episode(e)
             f = int(np.floor(self._positions(e, tick, r.name)[0] + 1e-6))  # latest frame at or before the tick
             states[r.name] = ep.state[f]
-            images[r.name] = self._frames.get(r, ep, f)
+            images[r.name] = self.frames.get(r, ep, f)
         return {"time": float(tick[0]), "state": states, "images": images, "actions": actions, "action_is_pad": is_pad}
 
     def __getitem__(self, i: int) -> dict[str, Any]:

@@ -78,6 +78,10 @@ class EpisodeFrames:
                 out[cam.name] = self.reader.read(sl.path, [sl.from_timestamp + ep.timestamps[k]])[0]
         return out
 
+    def clear(self) -> None:
+        """Drop every decoded episode (to bound memory when episodes are visited once, in order)."""
+        self.cache.clear()
+
     def episode(self, robot: TeamRobot, ep: Episode, dcam: str) -> np.ndarray:
         """The episode's frames of dataset camera ``dcam``, decoded once and kept."""
         key = (robot.index, ep.index, dcam)
@@ -192,8 +196,12 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             "state": ep.state[k],
             "actions": ep.action[idx],
             "action_is_pad": is_pad,
-            "images": self._frames.get(robot, ep, k),
+            "images": self.views(robot, ep, k),
         }
+
+    def views(self, robot: TeamRobot, ep: Episode, k: int) -> dict[str, np.ndarray]:
+        """Frame ``k`` of every camera of ``robot`` in episode ``ep``, {camera: (H, W, 3) uint8}."""
+        return self._frames.get(robot, ep, k)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         raw = self.raw(i)

@@ -122,7 +122,7 @@ def _score_table(exp: Experiment, s: HarnessSettings, protocol: str) -> list[str
         for m in exp.methods:
             mean, ci, n = pooled(cells(exp, s, task, m, protocol))
             row.append(f"{mean:.2f} ± {ci:.2f} (n={n})" if n else ("—" if exp.runs(task, m) else "n/a"))
-        ref = paper.get(task, {}) if isinstance(paper.get(task), dict) else {}
+        ref = paper.get(task, {})
         row.append(", ".join(f"{get_method(k).label} {v}" for k, v in ref.items()) if ref else "")
         lines.append("| " + " | ".join(row) + " |")
     return lines

@@ -20,7 +20,6 @@ import numpy as np
 from chorus.data.centralized import CentralizedConfig, CentralizedTeamDataset, RateMode
 from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
 from chorus.data.team import TeamDataset, TeamWriter
-from chorus.data.tuples import EpisodeFrames
 from chorus.embodiments import Camera, EmbodimentSpec
 from chorus.errors import ChorusError
 
@@ -69,8 +68,8 @@ def write_centralized_team(
         team,
         compute_team_stats(team),
         CentralizedConfig(rate=rate, interpolation=interpolation, horizon=1),  # type: ignore[arg-type]
+        frame_source="memory",  # decode each episode once, not per tick
     )
-    view._frames = EpisodeFrames("memory")  # decode each episode once, not per tick
     spec = joint_spec(team, view.rate, rate)
     out = Path(out)
     tmp = out.with_name(out.name + ".partial")
@@ -87,7 +86,7 @@ def write_centralized_team(
             state = [raw["state"][r.name] for r in team.robots]
             ep[TEAM_ROBOT].add_frame(state=np.concatenate(state), action=raw["actions"][0], images=images)
         writer.save_episode(ep, start_time={TEAM_ROBOT: 0.0})
-        view._frames.cache.clear()
+        view.frames.clear()
         if progress is not None:
             progress(1)
     save_stats(tmp / NORM_STATS_NAME, compute_team_stats(writer.finalize()))

@@ -50,15 +50,16 @@ class HistoryDataset(torch.utils.data.Dataset):
         raw = self.tuples.raw(j)
         robot, ep, k = raw["robot"], raw["episode"], raw["frame_index"]
         pipe = self.tuples.pipelines[robot.index]
-        frames = [max(0, k - d) for d in range(self.n - 1, -1, -1)]  # oldest first
+        earlier = [max(0, k - d) for d in range(self.n - 1, 0, -1)]  # oldest first
+        obs = [{"state": ep.state[f], "images": self.tuples.views(robot, ep, f)} for f in earlier]
+        obs.append(raw)  # frame k, with its action chunk
         states, images = [], {c.name: [] for c in self.spec.cameras}
-        for f in frames:
-            views = raw["images"] if f == k else self.tuples._frames.get(robot, ep, f)
-            out = pipe.inputs({"state": ep.state[f], "images": views})
+        for o in obs:
+            out = pipe.inputs(o)
             states.append(out["state"][: self.spec.state_dim])
             for c in self.spec.cameras:
                 images[c.name].append(out["images"][c.slot_name])
-        actions = pipe.inputs({"state": raw["state"], "actions": raw["actions"], "images": {}})["actions"]
+        actions = out["actions"]
         return {
             "images": {c: images_to_tensor(np.stack(v)) for c, v in images.items()},
             "state": torch.from_numpy(np.stack(states)),

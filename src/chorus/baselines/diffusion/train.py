@@ -87,8 +87,6 @@ def train_diffusion(
     data: str | Path, robot: str, out: str | Path, config: DiffusionTrainConfig = DiffusionTrainConfig()
 ) -> Path:
     """Train ``robot``'s policy on its own tuples of the team in ``data``; -> the checkpoint directory."""
-    from chorus.data.team import TeamDataset
-
     if config.steps < 1 or config.batch_size < 1:
         raise ChorusError("steps and batch_size must be at least 1")
     if config.horizon % 4:
@@ -152,7 +150,7 @@ def train_diffusion(
             bar.advance(job)
     seconds = time.perf_counter() - t0
     val_loss = _val_loss(ema.module, val, config) if val is not None else None
-    r = next(r for r in TeamDataset(data, check_videos=False).robots if r.name == robot)
+    r = train.tuples.team.robot(robot)
     card = RobotCard(r.name, r.spec, r.entry.role, r.identity, r.task)
     meta = {
         "format": FORMAT,
