@@ -1,4 +1,4 @@
-"""`chorus model configs | inspect | random`: what a configuration or a checkpoint directory holds."""
+"""`chorus model configs | inspect | random | repatch`: what a configuration or a checkpoint directory holds."""
 
 from __future__ import annotations
 
@@ -113,16 +113,46 @@ class ModelRandom:
         console.print(f"ok: random {self.config} checkpoint ({self.layout} layout) written to {self.out}")
 
 
+@dataclass(frozen=True)
+class ModelRepatch:
+    """Re-patch a trained backbone's vision tower to coarser patches (fewer image tokens per camera):
+    the patch kernel is tiled, position embeddings pooled, every other weight kept. Train it further
+    (``chorus train ... --init OUT``) before use."""
+
+    src: tyro.conf.Positional[Path]  # a checkpoint (`chorus train` run step or export) or a weights directory
+    out: tyro.conf.Positional[Path]  # new directory (model.safetensors + config.json, CHORUS layout)
+    patch_size: int = 16  # a multiple of the current patch size that divides the image side
+
+    def run(self) -> None:
+        from chorus.models.surgery import repatch_vision
+        from chorus.models.weights import load_pretrained, save_pretrained
+        from chorus.training.checkpoints import is_checkpoint, load_policy_model
+
+        require_new_dir(self.out)
+        if is_checkpoint(self.src):
+            model, _ = load_policy_model(self.src)
+        else:
+            model, _ = load_pretrained(self.src)
+        before = model.config.vision
+        new = repatch_vision(model, self.patch_size)
+        save_pretrained(new, self.out)
+        console.print(
+            f"ok: vision patches {before.patch_size} -> {self.patch_size} px "
+            f"({before.num_tokens} -> {new.config.vision.num_tokens} tokens per camera) written to {self.out}"
+        )
+
+
 ModelCommand = (
     Annotated[ModelConfigs, tyro.conf.subcommand("configs")]
     | Annotated[ModelInspect, tyro.conf.subcommand("inspect")]
     | Annotated[ModelRandom, tyro.conf.subcommand("random")]
+    | Annotated[ModelRepatch, tyro.conf.subcommand("repatch")]
 )
 
 
 @dataclass(frozen=True)
 class Model:
-    """The π0.5 backbone: configs, inspect, random."""
+    """The π0.5 backbone: configs, inspect, random, repatch."""
 
     cmd: ModelCommand
 

@@ -79,6 +79,9 @@ VISION_VARIANTS: dict[str, VisionConfig] = {
     # SigLIP So400m/14 at 224 px, as in PaliGemma (256 tokens per image).
     "so400m/14": VisionConfig(image_size=224, patch_size=14, width=1152, depth=27, mlp_dim=4304, num_heads=16),
     "tiny/8": VisionConfig(image_size=64, patch_size=8, width=96, depth=3, mlp_dim=192, num_heads=4),
+    # 16 tokens per 64 px camera: the prefix of two cameras + prompt is ~70 tokens instead of ~165, which
+    # makes a CPU training step about twice as fast (docs/model.md).
+    "tiny/16": VisionConfig(image_size=64, patch_size=16, width=96, depth=3, mlp_dim=192, num_heads=4),
     "micro/8": VisionConfig(image_size=32, patch_size=8, width=32, depth=1, mlp_dim=64, num_heads=2),
 }
 
