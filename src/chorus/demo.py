@@ -30,8 +30,8 @@ MARKER = ".chorus-demo"
 @dataclass(frozen=True)
 class DemoSettings:
     out: Path = Path("outputs/demo")
-    episodes: int = 60  # scripted demonstrations
-    steps: int = 600  # LoRA finetuning steps
+    episodes: int = 100  # scripted demonstrations
+    steps: int = 1200  # LoRA finetuning steps
     rollouts: int = 10  # evaluation episodes
     workers: int = 2  # simulation processes while collecting
     base: Path = Path("assets/pi05_tiny_base")

@@ -19,7 +19,7 @@ class ExperimentCommand:
     name: tyro.conf.Positional[str]  # q1 | q2 | q3 | q4 | table1 | all
     seeds: int = 1  # training seeds per (task, method)
     rollouts: int = 10  # per task (a third with distractors), or per side under perturbation
-    steps: int = 600  # LoRA finetuning steps per policy
+    steps: int = 1200  # LoRA finetuning steps per policy
     diffusion_steps: int = 1500  # diffusion-policy steps per robot (from scratch)
     demos: int | None = None  # demonstrations per task (default: 60; the three-robot task 34, as the paper)
     reports: Path = Path("reports")

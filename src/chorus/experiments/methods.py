@@ -30,7 +30,7 @@ from chorus.errors import ChorusError, did_you_mean
 class Budget:
     """How much each trained model gets (the CPU-sized defaults; the paper's recipe is the pi05 presets)."""
 
-    steps: int = 600  # LoRA finetuning steps per policy
+    steps: int = 1200  # LoRA finetuning steps per policy
     base: str = "assets/pi05_tiny_base"
     diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
 

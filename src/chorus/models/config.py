@@ -5,7 +5,7 @@ The variant names are openpi's (``gemma_2b``, ``gemma_300m``, ``dummy``) so that
 
 >>> cfg = get_model_config("pi05_tiny")
 >>> cfg.vlm.width, cfg.expert.width, cfg.vision.num_tokens, cfg.action_dim
-(128, 64, 64, 32)
+(128, 64, 16, 32)
 >>> get_model_config("pi05").vision.num_tokens
 256
 """
@@ -189,8 +189,8 @@ register_model_config(
     "pi05",
     build_config("gemma_2b", "gemma_300m", "so400m/14", tokenizer="paligemma", vocab_size=PALIGEMMA_VOCAB_SIZE),
 )
-# Trains on a laptop CPU: 64 px cameras, ~1.5 M parameters, the offline tokenizer.
-register_model_config("pi05_tiny", build_config("tiny_vlm", "tiny_expert", "tiny/8", max_token_len=96))
+# Trains on a laptop CPU: 64 px cameras in 16 px patches (16 tokens each), ~1.7 M parameters, the offline tokenizer.
+register_model_config("pi05_tiny", build_config("tiny_vlm", "tiny_expert", "tiny/16", max_token_len=96))
 # openpi's `dummy` Gemma widths for both streams, with a micro vision tower: for fast tests.
 register_model_config(
     "pi05_dummy", build_config("dummy", "dummy", "micro/8", max_token_len=64, action_horizon=8, vocab_size=1024)

@@ -123,7 +123,9 @@ _TINY_FINETUNE = TrainConfig(
     init=TINY_BASE,
     finetune="lora",
     lora=LoraSettings(),
-    optim=OptimConfig(peak_lr=5e-4, warmup_steps=100, decay_steps=2000, decay_lr=5e-5, weight_decay=1e-10),
+    # 2e-3 (not 5e-4): at the CPU's few hundred steps, validation loss on basket_lift after 600 steps is
+    # 0.069 instead of 0.095 (docs/training.md).
+    optim=OptimConfig(peak_lr=2e-3, warmup_steps=100, decay_steps=2000, decay_lr=2e-4, weight_decay=1e-10),
     batch_size=32,
     num_steps=2000,
     noise_draws=4,
