@@ -24,6 +24,7 @@ import tyro
 from chorus.console import console, err_console
 from chorus.console import progress as _progress
 from chorus.console import table as _table
+from chorus.demo import DemoSettings
 from chorus.errors import ChorusError
 from chorus.experiments.commands import ExperimentCommand
 from chorus.models.commands import Model
@@ -275,20 +276,23 @@ class Embodiments:
 
 
 # ------------------------------------------------------------------------------------------------ demo
+_DEMO = DemoSettings()  # one set of defaults for `chorus demo` and `run_demo`
+
+
 @dataclass(frozen=True)
 class Demo:
     """The main job: scripted basket_lift demonstrations -> LoRA finetune of the pretrained tiny base ->
     policy server -> decentralized rollouts through the client package -> results table, video, report."""
 
     out: Path = Path("outputs/demo")  # output directory (recreated if it holds an earlier demo)
-    episodes: int = 60  # scripted demonstrations to record
-    steps: int = 600  # LoRA finetuning steps
-    rollouts: int = 10  # decentralized evaluation episodes (unseen seeds)
-    workers: int = 2  # simulation processes while collecting
-    base: Path = Path("assets/pi05_tiny_base")  # the pretrained tiny backbone (pretrained first if missing)
+    episodes: int = _DEMO.episodes  # scripted demonstrations to record
+    steps: int = _DEMO.steps  # LoRA finetuning steps
+    rollouts: int = _DEMO.rollouts  # decentralized evaluation episodes (unseen seeds)
+    workers: int = _DEMO.workers  # simulation processes while collecting
+    base: Path = _DEMO.base  # the pretrained tiny backbone (pretrained first if missing)
 
     def run(self) -> None:
-        from chorus.demo import DemoSettings, run_demo
+        from chorus.demo import run_demo
 
         run_demo(DemoSettings(self.out, self.episodes, self.steps, self.rollouts, self.workers, self.base))
 

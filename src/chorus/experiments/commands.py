@@ -9,6 +9,9 @@ import tyro
 
 from chorus.console import console
 from chorus.errors import ChorusError
+from chorus.experiments.methods import Budget
+
+_BUDGET = Budget()  # one set of defaults for the command and the harness
 
 
 @dataclass(frozen=True)
@@ -19,8 +22,8 @@ class ExperimentCommand:
     name: tyro.conf.Positional[str]  # q1 | q2 | q3 | q4 | table1 | all
     seeds: int = 1  # training seeds per (task, method)
     rollouts: int = 10  # per task (a third with distractors), or per side under perturbation
-    steps: int = 1200  # LoRA finetuning steps per policy
-    diffusion_steps: int = 1500  # diffusion-policy steps per robot (from scratch)
+    steps: int = _BUDGET.steps  # LoRA finetuning steps per policy
+    diffusion_steps: int = _BUDGET.diffusion_steps  # diffusion-policy steps per robot (from scratch)
     demos: int | None = None  # demonstrations per task (default: 60; the three-robot task 34, as the paper)
     reports: Path = Path("reports")
     work: Path = Path("outputs/experiments")  # demonstrations and models (large, not committed)
@@ -30,7 +33,6 @@ class ExperimentCommand:
 
     def run(self) -> None:
         from chorus.experiments.harness import ALL, HarnessSettings, get_experiment, run_experiment
-        from chorus.experiments.methods import Budget
 
         names = list(ALL) if self.name == "all" else [self.name]
         for n in names:
