@@ -119,6 +119,32 @@ def test_executor_holds_on_stall_and_refuses_bad_chunks() -> None:
     assert cmds2 == [7.0] * 10 and ex2.stats.requests == 1
 
 
+def test_executor_blend_cross_fades_chunk_boundaries() -> None:
+    # Every chunk computed at tick q plans the value 100·(number of chunks so far) for all of its ticks,
+    # so each new chunk disagrees with the old one's plan by 100.
+    n = {"chunks": 0}
+
+    def make(q: int) -> np.ndarray:
+        n["chunks"] += 1
+        return np.full((10, 2), 100.0 * n["chunks"], np.float32)
+
+    def run(blend: int) -> list[float]:
+        n["chunks"] = 0
+        ex = ChunkExecutor(FakeRequester(make, delay=1), hz=10, execute=5, low=[-1e4] * 2, high=[1e4] * 2,
+                           expected_latency_s=0.1, blend=blend)  # fmt: skip
+        return [float(c[0]) for c in [ex.tick({}) for _ in range(12)][1:]]
+
+    hard = run(0)
+    assert hard[:5] == [100.0] * 4 + [200.0]  # the second chunk takes over at once
+    soft = run(3)
+    i = soft.index(next(v for v in soft if v != 100.0))
+    # Over the 3 blend ticks the command moves 1/4, 2/4, 3/4 of the way, then follows the new chunk.
+    assert soft[i : i + 4] == [125.0, 150.0, 175.0, 200.0]
+    assert i == hard.index(200.0)  # blending changes values, not when chunks arrive
+    with pytest.raises(ValueError, match="blend"):
+        ChunkExecutor(FakeRequester(make, delay=1), hz=10, execute=5, low=[0], high=[1], blend=-1)
+
+
 def test_execution_chunks_scale_with_the_rate() -> None:
     assert (execution_chunk(30), execution_chunk(15), execution_chunk(10, 3.0)) == (40, 20, 30)
 

@@ -39,6 +39,7 @@ class Rollout:
     realtime: bool = False  # against the wall clock (latencies are then the real ones)
     distractors: bool = False  # evaluation clutter absent from the demonstrations
     execution_s: float | None = None  # seconds of each chunk executed; default: the task's (paper App. B)
+    blend_s: float = 0.0  # cross-fade each new chunk into the old one's plan over this many seconds
     server: str | None = None  # HOST:PORT of a running `chorus serve`; default: serve in this process
     api_key: str | None = None
     video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
@@ -57,6 +58,8 @@ class Rollout:
         get_task(self.task)  # a typo fails before anything loads
         if self.episodes < 1:
             raise ChorusError("--episodes must be at least 1")
+        if self.blend_s < 0:
+            raise ChorusError(f"--blend-s must be >= 0 seconds, got {self.blend_s}")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
         settings = EvalSettings(
             self.episodes,
@@ -66,6 +69,7 @@ class Rollout:
             self.distractors,
             self.execution_s,
             centralized=self.centralized,
+            blend_s=self.blend_s,
         )
         with contextlib.ExitStack() as stack:
             if self.server is None:

@@ -30,6 +30,7 @@ class EvalSettings:
     distractors: bool = False
     execution_s: float | None = None
     perturb: str | None = None
+    blend_s: float = 0.0  # cross-fade of chunk boundaries (ChunkExecutor's blend), seconds
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (perturbation protocol)
     centralized: bool = False  # one policy for the whole team, fed every robot's observation (a baseline)
 
@@ -97,6 +98,7 @@ def evaluate(
                 realtime=settings.realtime,
                 distractors=settings.distractors,
                 execution_s=settings.execution_s,
+                blend_s=settings.blend_s,
                 perturb=settings.perturb,
                 scripted=settings.scripted,
                 centralized=settings.centralized,

@@ -9,6 +9,10 @@ the execution chunk is spent, it keeps to the old chunk until ``deadline_s`` has
 request (or the chunk ends), then holds its last command; a chunk with non-finite values or the wrong
 shape is refused. Every command is clipped to the embodiment's limits.
 
+``blend`` > 0 cross-fades chunk boundaries (like ACT's temporal ensembling, over a fixed window): for the
+first ``blend`` ticks of a new chunk the command is ``w·new + (1 - w)·old`` with ``w`` rising linearly
+to 1, where ``old`` is what the previous chunk planned for that tick (while it still has one).
+
 Time is counted in control ticks, so the same executor runs against a wall clock (a robot) or a
 simulated one (rollouts), given a matching requester.
 """
@@ -96,11 +100,16 @@ class ChunkExecutor:
         expected_latency_s: float = 0.1,
         deadline_s: float = 1.0,
         initial: np.ndarray | None = None,
+        blend: int = 0,
     ) -> None:
         self.requester: Requester = requester if hasattr(requester, "poll") else ThreadRequester(requester)  # type: ignore[arg-type]
         self.hz, self.execute = float(hz), int(execute)
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
         self.deadline_ticks = max(1, math.ceil(deadline_s * self.hz))
+        if blend < 0:
+            raise ValueError(f"blend must be >= 0 ticks, got {blend}")
+        self.blend = int(blend)
+        self._prev: tuple[np.ndarray, int] | None = None  # the replaced chunk and its start tick
         self._latency = expected_latency_s * self.hz  # ticks, tracked as a moving average
         self.chunk: np.ndarray | None = None
         self.start = 0  # tick whose observation the current chunk answers
@@ -129,9 +138,21 @@ class ChunkExecutor:
         if lat >= len(chunk):
             self.stats.refused += 1  # it arrived after all of its actions were due
             return
+        self._prev = (self.chunk, self.start) if self.chunk is not None else None
         self.chunk, self.start, self.arrived = self.clip(chunk), q, self.k
         self.stats.chunks += 1
         self.stats.dropped += lat
+
+    def _blended(self, idx: int, ran: int) -> np.ndarray:
+        new = self.chunk[idx]
+        if self._prev is None or ran >= self.blend:
+            return new
+        old_chunk, old_start = self._prev
+        j = self.k - old_start
+        if j >= len(old_chunk):
+            return new
+        w = (ran + 1) / (self.blend + 1)
+        return (w * new + (1.0 - w) * old_chunk[j]).astype(np.float32)
 
     def tick(self, obs: dict[str, Any] | Callable[[], dict[str, Any]]) -> np.ndarray | None:
         """The command for this control tick (None only before any chunk arrived and without ``initial``).
@@ -151,7 +172,7 @@ class ChunkExecutor:
         late = self.asked_at is not None and k - self.asked_at > self.deadline_ticks
         usable = self.chunk is not None and idx is not None and idx < len(self.chunk)
         if usable and (ran < self.execute or not late):
-            self.last = self.chunk[idx]
+            self.last = self._blended(idx, ran)
         else:
             self.stats.held += 1 if self.chunk is not None or self.last is not None else 0
         self.k += 1
