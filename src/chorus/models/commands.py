@@ -125,14 +125,11 @@ class ModelRepatch:
 
     def run(self) -> None:
         from chorus.models.surgery import repatch_vision
-        from chorus.models.weights import load_pretrained, save_pretrained
-        from chorus.training.checkpoints import is_checkpoint, load_policy_model
+        from chorus.models.weights import save_pretrained
+        from chorus.training.checkpoints import load_weights
 
         require_new_dir(self.out)
-        if is_checkpoint(self.src):
-            model, _ = load_policy_model(self.src)
-        else:
-            model, _ = load_pretrained(self.src)
+        model, _ = load_weights(self.src)
         before = model.config.vision
         new = repatch_vision(model, self.patch_size)
         save_pretrained(new, self.out)

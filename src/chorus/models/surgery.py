@@ -31,9 +31,15 @@ def repatch_vision(model: Pi05Model, patch_size: int) -> Pi05Model:
     that divides the image side); weights carried over as described above."""
     old = model.config.vision
     if patch_size <= 0 or patch_size % old.patch_size:
-        raise ChorusError(f"patch size {patch_size} is not a multiple of the current {old.patch_size}")
+        raise ChorusError(
+            f"patch size {patch_size} is not a multiple of the current {old.patch_size}: choose a multiple of "
+            f"{old.patch_size} that divides the image side {old.image_size}"
+        )
     if old.image_size % patch_size:
-        raise ChorusError(f"patch size {patch_size} does not divide the image side {old.image_size}")
+        raise ChorusError(
+            f"patch size {patch_size} does not divide the image side {old.image_size}: choose a multiple of "
+            f"{old.patch_size} that does"
+        )
     k = patch_size // old.patch_size
     names = dict(model.config.names)
     if "vision" in names:

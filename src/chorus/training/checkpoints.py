@@ -458,3 +458,14 @@ def load_policy_model(path: str | Path, *, device: str = "cpu", use_ema: bool = 
     if cfg.finetune == "lora":
         model = merge(model)
     return model.eval(), ckpt
+
+
+def load_weights(path: str | Path, *, device: str = "cpu") -> tuple[nn.Module, Path]:
+    """A ``chorus train`` checkpoint's trained model (as ``load_policy_model``) or a weights directory in
+    any layout (as ``load_pretrained``) -> (Pi05Model in eval mode, the directory its files came from)."""
+    from chorus.models.weights import load_pretrained
+
+    if is_checkpoint(path):
+        return load_policy_model(path, device=device)
+    model, _ = load_pretrained(path, device=device)
+    return model.eval(), Path(path)

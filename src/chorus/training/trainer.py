@@ -65,8 +65,6 @@ def _same_architecture(a: Pi05Config, b: Pi05Config) -> bool:
 
 def build_base(config: TrainConfig, device: torch.device) -> tuple[Pi05Model, Path | None]:
     """The model training starts from -> (plain Pi05Model, directory holding its tokenizer file or None)."""
-    from chorus.models.weights import load_pretrained
-
     wanted = get_model_config(config.model)
     if config.init is None:
         torch.manual_seed(config.seed)
@@ -75,13 +73,8 @@ def build_base(config: TrainConfig, device: torch.device) -> tuple[Pi05Model, Pa
     if not init.exists():
         hint = " (train it with `chorus train pretrain_tiny --exp-name base`)" if "tiny" in config.model else ""
         raise ChorusError(f"{init}: the initial weights (--init) do not exist{hint}")
-    if ck.is_checkpoint(init):
-        model, ckpt = ck.load_policy_model(init, device=str(device))
-        model.train()
-        src: Path = ckpt
-    else:
-        model, _ = load_pretrained(init, device=str(device))
-        src = init
+    model, src = ck.load_weights(init, device=str(device))
+    model.train()
     if not _same_architecture(model.config, wanted):
         raise ChorusError(
             f"{init}: holds a different model than '{config.model}' (set --model to the config it was trained with)"

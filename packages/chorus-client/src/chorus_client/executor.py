@@ -138,7 +138,7 @@ class ChunkExecutor:
         if lat >= len(chunk):
             self.stats.refused += 1  # it arrived after all of its actions were due
             return
-        self._prev = (self.chunk, self.start) if self.chunk is not None else None
+        self._prev = (self.chunk, self.start) if self.blend and self.chunk is not None else None
         self.chunk, self.start, self.arrived = self.clip(chunk), q, self.k
         self.stats.chunks += 1
         self.stats.dropped += lat
