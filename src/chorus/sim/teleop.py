@@ -125,6 +125,7 @@ class Operator:
 CARRY_PHASES = (
     "wait",
     "approach",
+    "align",
     "descend",
     "close",
     "lift",
@@ -138,15 +139,33 @@ CARRY_PHASES = (
 )
 
 
-def grasp_from_above(op: Operator, t: float, target: np.ndarray, approach_z: float) -> bool:
-    """wait (the style's delay) -> approach above ``target`` (up and over) -> descend -> close the gripper.
-    Returns whether it changed the phase this tick (scripts make one transition per tick)."""
+def grasp_from_above(
+    op: Operator, t: float, target: np.ndarray, approach_z: float, *, open_to: float = 0.5, rough: float = 0.0
+) -> bool:
+    """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> descend -> close the
+    gripper. Returns whether it changed the phase this tick (scripts make one transition per tick).
+
+    ``open_to``: the gripper command while approaching (0 = fully open). ``rough`` > 0: the approach heads
+    for a first estimate of the target, off by up to ``rough`` m sideways (normal, std rough / 2, clipped),
+    as a person's first reach is; the "align" phase then moves sideways until the hand is right above the
+    target, which is what the hand camera shows. Demonstrations made this way contain the correction a
+    policy needs when its own reach is off."""
     if op.phase == "wait" and t >= op.style.delay:
-        op.grip = 0.5
-        above = target + off(0, 0, approach_z)
+        op.grip = open_to
+        miss = np.zeros(3)
+        if rough > 0:
+            miss[:2] = np.clip(op.rng.normal(0.0, rough / 2, 2), -rough, rough)
+        above = target + off(0, 0, approach_z) + miss
         op.aim(above, via_height=above[2])
         op.set_phase("approach", t)
     elif op.phase == "approach" and op.at_goal():
+        if rough > 0:
+            op.aim(target + off(0, 0, approach_z))
+            op.set_phase("align", t)
+        else:
+            op.aim(target + off(0, 0, 0.002))
+            op.set_phase("descend", t)
+    elif op.phase == "align" and op.at_goal(0.004):
         op.aim(target + off(0, 0, 0.002))
         op.set_phase("descend", t)
     elif op.phase == "descend" and op.at_goal(0.006):

@@ -32,19 +32,20 @@ def basket_xml(
     handles: tuple[str, str] = ("handle_neg", "handle_pos"),
     handle_out: float = 0.06,
     handle_z: float = 0.08,
+    handle_half_length: float = 0.05,
     bottom_mass: float = 0.25,
 ) -> str:
     """A free basket body: bottom, four walls (half extents ``half``: x, y, wall half height) and a handle
-    bar beyond each y wall (geoms named ``handles`` = (-y side, +y side)), each on two struts."""
+    bar beyond each y wall (geoms named ``handles`` = (-y side, +y side)), each on two struts at its ends."""
     hx, hy, hz = half
     wall = 0.006
     parts = ""
     for name, sgn in zip(handles, (-1, 1), strict=True):
         strut_y = sgn * (hy + handle_out / 2)
         parts += f"""
-  <geom name="{name}" type="box" size="0.05 0.011 0.011" pos="0 {sgn * (hy + handle_out)} {handle_z}"
+  <geom name="{name}" type="box" size="{handle_half_length} 0.011 0.011" pos="0 {sgn * (hy + handle_out)} {handle_z}"
         rgba="0.95 0.95 0.2 1" mass="0.05" friction="1.5 0.02 0.002" condim="4"/>"""
-        for sx in (0.045, -0.045):
+        for sx in (handle_half_length - 0.005, 0.005 - handle_half_length):
             parts += f"""
   <geom type="box" size="0.008 {handle_out / 2} 0.008" pos="{sx} {strut_y} {handle_z}" rgba="0.9 0.9 0.2 1"
         mass="0.01"/>"""
@@ -89,6 +90,9 @@ class Task(ABC):
     #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; the basket task runs 30 at 10 Hz).
     execution_s: float = 4.0 / 3.0
     perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
+    #: Raised whenever the scripted demonstrator changes what it records: cached demonstrations and the
+    #: models and results made from them are keyed by it (the experiment harness).
+    revision: int = 1
     #: The video's third-person camera: (position, target), world frame, m.
     overview: tuple[tuple[float, float, float], tuple[float, float, float]] = (OVERVIEW_POS, OVERVIEW_TARGET)
 

@@ -17,7 +17,10 @@ from chorus.sim.teleop import CARRY_PHASES, Operator, grasp_from_above, off, put
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
-HANDLE_OUT = 0.06  # handle bar centre beyond the wall, m
+#: Handle bar centre beyond the wall and half length, m: room for a gripper opened wide around the bar
+#: (it grips like a laundry basket's handle; revision 3, see _BasketScript).
+HANDLE_OUT = 0.085
+HANDLE_HALF_LENGTH = 0.08
 HANDLE_Z = 0.08  # handle bar centre above the basket bottom, m
 MAT_HALF = (0.17, 0.14)
 MAT_DX = 0.22  # the mat sits this far along +x from the basket's start
@@ -29,6 +32,7 @@ class BasketLift(Task):
     task_text = "lift the basket together and place it on the mat"
     horizon_s = 22.0
     execution_s = 3.0  # 30 actions at 10 Hz, both robots
+    revision = 3  # 2: rough first reach, then align above the handle; 3: wider handles, gripper wide open
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -50,11 +54,18 @@ class BasketLift(Task):
                 clutter += f"""
 <body name="cloth{i}" pos="{bx + dx} {by + dy} {TABLE_Z + 0.03}"><freejoint/>
   <geom type="box" size="0.045 0.035 0.008" rgba="{rgba}" mass="0.02" euler="0 0 {0.5 * i}"/></body>"""
+        basket = basket_xml(
+            (bx, by, TABLE_Z + 0.01),
+            BASKET_HALF,
+            handle_out=HANDLE_OUT,
+            handle_z=HANDLE_Z,
+            handle_half_length=HANDLE_HALF_LENGTH,
+        )
         return f"""
 {table_xml()}
 <geom name="mat" type="box" size="{MAT_HALF[0]} {MAT_HALF[1]} 0.002" pos="{self.mat[0]} {self.mat[1]} {TABLE_Z + 0.002}"
       rgba="0.2 0.35 0.75 1" contype="1" conaffinity="1"/>
-{basket_xml((bx, by, TABLE_Z + 0.01), BASKET_HALF, handle_out=HANDLE_OUT, handle_z=HANDLE_Z)}
+{basket}
 {clutter}"""
 
     # ------------------------------------------------------------------------------------------- state
@@ -113,11 +124,16 @@ class BasketLift(Task):
 
 
 class _BasketScript:
-    """approach above the handle -> descend -> close -> wait for the teammate's grasp -> lift -> carry over
-    the mat -> lower -> release -> retreat. While both hold the basket, each waits for the teammate at the
+    """approach roughly above the handle -> align -> descend -> close -> wait for the teammate's grasp -> lift
+    -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits for the teammate at the
     end of every joint move and both move at one carrying speed, as two people carrying a basket do."""
 
     LIFT = 0.12
+    #: A first reach off by up to 3 cm, then align above the handle, with the gripper wide open: with exact
+    #: reaches a policy never saw a correction, and its own reach, 1-3 cm off (the 64 px head camera
+    #: cannot place the basket finer), landed half-open fingers on the bar (docs/demo.md).
+    REACH_ERROR = 0.03
+    OPEN_TO = 0.0
     CARRY_SPEED = 0.12
     ORDER = CARRY_PHASES
 
@@ -134,7 +150,9 @@ class _BasketScript:
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        if grasp_from_above(op, t, task.handle_pos(w, op.robot), self.approach_z):
+        if grasp_from_above(
+            op, t, task.handle_pos(w, op.robot), self.approach_z, open_to=self.OPEN_TO, rough=self.REACH_ERROR
+        ):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
             op.style.speed = self.CARRY_SPEED

@@ -1,0 +1,67 @@
+"""The scripted operators' reach: a rough first reach, then aligning above the handle before descending."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.tasks.basket_lift import _BasketScript
+from chorus.sim.team import SimTeam, run_episode
+
+
+def _drive(seed: int, horizon_s: float) -> tuple[SimTeam, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]:
+    """A scripted basket_lift episode without cameras; per robot and tick: (phase, goal, handle position)."""
+    team = SimTeam(get_task("basket_lift", TaskConfig((16, 16))), seed=seed)
+    scripts = team.task.operators(team.world, team.rng)
+    trace: dict[str, list] = {r: [] for r in scripts}
+
+    def controller(robot: str):
+        def act(t: float, _obs: dict) -> np.ndarray:
+            a = scripts[robot].action(t)
+            op = scripts[robot].op
+            goal = None if op.goal is None else op.goal.copy()
+            trace[robot].append((op.phase, goal, team.task.handle_pos(team.world, robot)))
+            return a
+
+        act.privileged = True  # type: ignore[attr-defined]
+        return act
+
+    run_episode(team, {r: controller(r) for r in scripts}, horizon_s=horizon_s)
+    return team, trace
+
+
+def _first(trace: list, phase: str) -> int:
+    return next(i for i, (p, _, _) in enumerate(trace) if p == phase)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_first_reach_is_rough_then_the_hand_aligns_above_the_handle(seed: int) -> None:
+    team, trace = _drive(seed, horizon_s=8.0)
+    try:
+        misses = []
+        for tr in trace.values():
+            _, goal, handle = tr[_first(tr, "approach")]
+            miss = np.linalg.norm(goal[:2] - handle[:2])
+            assert miss <= _BasketScript.REACH_ERROR * np.sqrt(2) + 0.005  # clipped per axis (+ jitter)
+            misses.append(miss)
+            i = _first(tr, "descend")  # aligned first, and the descent starts right above the handle
+            assert _first(tr, "align") < i
+            assert np.linalg.norm(tr[i][1][:2] - tr[i][2][:2]) < 0.005
+        assert max(misses) > 0.005  # the first reach is off, so the demonstrations show a correction
+        assert team.task.outcome.get("arx_grasped") and team.task.outcome.get("kinova_grasped")
+    finally:
+        team.close()
+
+
+def test_exact_reach_goes_straight_to_the_descent(monkeypatch) -> None:
+    monkeypatch.setattr(_BasketScript, "REACH_ERROR", 0.0)
+    team, trace = _drive(0, horizon_s=6.0)
+    try:
+        for tr in trace.values():
+            phases = [p for p, _, _ in tr]
+            assert "align" not in phases and "descend" in phases
+            _, goal, handle = tr[_first(tr, "approach")]
+            assert np.linalg.norm(goal[:2] - handle[:2]) < 0.008  # jitter only (<= 2 mm per axis, 3 sigma)
+    finally:
+        team.close()
