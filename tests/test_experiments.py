@@ -87,3 +87,16 @@ def test_task_and_method_filters_are_checked(tmp_path: Path) -> None:
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", tasks=("three_robot_transport",))
     with pytest.raises(ChorusError, match="q1 has no task"):
         run_experiment("q1", s)
+
+
+def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_path: Path, monkeypatch) -> None:
+    from chorus.experiments.harness import demos_tag
+    from chorus.sim.tasks.handover import Handover
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    before = cell_path(s, "handover", "chorus", 0, "standard")
+    assert demos_tag(s, "handover") == "demos2"  # revision 1: the tags cells were first cached under
+    monkeypatch.setattr(Handover, "revision", 3)
+    after = cell_path(s, "handover", "chorus", 0, "standard")
+    assert before != after and "steps1200-demos2-rev3" in after.as_posix()
+    assert demos_tag(s, "basket_lift") == "demos2-rev3"  # its demonstrator changed twice

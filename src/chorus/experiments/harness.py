@@ -6,7 +6,7 @@ rollouts, and cache each cell's result as JSON as soon as it exists. An interrup
 the same command, skips what is cached; later sessions continue it. Models live under
 ``<work>/models/<task>/<method>/<budget>/seed<k>/`` (large, not committed); results under
 ``<reports>/cache/<task>/<method>/<budget>/seed<k>/<protocol>.json`` (small, committed with the reports),
-where ``<budget>`` = ``steps<N>-demos<M>``.
+where ``<budget>`` = ``steps<N>-demos<M>`` (``-rev<R>`` appended once the task's demonstrator changed).
 """
 
 from __future__ import annotations
@@ -122,9 +122,18 @@ class HarnessSettings:
 
 
 # ------------------------------------------------------------------------------------------------ cache
+def demos_tag(s: HarnessSettings, task: str) -> str:
+    """``demos<M>``, with ``-rev<R>`` for a task whose scripted demonstrator is at revision R > 1."""
+    from chorus.sim.tasks import get_task
+
+    rev = get_task(task).revision
+    return f"demos{s.demos or DEMOS[task]}" + (f"-rev{rev}" if rev > 1 else "")
+
+
 def budget_tag(s: HarnessSettings, task: str, method: str) -> str:
-    """Cells and models are cached per budget: a run with more steps or demonstrations never reuses them."""
-    return f"steps{get_method(method).steps(s.budget)}-demos{s.demos or DEMOS[task]}"
+    """Cells and models are cached per budget: a run with more steps, other demonstrations or a changed
+    demonstrator never reuses them."""
+    return f"steps{get_method(method).steps(s.budget)}-{demos_tag(s, task)}"
 
 
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
@@ -150,7 +159,7 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
     from chorus.data.stats import NORM_STATS_NAME
     from chorus.sim.collect import collect_with_stats
 
-    root = s.work / "data" / f"{task}-demos{s.demos or DEMOS[task]}"
+    root = s.work / "data" / f"{task}-{demos_tag(s, task)}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again
