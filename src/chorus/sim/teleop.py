@@ -158,14 +158,10 @@ def grasp_from_above(
         above = target + off(0, 0, approach_z) + miss
         op.aim(above, via_height=above[2])
         op.set_phase("approach", t)
-    elif op.phase == "approach" and op.at_goal():
-        if rough > 0:
-            op.aim(target + off(0, 0, approach_z))
-            op.set_phase("align", t)
-        else:
-            op.aim(target + off(0, 0, 0.002))
-            op.set_phase("descend", t)
-    elif op.phase == "align" and op.at_goal(0.004):
+    elif op.phase == "approach" and op.at_goal() and rough > 0:
+        op.aim(target + off(0, 0, approach_z))
+        op.set_phase("align", t)
+    elif (op.phase == "approach" and op.at_goal()) or (op.phase == "align" and op.at_goal(0.004)):
         op.aim(target + off(0, 0, 0.002))
         op.set_phase("descend", t)
     elif op.phase == "descend" and op.at_goal(0.006):

@@ -125,8 +125,9 @@ class BasketLift(Task):
 
 class _BasketScript:
     """approach roughly above the handle -> align -> descend -> close -> wait for the teammate's grasp -> lift
-    -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits for the teammate at the
-    end of every joint move and both move at one carrying speed, as two people carrying a basket do."""
+    -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits for the
+    teammate at the end of every joint move and both move at one carrying speed, as two people carrying a
+    basket do."""
 
     LIFT = 0.12
     #: A first reach off by up to 3 cm, then align above the handle, with the gripper wide open: with exact
