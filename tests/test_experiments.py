@@ -99,4 +99,4 @@ def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_pa
     monkeypatch.setattr(Handover, "revision", 3)
     after = cell_path(s, "handover", "chorus", 0, "standard")
     assert before != after and "steps1200-demos2-rev3" in after.as_posix()
-    assert demos_tag(s, "basket_lift") == "demos2-rev3"  # its demonstrator changed twice
+    assert demos_tag(s, "basket_lift") == "demos2-rev4"  # its demonstrator changed three times

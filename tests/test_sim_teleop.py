@@ -65,3 +65,32 @@ def test_exact_reach_goes_straight_to_the_descent(monkeypatch) -> None:
             assert np.linalg.norm(goal[:2] - handle[:2]) < 0.008  # jitter only (<= 2 mm per axis, 3 sigma)
     finally:
         team.close()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_hand_rests_at_the_bottom_before_closing(seed: int) -> None:
+    team, trace = _drive(seed, horizon_s=9.0)
+    try:
+        hz = 10.0  # both basket_lift robots
+        for tr in trace.values():
+            phases = [p for p, _, _ in tr]
+            s, c = _first(tr, "settle"), _first(tr, "close")
+            assert phases[s - 1] == "descend" and set(phases[s:c]) == {"settle"}
+            assert abs((c - s) / hz - _BasketScript.DWELL) <= 1.0 / hz + 1e-9
+            goals = np.stack([g for _, g, _ in tr[s:c]])
+            assert np.ptp(goals, axis=0).max() < 1e-9  # resting: the goal does not move while settling
+        assert team.task.outcome.get("arx_grasped") and team.task.outcome.get("kinova_grasped")
+    finally:
+        team.close()
+
+
+def test_no_dwell_closes_right_after_the_descent(monkeypatch) -> None:
+    monkeypatch.setattr(_BasketScript, "DWELL", 0.0)
+    team, trace = _drive(0, horizon_s=8.0)
+    try:
+        for tr in trace.values():
+            phases = [p for p, _, _ in tr]
+            assert "settle" not in phases
+            assert phases[_first(tr, "close") - 1] == "descend"
+    finally:
+        team.close()

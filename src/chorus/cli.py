@@ -290,11 +290,22 @@ class Demo:
     rollouts: int = _DEMO.rollouts  # decentralized evaluation episodes (unseen seeds)
     workers: int = _DEMO.workers  # simulation processes while collecting
     base: Path = _DEMO.base  # the pretrained tiny backbone (pretrained first if missing)
+    execution_s: float | None = _DEMO.execution_s  # seconds of each chunk executed; default: the task's
 
     def run(self) -> None:
         from chorus.demo import run_demo
 
-        run_demo(DemoSettings(self.out, self.episodes, self.steps, self.rollouts, self.workers, self.base))
+        run_demo(
+            DemoSettings(
+                self.out,
+                self.episodes,
+                self.steps,
+                self.rollouts,
+                self.workers,
+                self.base,
+                execution_s=self.execution_s,
+            )
+        )
 
 
 Command = (

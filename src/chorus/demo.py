@@ -32,13 +32,14 @@ class DemoSettings:
     out: Path = Path("outputs/demo")
     episodes: int = 100  # scripted demonstrations
     steps: int = 1200  # LoRA finetuning steps
-    rollouts: int = 10  # evaluation episodes
+    rollouts: int = 30  # evaluation episodes (30: a 95% interval of about +-0.12 on the mean score)
     workers: int = 2  # simulation processes while collecting
     base: Path = Path("assets/pi05_tiny_base")
     task: str = "basket_lift"
     seed: int = 0  # demonstrations use seeds seed.., evaluation eval_seed..
     eval_seed: int = 1000
     pretrain_episodes_per_task: int = 40  # only when the base has to be pretrained
+    execution_s: float | None = None  # seconds of each chunk executed; default: the task's
 
 
 def _prepare(out: Path) -> None:
@@ -111,6 +112,8 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
     for name in ("episodes", "steps", "rollouts", "workers"):
         if getattr(settings, name) < 1:
             raise ChorusError(f"--{name} must be at least 1")
+    if settings.execution_s is not None and settings.execution_s <= 0:
+        raise ChorusError(f"--execution-s must be > 0 seconds, got {settings.execution_s}")
     out = settings.out
     _prepare(out)
     timings: dict[str, float] = {}
@@ -135,7 +138,7 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
         reports = evaluate(
             settings.task,
             connect,
-            EvalSettings(episodes=settings.rollouts, seed=settings.eval_seed),
+            EvalSettings(episodes=settings.rollouts, seed=settings.eval_seed, execution_s=settings.execution_s),
             video=out / "rollout.mp4",
             on_episode=lambda _: bar.advance(job),
         )
@@ -169,6 +172,12 @@ def _jsonable(settings: DemoSettings) -> dict[str, Any]:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(settings).items()}
 
 
+def _execution_s(s: DemoSettings) -> float:
+    from chorus.sim.tasks import get_task
+
+    return s.execution_s if s.execution_s is not None else get_task(s.task).execution_s
+
+
 def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) -> None:
     lines = [
         f"# CHORUS demo: {s.task}",
@@ -186,8 +195,12 @@ def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) 
         f"(seeds {s.seed}..)",
         f"- finetuning: LoRA on `{s.base}`, {s.steps} steps, final training loss {summary['final_loss']:.4f}; "
         "validation loss per robot " + ", ".join(f"{k} {v:.4f}" for k, v in summary["val"].items()),
+        f"- execution: the first {_execution_s(s):g} s of every chunk, then the next chunk "
+        + ("(the task's default)" if s.execution_s is None else "(`--execution-s`)"),
         "- command: `make demo` (`chorus demo "
-        f"--episodes {s.episodes} --steps {s.steps} --rollouts {s.rollouts} --workers {s.workers}`)",
+        f"--episodes {s.episodes} --steps {s.steps} --rollouts {s.rollouts} --workers {s.workers}"
+        + ("" if s.execution_s is None else f" --execution-s {s.execution_s:g}")
+        + "`)",
         "",
         "| seed | score | outcome |",
         "|---|---|---|",

@@ -60,6 +60,8 @@ class Rollout:
             raise ChorusError("--episodes must be at least 1")
         if self.blend_s < 0:
             raise ChorusError(f"--blend-s must be >= 0 seconds, got {self.blend_s}")
+        if self.execution_s is not None and self.execution_s <= 0:
+            raise ChorusError(f"--execution-s must be > 0 seconds, got {self.execution_s}")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
         settings = EvalSettings(
             self.episodes,

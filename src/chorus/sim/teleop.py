@@ -127,6 +127,7 @@ CARRY_PHASES = (
     "approach",
     "align",
     "descend",
+    "settle",
     "close",
     "lift",
     "lifted",
@@ -140,16 +141,26 @@ CARRY_PHASES = (
 
 
 def grasp_from_above(
-    op: Operator, t: float, target: np.ndarray, approach_z: float, *, open_to: float = 0.5, rough: float = 0.0
+    op: Operator,
+    t: float,
+    target: np.ndarray,
+    approach_z: float,
+    *,
+    open_to: float = 0.5,
+    rough: float = 0.0,
+    dwell: float = 0.0,
 ) -> bool:
-    """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> descend -> close the
-    gripper. Returns whether it changed the phase this tick (scripts make one transition per tick).
+    """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> descend -> [settle]
+    -> close the gripper. Returns whether it changed the phase this tick (scripts make one transition per
+    tick).
 
     ``open_to``: the gripper command while approaching (0 = fully open). ``rough`` > 0: the approach heads
     for a first estimate of the target, off by up to ``rough`` m sideways (normal, std rough / 2, clipped),
     as a person's first reach is; the "align" phase then moves sideways until the hand is right above the
     target, which is what the hand camera shows. Demonstrations made this way contain the correction a
-    policy needs when its own reach is off."""
+    policy needs when its own reach is off. ``dwell`` > 0: the hand rests at the bottom ("settle") this
+    many seconds before closing, so a close that a policy places a few ticks early still happens around
+    the target rather than above it."""
     if op.phase == "wait" and t >= op.style.delay:
         op.grip = open_to
         miss = np.zeros(3)
@@ -164,7 +175,9 @@ def grasp_from_above(
     elif (op.phase == "approach" and op.at_goal()) or (op.phase == "align" and op.at_goal(0.004)):
         op.aim(target + off(0, 0, 0.002))
         op.set_phase("descend", t)
-    elif op.phase == "descend" and op.at_goal(0.006):
+    elif op.phase == "descend" and op.at_goal(0.006) and dwell > 0:
+        op.set_phase("settle", t)
+    elif (op.phase == "descend" and op.at_goal(0.006)) or (op.phase == "settle" and op.elapsed(t) >= dwell):
         op.grip = 1.0
         op.set_phase("close", t)
     else:

@@ -31,8 +31,12 @@ class BasketLift(Task):
     name = "basket_lift"
     task_text = "lift the basket together and place it on the mat"
     horizon_s = 22.0
-    execution_s = 3.0  # 30 actions at 10 Hz, both robots
-    revision = 3  # 2: rough first reach, then align above the handle; 3: wider handles, gripper wide open
+    #: The whole 50-action chunk at 10 Hz (the paper's App. B executes 30): here a chunk planned mid-descent
+    #: closes early, and revision 4 scores ~0.8 executing 5 s against ~0.6 at 3 s (docs/demo.md).
+    execution_s = 5.0
+    #: 2: rough first reach, then align above the handle; 3: wider handles, gripper wide open; 4: the hand
+    #: rests at the bottom before closing
+    revision = 4
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -135,6 +139,9 @@ class _BasketScript:
     #: cannot place the basket finer), landed half-open fingers on the bar (docs/demo.md).
     REACH_ERROR = 0.03
     OPEN_TO = 0.0
+    #: Rest at the bottom before closing, s: a policy placed its close 3-4 ticks (0.3-0.4 s) before the
+    #: demonstrations' and closed 2.5-4.5 cm above the bar (docs/demo.md).
+    DWELL = 0.6
     CARRY_SPEED = 0.12
     ORDER = CARRY_PHASES
 
@@ -152,7 +159,13 @@ class _BasketScript:
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         if grasp_from_above(
-            op, t, task.handle_pos(w, op.robot), self.approach_z, open_to=self.OPEN_TO, rough=self.REACH_ERROR
+            op,
+            t,
+            task.handle_pos(w, op.robot),
+            self.approach_z,
+            open_to=self.OPEN_TO,
+            rough=self.REACH_ERROR,
+            dwell=self.DWELL,
         ):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
