@@ -6,7 +6,7 @@ hand and handle positions and gripper commands. Prints, per robot, how often it 
 hand was (relative to the handle, mm) on the tick it first closed; then the score, both robots' grasps
 and full successes — the numbers in docs/demo.md's last section:
 
-    python scripts/diagnose_grasps.py CHECKPOINT [--episodes 30] [--seed 3000] [--execution-s 3.0]
+    python scripts/diagnose_grasps.py CHECKPOINT [--episodes 30] [--seed 3000] [--execution-s 3]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def main() -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--seed", type=int, default=3000)
-    ap.add_argument("--execution-s", type=float, default=None, help="default: the task's (3 s)")
+    ap.add_argument("--execution-s", type=float, default=None, help="default: the task's (5 s)")
     a = ap.parse_args()
     scores, rows = [], {r: [] for r in ROBOTS}
     try:
