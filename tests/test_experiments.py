@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from chorus.cli import main
-from chorus.experiments.harness import HarnessSettings, cell_path, run_experiment
+from chorus.experiments.harness import HarnessSettings, cell_path, run_experiment, video_path
 from chorus.experiments.methods import Budget
 from chorus.experiments.table1 import measure
 
@@ -31,12 +31,16 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
     text = report.read_text()
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
     assert (report.parent / "q2.png").is_file()
-    assert any(p.name.startswith("handover_chorus_perturb_left") for p in (s.reports / "videos").iterdir())
+    video = video_path(s, "handover", "chorus", "perturb_left")
+    assert video.is_file() and "steps2-demos2" in video.name and f"../videos/{video.name})" in text
     # A rerun finds every cell cached: nothing is trained or evaluated again.
     stamp = {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")}
     capsys.readouterr()
+    stray = s.reports / "videos" / "handover_chorus_standard.mp4"  # another model's, e.g. an older budget
+    stray.write_bytes(b"")
     run_experiment("q2", s)
     assert "cached: handover / chorus / seed 0" in capsys.readouterr().out
+    assert stray.name not in report.read_text() and video.name in report.read_text()
     assert {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")} == stamp
     # Another budget is another cell: never answered from this one's cache.
     more = HarnessSettings(s.reports, s.work, seeds=1, rollouts=1, budget=Budget(steps=3), demos=2)

@@ -140,6 +140,12 @@ def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: s
     return s.reports / "cache" / task / method / budget_tag(s, task, method) / f"seed{seed}" / f"{protocol}.json"
 
 
+def video_path(s: HarnessSettings, task: str, method: str, protocol: str) -> Path:
+    """The first rollout's video of a cell, keyed like the cell (budget, demonstrations, revision), so a
+    report never links a video of another model."""
+    return s.reports / "videos" / f"{task}_{method}_{budget_tag(s, task, method)}_{protocol}.mp4"
+
+
 def read_cell(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> dict[str, Any] | None:
     p = cell_path(s, task, method, seed, protocol)
     return json.loads(p.read_text()) if p.is_file() else None
@@ -188,7 +194,7 @@ def evaluate_cell(
 ) -> dict[str, Any]:
     from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
 
-    video = s.reports / "videos" / f"{task}_{method}_{protocol.name}.mp4" if s.videos and seed == 0 else None
+    video = video_path(s, task, method, protocol.name) if s.videos and seed == 0 else None
     t0 = time.perf_counter()
     robots = {r: c for r, c in models["robots"].items() if r not in protocol.scripted}
     central = get_method(method).centralized
