@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -10,8 +13,12 @@ from chorus.sim.tasks.basket_lift import _BasketScript
 from chorus.sim.team import SimTeam, run_episode
 
 
-def _drive(seed: int, horizon_s: float) -> tuple[SimTeam, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]:
-    """A scripted basket_lift episode without cameras; per robot and tick: (phase, goal, handle position)."""
+@contextlib.contextmanager
+def _drive(
+    seed: int, horizon_s: float
+) -> Iterator[tuple[SimTeam, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]]:
+    """A scripted basket_lift episode without cameras; per robot and tick: (phase, goal, handle position).
+    The team is closed on exit."""
     team = SimTeam(get_task("basket_lift", TaskConfig((16, 16))), seed=seed)
     scripts = team.task.operators(team.world, team.rng)
     trace: dict[str, list] = {r: [] for r in scripts}
@@ -27,8 +34,11 @@ def _drive(seed: int, horizon_s: float) -> tuple[SimTeam, dict[str, list[tuple[s
         act.privileged = True  # type: ignore[attr-defined]
         return act
 
-    run_episode(team, {r: controller(r) for r in scripts}, horizon_s=horizon_s)
-    return team, trace
+    try:
+        run_episode(team, {r: controller(r) for r in scripts}, horizon_s=horizon_s)
+        yield team, trace
+    finally:
+        team.close()
 
 
 def _first(trace: list, phase: str) -> int:
@@ -37,8 +47,7 @@ def _first(trace: list, phase: str) -> int:
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_first_reach_is_rough_then_the_hand_aligns_above_the_handle(seed: int) -> None:
-    team, trace = _drive(seed, horizon_s=8.0)
-    try:
+    with _drive(seed, horizon_s=8.0) as (team, trace):
         misses = []
         for tr in trace.values():
             _, goal, handle = tr[_first(tr, "approach")]
@@ -50,27 +59,21 @@ def test_first_reach_is_rough_then_the_hand_aligns_above_the_handle(seed: int) -
             assert np.linalg.norm(tr[i][1][:2] - tr[i][2][:2]) < 0.005
         assert max(misses) > 0.005  # the first reach is off, so the demonstrations show a correction
         assert team.task.outcome.get("arx_grasped") and team.task.outcome.get("kinova_grasped")
-    finally:
-        team.close()
 
 
 def test_exact_reach_goes_straight_to_the_descent(monkeypatch) -> None:
     monkeypatch.setattr(_BasketScript, "REACH_ERROR", 0.0)
-    team, trace = _drive(0, horizon_s=6.0)
-    try:
+    with _drive(0, horizon_s=6.0) as (_, trace):
         for tr in trace.values():
             phases = [p for p, _, _ in tr]
             assert "align" not in phases and "descend" in phases
             _, goal, handle = tr[_first(tr, "approach")]
             assert np.linalg.norm(goal[:2] - handle[:2]) < 0.008  # jitter only (<= 2 mm per axis, 3 sigma)
-    finally:
-        team.close()
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_hand_rests_at_the_bottom_before_closing(seed: int) -> None:
-    team, trace = _drive(seed, horizon_s=9.0)
-    try:
+    with _drive(seed, horizon_s=9.0) as (team, trace):
         hz = 10.0  # both basket_lift robots
         for tr in trace.values():
             phases = [p for p, _, _ in tr]
@@ -80,17 +83,12 @@ def test_the_hand_rests_at_the_bottom_before_closing(seed: int) -> None:
             goals = np.stack([g for _, g, _ in tr[s:c]])
             assert np.ptp(goals, axis=0).max() < 1e-9  # resting: the goal does not move while settling
         assert team.task.outcome.get("arx_grasped") and team.task.outcome.get("kinova_grasped")
-    finally:
-        team.close()
 
 
 def test_no_dwell_closes_right_after_the_descent(monkeypatch) -> None:
     monkeypatch.setattr(_BasketScript, "DWELL", 0.0)
-    team, trace = _drive(0, horizon_s=8.0)
-    try:
+    with _drive(0, horizon_s=8.0) as (_, trace):
         for tr in trace.values():
             phases = [p for p, _, _ in tr]
             assert "settle" not in phases
             assert phases[_first(tr, "close") - 1] == "descend"
-    finally:
-        team.close()

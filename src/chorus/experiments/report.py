@@ -89,14 +89,15 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
     chart = _chart(exp, s, protocols, out)
     if chart is not None:
         lines += ["", f"![{exp.name}]({chart.name})"]
-    mine = [  # the videos the reported cells recorded (seed 0), not whatever lies in the folder
+    recorded = (  # the videos the reported cells recorded (seed 0), not whatever lies in the folder
         s.reports / "videos" / Path(c["video"]).name
         for task in exp.tasks
         for method in (m for m in exp.methods if exp.runs(task, m))
         for p in protocols
         for c in cells(exp, s, task, method, p)
-        if c["seed"] == 0 and c.get("video") and (s.reports / "videos" / Path(c["video"]).name).is_file()
-    ]
+        if c["seed"] == 0 and c.get("video")
+    )
+    mine = [v for v in recorded if v.is_file()]
     if mine:
         lines += ["", "Rollout videos (first rollout of each method; overview | each robot's own views):"]
         lines += [f"- [{v.stem}](../videos/{v.name})" for v in mine]

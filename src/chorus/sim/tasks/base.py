@@ -87,7 +87,7 @@ class Task(ABC):
     task_text: str = ""  # the language instruction shared by the team
     horizon_s: float = 20.0  # episode length in simulated seconds (slack for late teammates)
     #: Seconds of each action chunk a robot executes before the next one takes over (paper App. B: 4/3 s,
-    #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; the basket task runs 30 at 10 Hz).
+    #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; its basket task runs 30 at 10 Hz). Tasks may override it.
     execution_s: float = 4.0 / 3.0
     perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
     #: Raised whenever the scripted demonstrator changes what it records: cached demonstrations and the
