@@ -1,25 +1,30 @@
-"""The scripted operators' reach: a rough first reach, then aligning above the handle before descending."""
+"""The scripted operators' reach: a rough first reach, then aligning above the target before descending, and
+a rest at the bottom before closing."""
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
 
-from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.tasks import TaskConfig, get_task, handover, tape_measure
 from chorus.sim.tasks.basket_lift import _BasketScript
 from chorus.sim.team import SimTeam, run_episode
 
 
+def _handle(team: SimTeam, robot: str) -> np.ndarray:
+    return team.task.handle_pos(team.world, robot)
+
+
 @contextlib.contextmanager
 def _drive(
-    seed: int, horizon_s: float
+    seed: int, horizon_s: float, task: str = "basket_lift", target: Callable[[SimTeam, str], np.ndarray] = _handle
 ) -> Iterator[tuple[SimTeam, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]]:
-    """A scripted basket_lift episode without cameras; per robot and tick: (phase, goal, handle position).
-    The team is closed on exit."""
-    team = SimTeam(get_task("basket_lift", TaskConfig((16, 16))), seed=seed)
+    """A scripted episode without cameras; per robot and tick: (phase, goal, ``target``: basket_lift's handle
+    position by default). The team is closed on exit."""
+    team = SimTeam(get_task(task, TaskConfig((16, 16))), seed=seed)
     scripts = team.task.operators(team.world, team.rng)
     trace: dict[str, list] = {r: [] for r in scripts}
 
@@ -28,7 +33,7 @@ def _drive(
             a = scripts[robot].action(t)
             op = scripts[robot].op
             goal = None if op.goal is None else op.goal.copy()
-            trace[robot].append((op.phase, goal, team.task.handle_pos(team.world, robot)))
+            trace[robot].append((op.phase, goal, target(team, robot)))
             return a
 
         act.privileged = True  # type: ignore[attr-defined]
@@ -92,3 +97,26 @@ def test_no_dwell_closes_right_after_the_descent(monkeypatch) -> None:
             phases = [p for p, _, _ in tr]
             assert "settle" not in phases
             assert phases[_first(tr, "close") - 1] == "descend"
+
+
+def _yam_grasp(team: SimTeam, robot: str) -> np.ndarray:
+    if team.task.name == "tape_measure":
+        return team.task.case_pos(team.world) + np.array([0.0, 0.0, tape_measure.CASE_HALF[2] - 0.03])
+    return team.task.grasp_point(team.world, robot)
+
+
+@pytest.mark.parametrize(
+    ("task", "script", "held"),
+    [("tape_measure", tape_measure._YamScript, "yam_grasped"), ("handover", handover._YamScript, "yam_held")],
+)
+def test_the_yam_reaches_roughly_aligns_and_rests_before_closing(task: str, script: type, held: str) -> None:
+    with _drive(0, 8.0, task, _yam_grasp) as (team, trace):
+        tr = trace["yam"]
+        phases = [p for p, _, _ in tr]
+        a, d, s, c = (_first(tr, p) for p in ("align", "descend", "settle", "close"))
+        assert _first(tr, "approach") < a < d < s < c
+        _, goal, grasp = tr[_first(tr, "approach")]
+        assert np.linalg.norm(goal[:2] - grasp[:2]) <= script.REACH_ERROR * np.sqrt(2) + 0.005
+        assert np.linalg.norm(tr[d][1][:2] - tr[d][2][:2]) < 0.005  # the descent starts right above the grasp
+        assert set(phases[s:c]) == {"settle"} and abs((c - s) / 30.0 - script.DWELL) <= 1 / 30 + 1e-9
+        assert team.task.outcome.get(held)  # and the grasp holds

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.teleop import Operator, grasp_from_above, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
@@ -33,6 +33,11 @@ class Handover(Task):
     task_text = "hand the book over"
     horizon_s = 24.0
     perturbations = ("left", "right")  # the YAM shifts the presented book sideways (paper Q2, Fig. 5)
+    #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
+    #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
+    execution_s = 50 / 30
+    #: 2: the YAM reaches roughly, aligns above the book and rests before closing (see _YamScript).
+    revision = 2
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -126,11 +131,16 @@ class Handover(Task):
 
 
 class _YamScript:
-    """approach above the book -> descend -> close -> lift -> present at the handover point -> wait for
-    the Kinova's grasp -> open -> retreat."""
+    """approach roughly above the book -> align -> descend -> settle -> close -> lift -> present at the
+    handover point -> wait for the Kinova's grasp -> open -> retreat (revision 2: the rough reach, alignment
+    and rest of basket_lift's demonstrator, which a policy's own 1-3 cm reach needs to have seen corrected)."""
+
+    REACH_ERROR = 0.03
+    DWELL = 0.6
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
+        self.approach_z = float(op.rng.uniform(0.08, 0.14))
         self.shift: float | None = None
         self._held_since: float | None = None
 
@@ -151,17 +161,10 @@ class _YamScript:
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.0  # wide open: the book is 3.4 cm thick, the YAM opens to 7 cm
-            above = task.grasp_point(w, "yam") + off(0, 0, 0.08)
-            op.aim(above, via_height=above[2])
-            op.set_phase("approach", t)
-        elif op.phase == "approach" and op.at_goal():
-            op.aim(task.grasp_point(w, "yam"))
-            op.set_phase("descend", t)
-        elif op.phase == "descend" and (op.at_goal(0.005) or op.elapsed(t) > 3.0):
-            op.grip = 1.0
-            op.set_phase("close", t)
+        # Wide open: the book is 3.4 cm thick, the YAM opens to 7 cm.
+        grasp = task.grasp_point(w, "yam")
+        if grasp_from_above(op, t, grasp, self.approach_z, open_to=0.0, rough=self.REACH_ERROR, dwell=self.DWELL):
+            pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.aim(op.goal + off(0, 0, 0.1))
             op.set_phase("lift", t)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import Operator, off, random_style
+from chorus.sim.teleop import Operator, grasp_from_above, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
@@ -31,6 +31,11 @@ class TapeMeasure(Task):
     name = "tape_measure"
     task_text = "pull out the tape measure"
     horizon_s = 20.0
+    #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
+    #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
+    execution_s = 50 / 30
+    #: 2: the YAM reaches roughly, aligns above the case and rests before closing (see _YamScript).
+    revision = 2
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -113,26 +118,23 @@ class TapeMeasure(Task):
 
 
 class _YamScript:
-    """approach above the case -> descend -> close -> lift to the hold point -> hold until the Kinova is
-    done pulling."""
+    """approach roughly above the case -> align -> descend -> settle -> close -> lift to the hold point -> hold
+    until the Kinova is done pulling (revision 2: the rough reach, alignment and rest of basket_lift's
+    demonstrator, which a policy's own 1-3 cm reach needs to have seen corrected)."""
+
+    REACH_ERROR = 0.03
+    DWELL = 0.6
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
         self.peer: _KinovaScript | None = None
+        self.approach_z = float(op.rng.uniform(0.08, 0.14))
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         grasp = task.case_pos(w) + off(0, 0, CASE_HALF[2] - 0.03)
-        if op.phase == "wait" and t >= op.style.delay:
-            op.grip = 0.0
-            op.aim(grasp + off(0, 0, 0.08), via_height=grasp[2] + 0.08)
-            op.set_phase("approach", t)
-        elif op.phase == "approach" and op.at_goal():
-            op.aim(grasp)
-            op.set_phase("descend", t)
-        elif op.phase == "descend" and (op.at_goal(0.005) or op.elapsed(t) > 3.0):
-            op.grip = 1.0
-            op.set_phase("close", t)
+        if grasp_from_above(op, t, grasp, self.approach_z, open_to=0.0, rough=self.REACH_ERROR, dwell=self.DWELL):
+            pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.aim(op.goal + off(0, 0, 0.08))
             op.set_phase("lift", t)
