@@ -25,7 +25,7 @@ from chorus.training.config import OptimConfig, TrainConfig
 from chorus.training.data import Slice, StepBatchSampler
 from chorus.training.presets import get_preset, list_presets, register_preset
 from chorus.training.schedule import warmup_cosine
-from chorus.training.trainer import train
+from chorus.training.trainer import train, train_to_completion
 
 
 def run(capsys, *args) -> tuple[int, str, str]:
@@ -169,6 +169,24 @@ def test_resume_is_bit_exact(tmp_path: Path, finetune: str) -> None:
     assert not diff, diff[:3]
     assert trained_state(straight.run, 2).keys() == a.keys()
     assert not all(torch.equal(trained_state(straight.run, 2)[k], a[k]) for k in a)  # steps 3-4 did change them
+
+
+def test_train_to_completion_continues_a_stopped_run_and_skips_a_finished_one(tmp_path: Path) -> None:
+    kw = {"save_every": 2, "keep_checkpoints": 0}
+    straight = train(debug(tmp_path, "straight", num_steps=4, **kw), show_progress=False)
+    cfg = debug(tmp_path, "stopped", num_steps=4, **kw)
+    run = train_to_completion(cfg, show_progress=False)
+    shutil.rmtree(run / "checkpoints" / "4")  # stopped between the saves of steps 2 and 4
+    (run / "checkpoints" / "2" / "kept").touch()
+    assert train_to_completion(cfg, show_progress=False) == run
+    assert (run / "checkpoints" / "2" / "kept").is_file()  # continued from step 2, not started over
+    a, b = trained_state(straight.run, 4), trained_state(run, 4)
+    assert not [k for k in a if not torch.equal(a[k], b[k])]
+    (run / "checkpoints" / "4" / "kept").touch()
+    assert train_to_completion(cfg, show_progress=False) == run  # finished: nothing retrained
+    assert (run / "checkpoints" / "4" / "kept").is_file()
+    train_to_completion(cfg.replace(seed=cfg.seed + 1), show_progress=False)  # another configuration: anew
+    assert not (run / "checkpoints" / "2" / "kept").exists() and (run / "checkpoints" / "4").is_dir()
 
 
 def test_lora_finetune_from_a_pretrained_checkpoint_keeps_the_base_frozen(tmp_path: Path) -> None:

@@ -18,7 +18,6 @@ which ``chorus.runtime.evaluate.serve_checkpoints`` serves.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,11 +49,11 @@ class Method:
 def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
     from chorus.data.team import TeamDataset
     from chorus.training.presets import shortened_finetune
-    from chorus.training.trainer import train
+    from chorus.training.trainer import train_to_completion
 
     steps, base = budget.steps, budget.base
     cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=steps, init=base, seed=seed)
-    run = train(dataclasses.replace(cfg, overwrite=True)).run
+    run = train_to_completion(cfg)
     return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
 
 

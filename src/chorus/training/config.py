@@ -95,20 +95,26 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, obj: dict[str, Any]) -> TrainConfig:
-        d = {k: v for k, v in obj.items() if k != "format"}
+        d = _tuples({k: v for k, v in obj.items() if k != "format"})
         try:
-            d["lora"] = LoraSettings(**d.get("lora", {}))
-            data = dict(d.get("data", {}))
-            if data.get("image_hw") is not None:
-                data["image_hw"] = tuple(data["image_hw"])
-            d["data"] = DataConfig(**data)
-            d["optim"] = OptimConfig(**d.get("optim", {}))
+            d["lora"] = LoraSettings(**_tuples(d.get("lora", {})))
+            d["data"] = DataConfig(**_tuples(d.get("data", {})))
+            d["optim"] = OptimConfig(**_tuples(d.get("optim", {})))
             return cls(**d)
         except TypeError as e:
             raise ChorusError(f"malformed training config: {e}") from None
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+
+def _tuples(fields: dict[str, Any]) -> dict[str, Any]:
+    """JSON lists back to the tuples the configs declare, so a config read back equals the one written."""
+
+    def tup(v: Any) -> Any:
+        return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+    return {k: tup(v) for k, v in fields.items()}
 
 
 def micro_batch(config: TrainConfig, world_size: int) -> int:

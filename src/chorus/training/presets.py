@@ -191,7 +191,7 @@ def shortened_finetune(
         runs_dir=str(runs_dir),
         init=str(init),
         num_steps=steps,
-        save_every=steps,
+        save_every=max(1, steps // 4),  # a stopped run continues from its last quarter (train_to_completion)
         val_every=max(1, steps // 3),
         seed=seed,
         optim=dataclasses.replace(cfg.optim, warmup_steps=warmup, decay_steps=steps),

@@ -185,6 +185,24 @@ def train(config: TrainConfig, *, show_progress: bool = True) -> TrainResult:
         shutdown(info)
 
 
+def train_to_completion(config: TrainConfig, *, show_progress: bool = True) -> Path:
+    """Train ``config``'s run to its last step, continuing where an interrupted run of the same configuration
+    stopped (its newest checkpoint) and returning at once when that run already finished; a run directory
+    made by another configuration is replaced. -> the run directory. For callers that retrain on demand
+    (the experiment harness), so that a training stopped part-way costs only the steps since its last save."""
+    base = config.replace(overwrite=False, resume=False)
+    run = ck.run_dir(base)
+    found = ck.list_checkpoints(run)
+    if found:
+        saved, _ = ck.read_train_config(found[-1])
+        if saved.replace(overwrite=False, resume=False) == base:
+            if int(found[-1].name) >= base.num_steps:
+                return run
+            console.print(f"continuing {run} from step {found[-1].name} of {base.num_steps}")
+            return train(base.replace(resume=True), show_progress=show_progress).run
+    return train(base.replace(overwrite=True), show_progress=show_progress).run
+
+
 def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainResult:
     t_start = time.perf_counter()
     micro = micro_batch(cfg, info.world_size)

@@ -36,10 +36,10 @@ def train_centralized(
     seed: int = 0,
 ) -> Path:
     """One LoRA policy for the whole team (the same base and schedule as CHORUS); -> its run directory."""
-    from chorus.training.trainer import train
+    from chorus.training.trainer import train_to_completion
 
     central = centralized_data(data, rate)
     cfg = shortened_finetune(task, data=central, runs_dir=runs_dir, exp_name=f"centralized-{rate}", steps=steps,
                              init=init, seed=seed)  # fmt: skip
-    cfg = dataclasses.replace(cfg, overwrite=True, data=dataclasses.replace(cfg.data, robot_weights={}))  # one robot
-    return train(cfg).run
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, robot_weights={}))  # one robot
+    return train_to_completion(cfg)

@@ -5,12 +5,11 @@ holding its own policy (``chorus.runtime.evaluate.serve_checkpoints``)."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from chorus.data.team import TeamDataset
 from chorus.training.presets import TINY_BASE, shortened_finetune
-from chorus.training.trainer import train
+from chorus.training.trainer import train_to_completion
 
 
 def train_per_robot(
@@ -23,5 +22,5 @@ def train_per_robot(
         cfg = shortened_finetune(
             task, data=data, runs_dir=runs_dir, exp_name=robot, steps=steps, init=init, seed=seed, robots=(robot,)
         )
-        out[robot] = str(train(dataclasses.replace(cfg, overwrite=True)).run)
+        out[robot] = str(train_to_completion(cfg))  # a robot trained before an interruption is not retrained
     return out
