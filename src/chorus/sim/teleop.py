@@ -149,6 +149,7 @@ def grasp_from_above(
     open_to: float = 0.5,
     rough: float = 0.0,
     dwell: float = 0.0,
+    descend_speed: float | None = None,
 ) -> bool:
     """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> descend -> [settle]
     -> close the gripper. Returns whether it changed the phase this tick (scripts make one transition per
@@ -160,7 +161,9 @@ def grasp_from_above(
     target, which is what the hand camera shows. Demonstrations made this way contain the correction a
     policy needs when its own reach is off. ``dwell`` > 0: the hand rests at the bottom ("settle") this
     many seconds before closing, so a close that a policy places a few ticks early still happens around
-    the target rather than above it."""
+    the target rather than above it. ``descend_speed``: cap the style's speed (m/s) from the descent on, so
+    that a fast robot's action chunk from above the target ends around the bottom rather than after the
+    close."""
     if op.phase == "wait" and t >= op.style.delay:
         op.grip = open_to
         miss = np.zeros(3)
@@ -173,6 +176,8 @@ def grasp_from_above(
         op.aim(target + off(0, 0, approach_z))
         op.set_phase("align", t)
     elif (op.phase == "approach" and op.at_goal()) or (op.phase == "align" and op.at_goal(0.004)):
+        if descend_speed is not None:
+            op.style.speed = min(op.style.speed, descend_speed)
         op.aim(target + off(0, 0, 0.002))
         op.set_phase("descend", t)
     elif op.phase == "descend" and op.at_goal(0.006) and dwell > 0:

@@ -20,7 +20,7 @@ from chorus.sim.world import RobotPlacement, SimWorld
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
 TAB_HALF = (0.018, 0.008, 0.012)
 PULL_SUCCESS = 0.10  # m of blade out of the case
-HOLD_POINT = np.array([0.0, -0.09, TABLE_Z + 0.22])  # where the YAM holds the case (its end effector)
+HOLD_UP = 0.16  # the YAM lifts the case this far straight up and holds it there, m
 REACH_TOL = 0.08
 #: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
 DOWN_X = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
@@ -34,8 +34,9 @@ class TapeMeasure(Task):
     #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
-    #: 2: the YAM reaches roughly, aligns above the case and rests before closing (see _YamScript).
-    revision = 2
+    #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
+    #: holds the case straight above where it lay (see _YamScript).
+    revision = 3
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -118,12 +119,18 @@ class TapeMeasure(Task):
 
 
 class _YamScript:
-    """approach roughly above the case -> align -> descend -> settle -> close -> lift to the hold point -> hold
-    until the Kinova is done pulling (revision 2: the rough reach, alignment and rest of basket_lift's
-    demonstrator, which a policy's own 1-3 cm reach needs to have seen corrected)."""
+    """approach roughly above the case -> align -> descend slowly -> settle -> close -> lift straight up -> hold
+    until the Kinova is done pulling.
+
+    Revision 2: the rough reach, alignment and rest of basket_lift's demonstrator, which a policy's own 1-3 cm
+    reach needs to have seen corrected. Revision 3: a policy closed 14-18 cm above the case and went for the
+    fixed hold point (then 22 cm over the table centre, just above where the reach ends): the case is now
+    held straight above where it lay, and the descent is slow enough that a 50-action chunk (1.7 s at 30 Hz)
+    planned above the case ends near the bottom, so the close is planned from there."""
 
     REACH_ERROR = 0.03
     DWELL = 0.6
+    DESCEND_SPEED = 0.08
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
@@ -133,13 +140,21 @@ class _YamScript:
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         grasp = task.case_pos(w) + off(0, 0, CASE_HALF[2] - 0.03)
-        if grasp_from_above(op, t, grasp, self.approach_z, open_to=0.0, rough=self.REACH_ERROR, dwell=self.DWELL):
+        if grasp_from_above(
+            op,
+            t,
+            grasp,
+            self.approach_z,
+            open_to=0.0,
+            rough=self.REACH_ERROR,
+            dwell=self.DWELL,
+            descend_speed=self.DESCEND_SPEED,
+        ):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
-            op.aim(op.goal + off(0, 0, 0.08))
+            op.aim(op.goal + off(0, 0, HOLD_UP))
             op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
-            op.aim(HOLD_POINT)
             op.set_phase("hold", t)
         return op.action(t)
 
