@@ -110,7 +110,7 @@ def _yam_grasp(team: SimTeam, robot: str) -> np.ndarray:
     [("tape_measure", tape_measure._YamScript, "yam_grasped"), ("handover", handover._YamScript, "yam_held")],
 )
 def test_the_yam_reaches_roughly_aligns_and_rests_before_closing(task: str, script: type, held: str) -> None:
-    with _drive(0, 8.0, task, _yam_grasp) as (team, trace):
+    with _drive(0, 10.0, task, _yam_grasp) as (team, trace):
         tr = trace["yam"]
         phases = [p for p, _, _ in tr]
         a, d, s, c = (_first(tr, p) for p in ("align", "descend", "settle", "close"))
@@ -119,4 +119,6 @@ def test_the_yam_reaches_roughly_aligns_and_rests_before_closing(task: str, scri
         assert np.linalg.norm(goal[:2] - grasp[:2]) <= script.REACH_ERROR * np.sqrt(2) + 0.005
         assert np.linalg.norm(tr[d][1][:2] - tr[d][2][:2]) < 0.005  # the descent starts right above the grasp
         assert set(phases[s:c]) == {"settle"} and abs((c - s) / 30.0 - script.DWELL) <= 1 / 30 + 1e-9
+        drop = tr[d - 1][1][2] - tr[d][1][2]  # from the aligned goal above to the bottom
+        assert drop > 0.07 and (s - d) / 30.0 >= drop / script.DESCEND_SPEED - 1 / 30  # a slow descent
         assert team.task.outcome.get(held)  # and the grasp holds

@@ -18,7 +18,9 @@ from chorus.sim.teleop import Operator, grasp_from_above, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
-HANDOVER_POINT = np.array([0.0, -0.03, TABLE_Z + 0.25])  # where the YAM presents the book's top edge
+#: Where the YAM presents the book's top edge: 14 cm toward the Kinova from where the book stands (revision 3;
+#: at 8 cm it was about where a policy's reach ended, and the policy went there first).
+HANDOVER_POINT = np.array([0.0, 0.03, TABLE_Z + 0.25])
 PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left" = its own left, -x)
 PERTURB_SPEED = 0.05  # m/s along that set trajectory
 GRASP_DX = 0.04  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
@@ -36,8 +38,9 @@ class Handover(Task):
     #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
-    #: 2: the YAM reaches roughly, aligns above the book and rests before closing (see _YamScript).
-    revision = 2
+    #: 2: the YAM reaches roughly, aligns above the book and rests before closing; 3: it descends slowly and
+    #: presents the book farther from its reach (see _YamScript).
+    revision = 3
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -132,11 +135,16 @@ class Handover(Task):
 
 class _YamScript:
     """approach roughly above the book -> align -> descend -> settle -> close -> lift -> present at the
-    handover point -> wait for the Kinova's grasp -> open -> retreat (revision 2: the rough reach, alignment
-    and rest of basket_lift's demonstrator, which a policy's own 1-3 cm reach needs to have seen corrected)."""
+    handover point -> wait for the Kinova's grasp -> open -> retreat.
+
+    Revision 2: the rough reach, alignment and rest of basket_lift's demonstrator, which a policy's own 1-3 cm
+    reach needs to have seen corrected. Revision 3: a slow descent (a 1.7 s chunk planned above the book ends
+    near the bottom, so the close is planned from there) and a handover point away from the reach (as
+    tape_measure's revision 3)."""
 
     REACH_ERROR = 0.03
     DWELL = 0.6
+    DESCEND_SPEED = 0.08
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
@@ -163,7 +171,16 @@ class _YamScript:
         op, task, w = self.op, self.task, self.world
         # Wide open: the book is 3.4 cm thick, the YAM opens to 7 cm.
         grasp = task.grasp_point(w, "yam")
-        if grasp_from_above(op, t, grasp, self.approach_z, open_to=0.0, rough=self.REACH_ERROR, dwell=self.DWELL):
+        if grasp_from_above(
+            op,
+            t,
+            grasp,
+            self.approach_z,
+            open_to=0.0,
+            rough=self.REACH_ERROR,
+            dwell=self.DWELL,
+            descend_speed=self.DESCEND_SPEED,
+        ):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.aim(op.goal + off(0, 0, 0.1))
