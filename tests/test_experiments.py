@@ -98,9 +98,10 @@ def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_pa
     from chorus.sim.tasks.handover import Handover
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    assert demos_tag(s, "three_robot_transport") == "demos2"  # revision 1: the tags cells were first cached under
     before = cell_path(s, "handover", "chorus", 0, "standard")
-    assert demos_tag(s, "handover") == "demos2"  # revision 1: the tags cells were first cached under
-    monkeypatch.setattr(Handover, "revision", 3)
+    assert demos_tag(s, "handover") == "demos2-rev4"  # its demonstrator changed three times
+    monkeypatch.setattr(Handover, "revision", 7)
     after = cell_path(s, "handover", "chorus", 0, "standard")
-    assert before != after and "steps1200-demos2-rev3" in after.as_posix()
-    assert demos_tag(s, "basket_lift") == "demos2-rev4"  # its demonstrator changed three times
+    assert before != after and "steps1200-demos2-rev7" in after.as_posix()
+    assert demos_tag(s, "basket_lift") == "demos2-rev4"

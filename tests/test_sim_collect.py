@@ -29,12 +29,40 @@ def test_collect_writes_a_valid_team_at_each_robots_rate(tmp_path: Path, task: s
     validate_team(tmp_path / "team")
     from chorus.sim.tasks import get_task
 
-    horizon = get_task(task).horizon_s
-    for r in team.robots:
-        ep = r.dataset.episode(0)
-        assert ep.length == round(horizon * r.spec.control_hz)  # one frame per own control tick
-        assert r.spec.cameras[0].height == 32
-    assert team.manifest.task == get_task(task).task_text
+    spec = get_task(task)
+    seconds = {r.name: r.dataset.episode(0).length / r.spec.control_hz for r in team.robots}
+    assert max(seconds.values()) - min(seconds.values()) <= 1 / 15 + 1e-9  # one frame per own control tick
+    if spec.record_tail_s is None:
+        assert all(abs(s - spec.horizon_s) < 1e-6 for s in seconds.values())  # the whole horizon
+    else:
+        assert max(seconds.values()) < spec.horizon_s - 2.0  # stopped soon after success
+    assert all(r.spec.cameras[0].height == 32 for r in team.robots)
+    assert team.manifest.task == spec.task_text
+
+
+@pytest.mark.parametrize("tail", [0.5, 1.5])
+def test_recording_stops_its_tail_after_the_first_success(tail: float) -> None:
+    from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.team import SimTeam, run_episode, scripted_controllers
+
+    firsts: list[float] = []
+
+    def first_success(t: float, team: SimTeam) -> None:
+        if not firsts and team.score() >= 1.0:
+            firsts.append(t)
+
+    results = []
+    for stop in (None, tail):
+        team = SimTeam(get_task("tape_measure", TaskConfig((16, 16))), seed=2)
+        try:
+            results.append(
+                run_episode(team, scripted_controllers(team), on_tick=first_success, stop_after_success_s=stop)
+            )
+        finally:
+            team.close()
+    whole, cut = results
+    assert whole.sim_seconds == get_task("tape_measure").horizon_s and whole.score == cut.score == 1.0
+    assert tail <= cut.sim_seconds - firsts[0] <= tail + 1 / 30 + 1e-9
 
 
 def test_collect_refuses_a_used_directory(tmp_path: Path, capsys) -> None:

@@ -48,7 +48,13 @@ def simulate(task_name: str, seed: int, image_hw: tuple[int, int], distractors: 
     task = get_task(task_name, TaskConfig(image_hw, distractors))
     team = SimTeam(task, seed=seed)
     try:
-        return run_episode(team, scripted_controllers(team), record=True, check_visibility_every=VISIBILITY_EVERY)
+        return run_episode(
+            team,
+            scripted_controllers(team),
+            record=True,
+            check_visibility_every=VISIBILITY_EVERY,
+            stop_after_success_s=task.record_tail_s,
+        )
     finally:
         team.close()
 

@@ -164,13 +164,16 @@ def run_episode(
     check_visibility_every: int = 0,
     horizon_s: float | None = None,
     on_tick: Callable[[float, SimTeam], None] | None = None,
+    stop_after_success_s: float | None = None,
 ) -> EpisodeResult:
     """Lockstep rollout: at each robot's own ticks, observe -> controller(t, obs) -> act.
 
     ``check_visibility_every`` = k > 0 checks the collection rule (teammates and workspace in view) on
-    every k-th tick of each robot.
+    every k-th tick of each robot. ``stop_after_success_s``: end the episode this long after the task
+    first scores 1 (as an operator stops recording once the job is done) instead of at the horizon.
     """
     horizon = horizon_s or team.task.horizon_s
+    succeeded_at: float | None = None
     rates = {n: h.control_hz for n, h in team.handles.items()}
     recs = {n: Recording() for n in team.handles}
     vis_ok = dict.fromkeys(team.handles, 0)
@@ -196,6 +199,12 @@ def run_episode(
             counts[name] += 1
         if on_tick is not None:
             on_tick(t, team)
+        if stop_after_success_s is not None:
+            if succeeded_at is None and team.score() >= 1.0:
+                succeeded_at = t
+            if succeeded_at is not None and t >= succeeded_at + stop_after_success_s:
+                horizon = t
+                break
     team.advance_to(horizon)
     visibility = {n: (vis_ok[n] / vis_n[n] if vis_n[n] else float("nan")) for n in team.handles}
     return EpisodeResult(team.seed, team.score(), dict(team.task.outcome), recs, visibility, horizon)

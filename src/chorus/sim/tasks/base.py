@@ -90,6 +90,9 @@ class Task(ABC):
     #: i.e. 40 actions at 30 Hz and 20 at 15 Hz; its basket task runs 30 at 10 Hz). Tasks may override it.
     execution_s: float = 4.0 / 3.0
     perturbations: tuple[str, ...] = ()  # values of TaskConfig.perturb this task implements
+    #: Demonstrations stop this many seconds after the task succeeds, as an operator stops recording once the
+    #: job is done; None records the whole horizon. Rollouts always run the whole horizon.
+    record_tail_s: float | None = None
     #: Raised whenever the scripted demonstrator changes what it records: cached demonstrations and the
     #: models and results made from them are keyed by it (the experiment harness).
     revision: int = 1

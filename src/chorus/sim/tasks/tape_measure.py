@@ -35,8 +35,10 @@ class TapeMeasure(Task):
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
     #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
-    #: holds the case straight above where it lay (see _YamScript).
-    revision = 3
+    #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success.
+    revision = 4
+    #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
+    record_tail_s = 1.0
 
     def robots(self) -> list[RobotPlacement]:
         return [
