@@ -20,7 +20,7 @@ from chorus.sim.world import RobotPlacement, SimWorld
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
 TAB_HALF = (0.018, 0.008, 0.012)
 PULL_SUCCESS = 0.10  # m of blade out of the case
-HOLD_UP = 0.16  # the YAM lifts the case this far straight up and holds it there, m
+HOLD_UP = 0.25  # the YAM lifts the case this far straight up and holds it there, m (revision 5; it was 0.16)
 REACH_TOL = 0.08
 #: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
 DOWN_X = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
@@ -35,8 +35,9 @@ class TapeMeasure(Task):
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
     #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
-    #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success.
-    revision = 4
+    #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
+    #: 5: the case is held higher, well clear of the approach heights.
+    revision = 5
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
     record_tail_s = 1.0
 
@@ -128,16 +129,21 @@ class _YamScript:
     reach needs to have seen corrected. Revision 3: a policy closed 14-18 cm above the case and went for the
     fixed hold point (then 22 cm over the table centre, just above where the reach ends): the case is now
     held straight above where it lay, and the descent is slow enough that a 50-action chunk (1.7 s at 30 Hz)
-    planned above the case ends near the bottom, so the close is planned from there."""
+    planned above the case ends near the bottom, so the close is planned from there. Revision 5: the policy
+    read the phase from the hand's height: on the demonstrations' states it descended, but from 2 cm higher
+    (still within the approach heights, 2 cm under the hold) it closed and held. The hold is now 25 cm up,
+    at least 11 cm over any approach."""
 
     REACH_ERROR = 0.03
     DWELL = 0.6
     DESCEND_SPEED = 0.08
+    #: Above the grasp before the descent, m: at least 11 cm under the hold height (revision 5).
+    APPROACH_Z = (0.08, 0.12)
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
         self.peer: _KinovaScript | None = None
-        self.approach_z = float(op.rng.uniform(0.08, 0.14))
+        self.approach_z = float(op.rng.uniform(*self.APPROACH_Z))
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
