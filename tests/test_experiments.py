@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from chorus.cli import main
-from chorus.experiments.harness import HarnessSettings, cell_path, run_experiment, video_path
+from chorus.experiments.harness import HarnessSettings, budget_tag, cell_path, run_experiment, video_path
 from chorus.experiments.methods import Budget
 from chorus.experiments.table1 import measure
 
@@ -24,9 +24,13 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
             ep = cell["episodes"][0]
             assert set(ep["robots"]) == {"kinova"}  # only the Kinova runs the policy; the YAM is scripted
             assert ep["robots"]["kinova"]["requests"] > 0 and ep["robots"]["kinova"]["errors"] == 0
-    models = json.loads((s.work / "models/handover/wo_ws/steps2-demos2/seed0/models.json").read_text())["robots"]
-    assert models["yam"] != models["kinova"]  # one policy per robot without weight sharing
-    shared = json.loads((s.work / "models/handover/chorus/steps2-demos2/seed0/models.json").read_text())["robots"]
+
+    def models(method: str) -> dict[str, str]:
+        tag = budget_tag(s, "handover", method)  # steps2-demos2-rev<R>
+        return json.loads((s.work / f"models/handover/{method}/{tag}/seed0/models.json").read_text())["robots"]
+
+    per_robot, shared = models("wo_ws"), models("chorus")
+    assert per_robot["yam"] != per_robot["kinova"]  # one policy per robot without weight sharing
     assert shared["yam"] == shared["kinova"]
     text = report.read_text()
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
