@@ -190,6 +190,33 @@ def grasp_from_above(
     return True
 
 
+class GraspScript:
+    """A scripted operator that starts with ``grasp_from_above``; the grasp's recipe is in class attributes, so
+    a task's script says only how its grasp differs. ``grasp(t, target)`` makes this tick's transition."""
+
+    APPROACH_Z: tuple[float, float] = (0.08, 0.14)  # m above the target before the descent, drawn per episode
+    OPEN_TO = 0.5
+    REACH_ERROR = 0.0  # ``rough``
+    DWELL = 0.0
+    DESCEND_SPEED: float | None = None
+
+    def __init__(self, op: Operator) -> None:
+        self.op = op
+        self.approach_z = float(op.rng.uniform(*self.APPROACH_Z))
+
+    def grasp(self, t: float, target: np.ndarray) -> bool:
+        return grasp_from_above(
+            self.op,
+            t,
+            target,
+            self.approach_z,
+            open_to=self.OPEN_TO,
+            rough=self.REACH_ERROR,
+            dwell=self.DWELL,
+            descend_speed=self.DESCEND_SPEED,
+        )
+
+
 def put_down(op: Operator, t: float, mate_lowered: bool, *, tol: float, retreat_up: float) -> bool:
     """lower (already aimed) -> lowered -> release once the teammate has lowered too -> retreat upward.
     Returns whether it changed the phase this tick."""

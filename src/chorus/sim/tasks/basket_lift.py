@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
-from chorus.sim.teleop import CARRY_PHASES, Operator, grasp_from_above, off, put_down, random_style
+from chorus.sim.teleop import CARRY_PHASES, GraspScript, Operator, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
@@ -127,7 +127,7 @@ class BasketLift(Task):
         return scripts
 
 
-class _BasketScript:
+class _BasketScript(GraspScript):
     """approach roughly above the handle -> align -> descend -> close -> wait for the teammate's grasp -> lift
     -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits for the
     teammate at the end of every joint move and both move at one carrying speed, as two people carrying a
@@ -146,8 +146,8 @@ class _BasketScript:
     ORDER = CARRY_PHASES
 
     def __init__(self, task: BasketLift, world: SimWorld, op: Operator, mate: str) -> None:
-        self.task, self.world, self.op, self.mate = task, world, op, mate
-        self.approach_z = float(op.rng.uniform(0.08, 0.14))
+        self.task, self.world, self.mate = task, world, mate
+        super().__init__(op)
         self.peer: _BasketScript | None = None
 
     def mate_holds(self) -> bool:
@@ -158,15 +158,7 @@ class _BasketScript:
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        if grasp_from_above(
-            op,
-            t,
-            task.handle_pos(w, op.robot),
-            self.approach_z,
-            open_to=self.OPEN_TO,
-            rough=self.REACH_ERROR,
-            dwell=self.DWELL,
-        ):
+        if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
             op.style.speed = self.CARRY_SPEED

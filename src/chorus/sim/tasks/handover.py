@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import Operator, grasp_from_above, off, random_style
+from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
@@ -135,7 +135,7 @@ class Handover(Task):
         return {"yam": yam, "kinova": kin}
 
 
-class _YamScript:
+class _YamScript(GraspScript):
     """approach roughly above the book -> align -> descend -> settle -> close -> lift -> present at the
     handover point -> wait for the Kinova's grasp -> open -> retreat.
 
@@ -144,13 +144,14 @@ class _YamScript:
     near the bottom, so the close is planned from there) and a handover point away from the reach (as
     tape_measure's revision 3)."""
 
+    OPEN_TO = 0.0  # wide open: the book is 3.4 cm thick, the YAM opens to 7 cm
     REACH_ERROR = 0.03
     DWELL = 0.6
     DESCEND_SPEED = 0.08
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
-        self.task, self.world, self.op = task, world, op
-        self.approach_z = float(op.rng.uniform(0.08, 0.14))
+        self.task, self.world = task, world
+        super().__init__(op)
         self.shift: float | None = None
         self._held_since: float | None = None
 
@@ -171,18 +172,7 @@ class _YamScript:
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        # Wide open: the book is 3.4 cm thick, the YAM opens to 7 cm.
-        grasp = task.grasp_point(w, "yam")
-        if grasp_from_above(
-            op,
-            t,
-            grasp,
-            self.approach_z,
-            open_to=0.0,
-            rough=self.REACH_ERROR,
-            dwell=self.DWELL,
-            descend_speed=self.DESCEND_SPEED,
-        ):
+        if self.grasp(t, task.grasp_point(w, "yam")):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.aim(op.goal + off(0, 0, 0.1))

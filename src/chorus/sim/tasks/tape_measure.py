@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import Operator, grasp_from_above, off, random_style
+from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
@@ -121,7 +121,7 @@ class TapeMeasure(Task):
         return {"yam": yam, "kinova": kin}
 
 
-class _YamScript:
+class _YamScript(GraspScript):
     """approach roughly above the case -> align -> descend slowly -> settle -> close -> lift straight up -> hold
     until the Kinova is done pulling.
 
@@ -134,6 +134,7 @@ class _YamScript:
     (still within the approach heights, 2 cm under the hold) it closed and held. The hold is now 25 cm up,
     at least 11 cm over any approach."""
 
+    OPEN_TO = 0.0
     REACH_ERROR = 0.03
     DWELL = 0.6
     DESCEND_SPEED = 0.08
@@ -141,23 +142,14 @@ class _YamScript:
     APPROACH_Z = (0.08, 0.12)
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
-        self.task, self.world, self.op = task, world, op
+        self.task, self.world = task, world
         self.peer: _KinovaScript | None = None
-        self.approach_z = float(op.rng.uniform(*self.APPROACH_Z))
+        super().__init__(op)
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         grasp = task.case_pos(w) + off(0, 0, CASE_HALF[2] - 0.03)
-        if grasp_from_above(
-            op,
-            t,
-            grasp,
-            self.approach_z,
-            open_to=0.0,
-            rough=self.REACH_ERROR,
-            dwell=self.DWELL,
-            descend_speed=self.DESCEND_SPEED,
-        ):
+        if self.grasp(t, grasp):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.aim(op.goal + off(0, 0, HOLD_UP))

@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from chorus.sim.tasks.base import Task, basket_xml, register_task
-from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, Operator, grasp_from_above, off, put_down, random_style
+from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, GraspScript, Operator, grasp_from_above, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 WALL_Y = 1.10  # the wall's centre line, m; the start room is y < WALL_Y, the other room beyond
@@ -262,7 +262,7 @@ class _DoorScript:
         return op.action(t)
 
 
-class _CarryScript:
+class _CarryScript(GraspScript):
     """One YAM: approach above its basket handle -> descend -> close -> wait for the partner's grasp ->
     lift -> lifted -> carry -> (YAM-2: adjust at the door frame; YAM-1: pause meanwhile) -> carried ->
     lower -> release -> retreat.
@@ -274,10 +274,10 @@ class _CarryScript:
     ORDER = CARRY_PHASES
 
     def __init__(self, task: ThreeRobotTransport, world: SimWorld, op: Operator, lead: _CarryScript | None) -> None:
-        self.task, self.world, self.op, self.lead = task, world, op, lead
+        self.task, self.world, self.lead = task, world, lead
         self.mate: _CarryScript | None = None
         self.door: _DoorScript | None = None
-        self.approach_z = float(op.rng.uniform(0.08, 0.14))
+        super().__init__(op)
         self.progress = 0.0  # m driven toward the other room
         self.adjusting = self.adjusted = False
         self._t: float | None = None
@@ -312,7 +312,7 @@ class _CarryScript:
         op, task, w = self.op, self.task, self.world
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if grasp_from_above(op, t, task.handle_pos(w, op.robot), self.approach_z):
+        if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
             op.style.speed = 0.12
