@@ -3,6 +3,7 @@ lockstep ParallelEnv wrapper, the controller's accuracy."""
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -238,3 +239,24 @@ def test_collisions_between_robots_and_with_static_geoms() -> None:
         assert world.collisions() == [("a", "b")]
     finally:
         world.close()
+
+
+def _pixels_of(team: SimTeam, camera: str, geom: str) -> int:
+    seg = team.world.render(camera, 64, 64, segmentation=True)
+    gid = team.world.geom_id(geom)
+    return int(((seg[..., 0] == gid) & (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))).sum())
+
+
+@pytest.mark.parametrize(("task", "geom"), [("tape_measure", "tape_case"), ("handover", "book")])
+def test_the_yams_head_camera_sees_the_object_at_the_start(task: str, geom: str) -> None:
+    # On the mast behind the shoulder the YAM's arm at rest hid the object (1-6 px of the case);
+    # beside the arm, the object is a patch the vision tower can find.
+    counts = []
+    for seed in range(4):
+        team = SimTeam(get_task(task), seed=seed)
+        try:
+            counts.append(_pixels_of(team, "yam/top", geom))
+        finally:
+            team.close()
+    assert min(counts) >= 30, counts
+

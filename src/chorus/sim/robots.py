@@ -39,6 +39,9 @@ class RobotGeometry:
     finger_rgba: str
     head_height: float  # head camera above the floor, m
     head_pitch: float  # head camera looks down by this angle, rad
+    #: A head camera off the arm's line, as (position, look-at point, fovy) in the base frame; None = on the
+    #: mast behind the shoulder, pitched down by ``head_pitch``, where the arm at rest hides what lies ahead.
+    head_view: tuple[tuple[float, float, float], tuple[float, float, float], float] | None = None
 
 
 GEOMETRY: dict[str, RobotGeometry] = {
@@ -49,9 +52,32 @@ GEOMETRY: dict[str, RobotGeometry] = {
         0.58, 0.32, 0.30, 0.040, 35.0, 0.045, "0.3 0.2 0.2 1", "0.75 0.3 0.3 1", "0.2 0.8 0.3 1", 1.35, 0.95
     ),
     "yam": RobotGeometry(
-        0.62, 0.30, 0.28, 0.035, 30.0, 0.04, "0.2 0.3 0.2 1", "0.3 0.7 0.4 1", "0.9 0.8 0.1 1", 1.3, 0.95
+        0.62, 0.30, 0.28, 0.035, 30.0, 0.04, "0.2 0.3 0.2 1", "0.3 0.7 0.4 1", "0.9 0.8 0.1 1", 1.3, 0.95,
+        # beside the arm, looking down at the desk in front of the base (the mast camera saw the arm's back)
+        head_view=((0.05, 0.25, 1.2), (0.38, 0.0, 0.45), 50.0),
     ),
 }
+
+
+def lookat_xyaxes(pos: tuple[float, float, float], target: tuple[float, float, float]) -> str:
+    """MJCF ``xyaxes`` of a camera at ``pos`` looking at ``target`` with the world's z up."""
+    d = np.subtract(target, pos, dtype=float)
+    d /= np.linalg.norm(d)
+    x = np.cross(d, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, d)
+    return " ".join(f"{v:.4f}" for v in (*x, *y))
+
+
+def _head_camera(p: str, g: RobotGeometry) -> str:
+    if g.head_view is None:
+        axes = f"0 -1 0 {math.sin(g.head_pitch)} 0 {math.cos(g.head_pitch)}"
+        return f'<camera name="{p}/top" pos="-0.2 0 {g.head_height}" fovy="75" xyaxes="{axes}"/>'
+    pos, target, fovy = g.head_view
+    return (
+        f'<camera name="{p}/top" pos="{pos[0]} {pos[1]} {pos[2]}" fovy="{fovy}" '
+        f'xyaxes="{lookat_xyaxes(pos, target)}"/>'
+    )
 
 
 def robot_mjcf(prefix: str, kind: str, pos: tuple[float, float], yaw: float) -> tuple[str, str, str]:
@@ -60,6 +86,7 @@ def robot_mjcf(prefix: str, kind: str, pos: tuple[float, float], yaw: float) -> 
     p = prefix
     qw, qz = math.cos(yaw / 2), math.sin(yaw / 2)
     fl = g.finger_length
+    mast_x, mast_y, mast_z = (-0.2, 0.0, g.head_height) if g.head_view is None else g.head_view[0]
     body = f"""
 <body name="{p}/base" pos="{pos[0]} {pos[1]} 0" quat="{qw} 0 0 {qz}">
   <joint name="{p}/base_x" type="slide" axis="1 0 0" damping="200" armature="5"/>
@@ -67,10 +94,9 @@ def robot_mjcf(prefix: str, kind: str, pos: tuple[float, float], yaw: float) -> 
   <joint name="{p}/base_yaw" type="hinge" axis="0 0 1" damping="100" armature="2"/>
   <geom name="{p}/chassis" type="box" size="0.22 0.2 0.09" pos="0 0 0.1" rgba="{g.body_rgba}" mass="40"
         contype="2" conaffinity="2"/>
-  <geom name="{p}/mast" type="box" size="0.03 0.03 {g.head_height / 2}" pos="-0.2 0 {g.head_height / 2}"
+  <geom name="{p}/mast" type="box" size="0.03 0.03 {mast_z / 2}" pos="{mast_x} {mast_y} {mast_z / 2}"
         rgba="{g.body_rgba}" mass="2" contype="0" conaffinity="0"/>
-  <camera name="{p}/top" pos="-0.2 0 {g.head_height}" fovy="75"
-          xyaxes="0 -1 0 {math.sin(g.head_pitch)} 0 {math.cos(g.head_pitch)}"/>
+  {_head_camera(p, g)}
   <camera name="{p}/rear" pos="-0.24 0 {g.head_height - 0.1}" fovy="75"
           xyaxes="0 1 0 {-math.sin(g.head_pitch)} 0 {math.cos(g.head_pitch)}"/>
   <geom name="{p}/pedestal" type="cylinder" size="0.05 {(g.mount_height - 0.19) / 2}"

@@ -20,6 +20,7 @@ from chorus.sim.robots import (
     CAMERA_MOUNTS,
     RobotController,
     euler_to_mat,
+    lookat_xyaxes,
     mat_to_euler,
     mat_to_quat,
     quat_to_mat,
@@ -82,16 +83,6 @@ class ActionCodec:
         out[self.rot] = mat_to_quat(rot) if self.quat else mat_to_euler(EULER_REFERENCE.T @ rot)
         out[self.grip] = grip
         return out
-
-
-def lookat_xyaxes(pos: tuple[float, float, float], target: tuple[float, float, float]) -> str:
-    """MJCF ``xyaxes`` of a camera at ``pos`` looking at ``target`` with the world's z up."""
-    d = np.subtract(target, pos, dtype=float)
-    d /= np.linalg.norm(d)
-    x = np.cross(d, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(x, d)
-    return " ".join(f"{v:.4f}" for v in (*x, *y))
 
 
 def scene_xml(

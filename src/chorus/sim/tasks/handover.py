@@ -39,8 +39,9 @@ class Handover(Task):
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
     #: 2: the YAM reaches roughly, aligns above the book and rests before closing; 3: it descends slowly and
-    #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success.
-    revision = 4
+    #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success;
+    #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book).
+    revision = 5
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
     record_tail_s = 1.0
 

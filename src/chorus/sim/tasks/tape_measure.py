@@ -36,8 +36,9 @@ class TapeMeasure(Task):
     execution_s = 50 / 30
     #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
     #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
-    #: 5: the case is held higher, well clear of the approach heights.
-    revision = 5
+    #: 5: the case is held higher, well clear of the approach heights; 6: the YAM's head camera sits beside its
+    #: arm (on the mast behind the shoulder, the arm at rest hid the case).
+    revision = 6
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
     record_tail_s = 1.0
 

@@ -71,6 +71,8 @@ class ThreeRobotTransport(Task):
     name = "three_robot_transport"
     task_text = "open the door and carry the basket into the other room"
     horizon_s = 34.0
+    #: 2: the YAMs' head cameras sit beside their arms (on the mast behind the shoulder, the arm hid the basket).
+    revision = 2
     overview = ((-2.3, 0.55, 2.3), (0.0, 0.65, 0.25))  # from the side: the wall edge-on, both rooms in view
 
     def configure_episode(self, rng: np.random.Generator) -> None:
