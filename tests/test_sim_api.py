@@ -259,4 +259,3 @@ def test_the_yams_head_camera_sees_the_object_at_the_start(task: str, geom: str)
         finally:
             team.close()
     assert min(counts) >= 30, counts
-

@@ -52,7 +52,17 @@ GEOMETRY: dict[str, RobotGeometry] = {
         0.58, 0.32, 0.30, 0.040, 35.0, 0.045, "0.3 0.2 0.2 1", "0.75 0.3 0.3 1", "0.2 0.8 0.3 1", 1.35, 0.95
     ),
     "yam": RobotGeometry(
-        0.62, 0.30, 0.28, 0.035, 30.0, 0.04, "0.2 0.3 0.2 1", "0.3 0.7 0.4 1", "0.9 0.8 0.1 1", 1.3, 0.95,
+        0.62,
+        0.30,
+        0.28,
+        0.035,
+        30.0,
+        0.04,
+        "0.2 0.3 0.2 1",
+        "0.3 0.7 0.4 1",
+        "0.9 0.8 0.1 1",
+        1.3,
+        0.95,
         # beside the arm, looking down at the desk in front of the base (the mast camera saw the arm's back)
         head_view=((0.05, 0.25, 1.2), (0.38, 0.0, 0.45), 50.0),
     ),
@@ -75,8 +85,7 @@ def _head_camera(p: str, g: RobotGeometry) -> str:
         return f'<camera name="{p}/top" pos="-0.2 0 {g.head_height}" fovy="75" xyaxes="{axes}"/>'
     pos, target, fovy = g.head_view
     return (
-        f'<camera name="{p}/top" pos="{pos[0]} {pos[1]} {pos[2]}" fovy="{fovy}" '
-        f'xyaxes="{lookat_xyaxes(pos, target)}"/>'
+        f'<camera name="{p}/top" pos="{pos[0]} {pos[1]} {pos[2]}" fovy="{fovy}" xyaxes="{lookat_xyaxes(pos, target)}"/>'
     )
 
 
