@@ -40,8 +40,9 @@ class Handover(Task):
     execution_s = 50 / 30
     #: 2: the YAM reaches roughly, aligns above the book and rests before closing; 3: it descends slowly and
     #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success;
-    #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book).
-    revision = 5
+    #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book);
+    #: 6: the book stands within ±3 cm of the middle.
+    revision = 6
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
     record_tail_s = 1.0
 
@@ -55,9 +56,10 @@ class Handover(Task):
         return {"yam": "you give the book", "kinova": "you take the book"}
 
     def scene(self, rng: np.random.Generator) -> str:
-        # The book stands at one of three places (±2 cm); the Kinova starts at one of two distances
-        # and drives its base up to the table.
-        self.book_start = (float(rng.choice([-0.1, 0.0, 0.1]) + rng.uniform(-0.02, 0.02)), -0.11)
+        # The book stands within ±3 cm of the desk's middle (revision 6; before, at one of three places 10 cm
+        # apart, which the tiny CPU policy could not tell apart: docs/experiments.md); the Kinova starts at one
+        # of two distances and drives its base up to the table.
+        self.book_start = (float(rng.uniform(-0.03, 0.03)), -0.11)
         hx, hy, hz = BOOK_HALF
         extra = ""
         if self.config.distractors:  # an extra book on the table, absent from demonstrations

@@ -22,6 +22,11 @@ TAB_HALF = (0.018, 0.008, 0.012)
 PULL_SUCCESS = 0.10  # m of blade out of the case
 HOLD_UP = 0.25  # the YAM lifts the case this far straight up and holds it there, m (revision 5; it was 0.16)
 REACH_TOL = 0.08
+#: Where the case lies (x, y ranges on the desk), revision 7: within what the YAM's grasp tolerates, as
+#: basket_lift's basket (±3 cm). The tiny CPU policy does not localise an object from its 64 px views
+#: (docs/experiments.md, the YAM tasks); with the case anywhere in ±12 cm (revisions 1-6) its reach was chance.
+START_X = (-0.03, 0.03)
+START_Y = (-0.12, -0.10)
 #: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
 DOWN_X = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
 
@@ -37,8 +42,9 @@ class TapeMeasure(Task):
     #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
     #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
     #: 5: the case is held higher, well clear of the approach heights; 6: the YAM's head camera sits beside its
-    #: arm (on the mast behind the shoulder, the arm at rest hid the case).
-    revision = 6
+    #: arm (on the mast behind the shoulder, the arm at rest hid the case); 7: the case lies within ±3 cm
+    #: (START_X, START_Y; it was ±12 cm).
+    revision = 7
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
     record_tail_s = 1.0
 
@@ -52,7 +58,7 @@ class TapeMeasure(Task):
         return {"yam": "you hold the tape measure", "kinova": "you pull the tape out"}
 
     def scene(self, rng: np.random.Generator) -> str:
-        self.start = (float(rng.uniform(-0.12, 0.12)), float(rng.uniform(-0.13, -0.09)))
+        self.start = (float(rng.uniform(*START_X)), float(rng.uniform(*START_Y)))
         cx, cy, cz = CASE_HALF
         tx, ty, tz = TAB_HALF
         clutter = ""
