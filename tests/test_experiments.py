@@ -100,11 +100,14 @@ def test_task_and_method_filters_are_checked(tmp_path: Path) -> None:
 def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_path: Path, monkeypatch) -> None:
     from chorus.experiments.harness import demos_tag
     from chorus.sim.tasks.handover import Handover
+    from chorus.sim.tasks.three_robot_transport import ThreeRobotTransport
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    assert demos_tag(s, "three_robot_transport") == "demos2-rev2"  # its YAMs' cameras moved
+    monkeypatch.setattr(ThreeRobotTransport, "revision", 1)
     assert demos_tag(s, "three_robot_transport") == "demos2"  # revision 1: the tags cells were first cached under
     before = cell_path(s, "handover", "chorus", 0, "standard")
-    assert demos_tag(s, "handover") == "demos2-rev4"  # its demonstrator changed three times
+    assert demos_tag(s, "handover") == "demos2-rev6"  # its task changed five times
     monkeypatch.setattr(Handover, "revision", 7)
     after = cell_path(s, "handover", "chorus", 0, "standard")
     assert before != after and "steps1200-demos2-rev7" in after.as_posix()
