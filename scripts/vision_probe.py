@@ -29,6 +29,7 @@ from torch.utils.data import default_collate
 
 from chorus.errors import ChorusError
 from chorus.models.inputs import image_to_model, inputs_for_checkpoint
+from chorus.models.pi05 import Pi05Model
 from chorus.training.checkpoints import load_policy_model, read_train_config
 from chorus.training.data import build_data
 
@@ -39,17 +40,11 @@ def first_frames(ckpt: Path, robot: str) -> list[dict]:
     """Training tuples at frame 0 of ``robot``, one per episode."""
     cfg, model_cfg = read_train_config(ckpt)
     data = build_data(cfg, Path(cfg.data.path), model_cfg.action_horizon)
-    ds = data.train
-    names = [r.name for r in ds.team.robots]
-    if robot not in names:
-        raise ChorusError(f"the checkpoint's team has no robot '{robot}' (robots: {names})")
-    r = names.index(robot)
-    return [ds[i] for i in range(len(ds)) if int(ds._index[i][0]) == r and int(ds._index[i][2]) == 0]
+    return [data.train[int(i)] for i in data.train.at_frame(robot, 0)]
 
 
-def policy_spread(ckpt: Path, items: list[dict]) -> np.ndarray:
+def policy_spread(model: Pi05Model, ckpt: Path, items: list[dict]) -> np.ndarray:
     """(N, 2) chunk ends the policy plans from each first frame, one shared noise draw."""
-    model, _ = load_policy_model(ckpt)
     model.eval()
     inputs = inputs_for_checkpoint(ckpt, model.config)
     obs = inputs.observation(default_collate(items))
@@ -59,12 +54,12 @@ def policy_spread(ckpt: Path, items: list[dict]) -> np.ndarray:
     return actions[:, -1, EE_XY].float().numpy()
 
 
-def tower_probe(tower_ckpt: Path, images: torch.Tensor, target: torch.Tensor, steps: int) -> list[tuple]:
-    """Train tower + linear head on 75 % of the images; -> [(step, train mse, test mse)]."""
-    model, _ = load_policy_model(tower_ckpt)
+def tower_probe(model: Pi05Model, images: torch.Tensor, target: torch.Tensor, steps: int) -> list[tuple]:
+    """Train a copy of ``model``'s tower + a linear head on 75 % of the images; -> [(step, train mse, test mse)]."""
     tower = copy.deepcopy(model.vision).float().train()
     x = image_to_model(images, tower.cfg.image_size)  # (N, 3, S, S)
     n = max(1, int(0.75 * len(x)))
+    torch.manual_seed(0)  # the head's initialisation, whatever was loaded before
     head = torch.nn.Linear(tower.cfg.width * tower.cfg.num_tokens, target.shape[1])
     opt = torch.optim.Adam([*tower.parameters(), *head.parameters()], lr=1e-3)
     rows = []
@@ -97,10 +92,12 @@ def main() -> int:
         if a.camera not in items[0]["images"]:
             raise ChorusError(f"no image slot '{a.camera}' (slots: {sorted(items[0]['images'])})")
         target = torch.stack([it["actions"][-1, EE_XY] for it in items]).float()  # (N, 2)
+        model, _ = load_policy_model(a.checkpoint)
         with torch.no_grad():
-            planned = policy_spread(a.checkpoint, items)
+            planned = policy_spread(model, a.checkpoint, items)
         images = torch.stack([it["images"][a.camera] for it in items])  # (N, H, W, 3) uint8
-        rows = tower_probe(a.tower or a.checkpoint, images, target, a.steps)
+        tower_of = load_policy_model(a.tower)[0] if a.tower is not None else model
+        rows = tower_probe(tower_of, images, target, a.steps)
     except ChorusError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -141,3 +141,12 @@ def test_episode_split_holds_out_whole_episodes():
     assert sorted(train + val) == list(range(10))
     assert split_episodes(10, 0.2, seed=1) == (train, val)
     assert split_episodes(1, 0.5) == ([0], [])
+
+
+def test_at_frame_finds_one_tuple_per_episode_of_that_robot(sig_team):
+    ds = TeamTupleDataset(sig_team, compute_team_stats(sig_team), TupleConfig(horizon=2, image_hw=(16, 16)))
+    for robot in (r.name for r in ds.team.robots):
+        firsts = [ds[int(i)] for i in ds.at_frame(robot, 0)]
+        assert len(firsts) == len(ds.robot_episodes[robot])
+        assert {it["robot"] for it in firsts} == {robot} and {it["frame_index"] for it in firsts} == {0}
+        assert sorted(it["episode_index"] for it in firsts) == sorted(ds.robot_episodes[robot])

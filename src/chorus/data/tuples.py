@@ -177,6 +177,14 @@ class TeamTupleDataset(torch.utils.data.Dataset):
     def robot_counts(self) -> dict[str, int]:
         return {name: b - a for name, (a, b) in self.robot_ranges.items()}
 
+    def at_frame(self, robot: str, frame: int) -> np.ndarray:
+        """Indices of ``robot``'s tuples that start at ``frame`` of an episode (one per episode that long)."""
+        names = [t.name for t in self.team.robots]
+        if robot not in names:
+            raise ChorusError(f"no robot '{robot}' in this dataset (robots: {names})")
+        r = names.index(robot)
+        return np.flatnonzero((self._index[:, 0] == r) & (self._index[:, 2] == frame))
+
     def locate(self, i: int) -> tuple[TeamRobot, Episode, int]:
         r, e, k = (int(v) for v in self._index[i])
         robot = self.team.robots[r]
