@@ -63,6 +63,20 @@ def test_constant_dimensions_do_not_blow_up(mode):
     assert np.all(n.scale >= MIN_SCALE)
 
 
+def test_a_higher_min_spread_keeps_jitter_on_a_constant_dim_small():
+    rng = np.random.default_rng(0)
+    x = _x()
+    x[:, 3] = 0.5 + rng.normal(0, 3e-4, len(x))  # a wrist roll that should be constant, 0.3 mrad of noise
+    default = Normalizer.from_stats(ArrayStats.compute(x))
+    assert np.abs(default.normalize(x)[:, 3]).max() > 0.9  # the jitter, scaled up to unit size
+    floor = Normalizer.from_stats(ArrayStats.compute(x), min_spread=1e-3)
+    assert np.abs(floor.normalize(x)[:, 3]).max() < 2e-3  # only shifted
+    assert np.array_equal(floor.scale[:3], default.scale[:3])  # dims with a real spread are unchanged
+    np.testing.assert_allclose(floor.unnormalize(floor.normalize(x)), x, atol=1e-6)
+    with pytest.raises(ChorusError, match="min_spread"):
+        Normalizer.from_stats(ArrayStats.compute(x), min_spread=0.0)
+
+
 def test_pad_and_unpad():
     x = np.arange(14, dtype=np.float32).reshape(2, 7)
     p, m = pad_dims(x)

@@ -156,6 +156,28 @@ def test_checkpoint_alone_serves(tmp_path: Path) -> None:
     assert ModelInputs(model.config).config == model.config
 
 
+def test_the_normalisation_floor_travels_with_the_checkpoint(tmp_path: Path) -> None:
+    from chorus.policy import Policy
+    from chorus.transforms import MIN_SCALE, Normalizer
+
+    data = dataclasses.replace(get_preset("debug").data, min_spread=0.05)
+    ckpt = train(debug(tmp_path, num_steps=1, data=data), show_progress=False).checkpoint
+    meta, stats = ck.read_meta(ckpt)
+    assert meta.min_spread == 0.05
+    policy = Policy.load(ckpt)
+    for name, pipe in policy.pipelines.items():
+        want = Normalizer.from_stats(stats[name].action, meta.norm_mode, 0.05).scale
+        assert np.array_equal(pipe.action_norm.scale, want)
+    name = next(iter(policy.pipelines))
+    default = Normalizer.from_stats(stats[name].action, meta.norm_mode).scale
+    assert not np.array_equal(policy.pipelines[name].action_norm.scale, default)  # the floor changed something
+    # A checkpoint written before the floor was recorded was trained with the default.
+    robots = json.loads((ckpt / ck.ROBOTS_FILE).read_text())
+    del robots["min_spread"]
+    (ckpt / ck.ROBOTS_FILE).write_text(json.dumps(robots))
+    assert ck.read_meta(ckpt)[0].min_spread == MIN_SCALE
+
+
 @pytest.mark.parametrize("finetune", ["full", "lora"])
 def test_resume_is_bit_exact(tmp_path: Path, finetune: str) -> None:
     kw = {"finetune": finetune, "ema_decay": 0.8, "save_every": 2, "val_every": 2}

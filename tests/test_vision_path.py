@@ -9,6 +9,7 @@ scrambled between training and serving, it could only predict the average (no mo
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,61 +17,26 @@ import pytest
 import torch
 
 from chorus.cli import main
-from chorus.data.synthetic import small_camera_spec
-from chorus.data.team import TeamWriter
+from chorus.data.synthetic import SQUARE_SHIFT as SHIFT
+from chorus.data.synthetic import SQUARE_SIZE as SIZE
+from chorus.data.synthetic import SQUARE_STATE as STATE
+from chorus.data.synthetic import square_observation as observation
+from chorus.data.synthetic import write_square_team
 from chorus.policy import Policy
 from chorus.training import train
-from chorus.training.config import DataConfig, OptimConfig
+from chorus.training.config import DataConfig, OptimConfig, TrainConfig
 from chorus.training.presets import get_preset
 
-SIZE = 32
-STATE = np.array([0.3, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0], np.float32)  # ARX arm: ee xyz, rpy, gripper
-SHIFT = 0.1  # m the target moves to the square's side
 
-
-def square_image(side: int, rng: np.random.Generator) -> np.ndarray:
-    """A grey (SIZE, SIZE, 3) view with a red 12 px square in the left (side -1) or right (+1) half."""
-    img = np.full((SIZE, SIZE, 3), 128, np.uint8)
-    x = int(rng.integers(0, 4)) if side < 0 else int(rng.integers(SIZE // 2, SIZE - 12))
-    y = int(rng.integers(0, SIZE - 12))
-    img[y : y + 12, x : x + 12] = (220, 30, 30)
-    return img
-
-
-def observation(side: int, rng: np.random.Generator) -> dict:
-    # The wrist camera shows nothing useful: only the top camera carries the cue.
-    blank = np.full((SIZE, SIZE, 3), 90, np.uint8)
-    return {"state": STATE.copy(), "images": {"top": square_image(side, rng), "wrist": blank}}
-
-
-def write_square_team(root: Path, episodes: int = 12, seed: int = 0) -> Path:
-    # State and the unused action dims are exactly constant. With 1 mm of per-frame jitter on them, quantile
-    # normalisation scales the jitter to unit size and 200 steps no longer suffice (docs/experiments.md).
-    rng = np.random.default_rng(seed)
-    spec = small_camera_spec("arx/arm", SIZE)
-    writer = TeamWriter.create(root, team="probe", task="move to the square", robots=[("arx", spec, "you move")])
-    for e in range(episodes):
-        side = -1 if e % 2 == 0 else 1
-        obs = observation(side, rng)
-        ep = writer.start_episode()
-        for _ in range(15):
-            action = STATE.copy()
-            action[:2] += SHIFT * side
-            action[6] = 1.0 if side > 0 else 0.0
-            ep["arx"].add_frame(state=STATE, action=action, images=obs["images"])
-        writer.save_episode(ep, start_time={"arx": 0.0})
-    writer.finalize()
-    return root
-
-
-@pytest.mark.slow
-def test_a_trained_policy_acts_on_what_its_camera_shows(tmp_path: Path) -> None:
-    team = write_square_team(tmp_path / "team")
-    assert main(["data", "stats", str(team)]) == 0
-    cfg = get_preset("debug").replace(
-        exp_name="squares",
-        runs_dir=str(tmp_path / "runs"),
-        data=DataConfig(path=str(team), image_hw=(SIZE, SIZE), num_workers=0, val_fraction=0.0, augment_shift=2),
+def probe_config(team: Path, runs: Path, name: str = "squares", seed: int = 0, **data: object) -> TrainConfig:
+    """The debug preset, 200 steps at lr 1e-3 on the square team."""
+    return get_preset("debug").replace(
+        exp_name=name,
+        runs_dir=str(runs),
+        seed=seed,
+        data=DataConfig(
+            path=str(team), image_hw=(SIZE, SIZE), num_workers=0, val_fraction=0.0, augment_shift=2, **data
+        ),
         optim=OptimConfig(peak_lr=1e-3, warmup_steps=10, decay_steps=200, decay_lr=1e-4),
         batch_size=16,
         noise_draws=4,
@@ -79,13 +45,41 @@ def test_a_trained_policy_acts_on_what_its_camera_shows(tmp_path: Path) -> None:
         val_every=0,
         log_every=50,
     )
-    policy = Policy.load(train(cfg, show_progress=False).checkpoint)
-    rng = np.random.default_rng(123)  # square positions unseen in training
+
+
+def moves(policy: Policy, seed: int = 123) -> tuple[np.ndarray, np.ndarray]:
+    """Mean x motion of the policy's chunks for 4 unseen squares on the left and 4 on the right."""
+    rng = np.random.default_rng(seed)
     torch.manual_seed(0)
-    moved = {side: [] for side in (-1, 1)}
+    moved: dict[int, list[float]] = {-1: [], 1: []}
     for side in (-1, 1):
         for _ in range(4):
             chunk = policy.infer("arx", observation(side, rng))  # (H, 7) in metres
             moved[side].append(float(chunk[:, 0].mean() - STATE[0]))
-    left, right = np.array(moved[-1]), np.array(moved[1])
+    return np.array(moved[-1]), np.array(moved[1])
+
+
+@pytest.mark.slow
+def test_a_trained_policy_acts_on_what_its_camera_shows(tmp_path: Path) -> None:
+    team = write_square_team(tmp_path / "team")
+    assert main(["data", "stats", str(team)]) == 0
+    policy = Policy.load(train(probe_config(team, tmp_path / "runs"), show_progress=False).checkpoint)
+    left, right = moves(policy)
     assert (left < -SHIFT / 2).all() and (right > SHIFT / 2).all(), (left, right)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)  # two trainings: ~100 s on a quiet 2-core machine
+def test_a_normalisation_floor_takes_sensor_jitter_out_of_the_loss(tmp_path: Path) -> None:
+    # 1 mm (std) of jitter on z and the rotations, dims that should be constant: quantile normalisation
+    # blows it up to unit size and the loss is spent fitting noise, unless min_spread treats them as constant.
+    team = write_square_team(tmp_path / "team", jitter=1e-3)
+    assert main(["data", "stats", str(team)]) == 0
+    final_loss = {}
+    for floor in (1e-4, 3e-3):
+        res = train(probe_config(team, tmp_path / "runs", f"floor{floor}", min_spread=floor), show_progress=False)
+        rows = [json.loads(x) for x in (res.run / "metrics.jsonl").read_text().splitlines()]
+        final_loss[floor] = np.mean([r["train/loss"] for r in rows if "train/loss" in r][-2:])
+        left, right = moves(Policy.load(res.checkpoint))
+        assert (left < -SHIFT / 2).all() and (right > SHIFT / 2).all(), (floor, left, right)
+    assert final_loss[3e-3] < final_loss[1e-4] / 5, final_loss  # measured 0.013 vs 0.375

@@ -103,6 +103,7 @@ class Policy:
                 image_hw=self.meta.image_hw,
                 norm_mode=self.meta.norm_mode,
                 delta_groups=self.meta.delta_groups,
+                min_spread=self.meta.min_spread,
             )
             for r in self.meta.robots
         }

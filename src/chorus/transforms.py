@@ -52,9 +52,9 @@ def _center_spread(stats: ArrayStats, mode: NormMode) -> tuple[np.ndarray, np.nd
     raise ChorusError(f"unknown normalisation mode '{mode}' (use 'quantile' or 'zscore')")
 
 
-def constant_dims(stats: ArrayStats, mode: NormMode = "quantile") -> np.ndarray:
+def constant_dims(stats: ArrayStats, mode: NormMode = "quantile", min_spread: float = MIN_SCALE) -> np.ndarray:
     """(D,) bool: dimensions too constant to scale, which normalisation only shifts."""
-    return _center_spread(stats, mode)[1] < MIN_SCALE
+    return _center_spread(stats, mode)[1] < min_spread
 
 
 @dataclass(frozen=True)
@@ -66,12 +66,17 @@ class Normalizer:
     """
 
     center: np.ndarray  # (D,) float64
-    scale: np.ndarray  # (D,) float64, never below MIN_SCALE
+    scale: np.ndarray  # (D,) float64, never below min_spread
 
     @classmethod
-    def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile") -> Normalizer:
+    def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile", min_spread: float = MIN_SCALE) -> Normalizer:
+        """``min_spread``: dims whose spread (in the data's own units) is below it count as constant.
+        Raising it keeps per-frame jitter on dims that should be constant (a few tenths of a millimetre or
+        milliradian) from being blown up to unit size; the precision given up is at most ``min_spread``."""
+        if not min_spread > 0:
+            raise ChorusError(f"min_spread must be > 0, got {min_spread}")
         center, spread = _center_spread(stats, mode)
-        scale = np.where(spread < MIN_SCALE, 1.0, spread)
+        scale = np.where(spread < min_spread, 1.0, spread)
         return cls(center.astype(np.float64), scale.astype(np.float64))
 
     @property
@@ -188,6 +193,7 @@ class RobotPipeline:
         image_hw: tuple[int, int],
         norm_mode: NormMode = "quantile",
         delta_groups: tuple[str, ...] = (),
+        min_spread: float = MIN_SCALE,
     ) -> None:
         """``stats``: the action stats must describe what the model sees, i.e. the deltas of delta dims
         (:func:`chorus.data.stats.delta_action_stats`)."""
@@ -203,8 +209,8 @@ class RobotPipeline:
         self.spec = spec
         self.slots = tuple(slots)
         self.image_hw = tuple(image_hw)
-        self.state_norm = Normalizer.from_stats(stats.state, norm_mode)
-        self.action_norm = Normalizer.from_stats(stats.action, norm_mode)
+        self.state_norm = Normalizer.from_stats(stats.state, norm_mode, min_spread)
+        self.action_norm = Normalizer.from_stats(stats.action, norm_mode, min_spread)
         self.delta = DeltaActions(spec, delta_groups)
         self._slot_of = {c.name: c.slot_name for c in spec.cameras}
 

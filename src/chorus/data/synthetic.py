@@ -161,3 +161,50 @@ def write_synthetic_team(
         writer.save_episode(ep, start_time=starts)
     writer.finalize()
     return root
+
+
+# ------------------------------------------------------------------------------------ the square probe
+SQUARE_SIZE = 32
+SQUARE_STATE = np.array([0.3, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0], np.float32)  # ARX arm: ee xyz, rpy, gripper
+SQUARE_SHIFT = 0.1  # m the target moves to the square's side
+
+
+def square_image(side: int, rng: np.random.Generator) -> np.ndarray:
+    """A grey (32, 32, 3) view with a red 12 px square in the left (side -1) or right (+1) half."""
+    n = SQUARE_SIZE
+    img = np.full((n, n, 3), 128, np.uint8)
+    x = int(rng.integers(0, 4)) if side < 0 else int(rng.integers(n // 2, n - 12))
+    y = int(rng.integers(0, n - 12))
+    img[y : y + 12, x : x + 12] = (220, 30, 30)
+    return img
+
+
+def square_observation(side: int, rng: np.random.Generator) -> dict:
+    """The probe robot's observation: only the top camera carries the cue (the wrist view is blank)."""
+    blank = np.full((SQUARE_SIZE, SQUARE_SIZE, 3), 90, np.uint8)
+    return {"state": SQUARE_STATE.copy(), "images": {"top": square_image(side, rng), "wrist": blank}}
+
+
+def write_square_team(root: Path, episodes: int = 12, seed: int = 0, jitter: float = 0.0) -> Path:
+    """A one-robot team whose actions depend only on the image: move 0.1 m toward the side of the top
+    camera where a red square is. State, prompt and the other action dims are constant, plus Gaussian
+    noise of std ``jitter`` (m / rad) on z and the rotations when asked for (sensor jitter)."""
+    rng = np.random.default_rng(seed)
+    spec = small_camera_spec("arx/arm", SQUARE_SIZE)
+    writer = TeamWriter.create(root, team="probe", task="move to the square", robots=[("arx", spec, "you move")])
+    for e in range(episodes):
+        side = -1 if e % 2 == 0 else 1
+        obs = square_observation(side, rng)
+        ep = writer.start_episode()
+        for _ in range(15):
+            state = SQUARE_STATE.copy()
+            action = SQUARE_STATE.copy()
+            action[:2] += SQUARE_SHIFT * side
+            action[6] = 1.0 if side > 0 else 0.0
+            if jitter:
+                state[2:6] += rng.normal(0.0, jitter, 4)
+                action[2:6] += rng.normal(0.0, jitter, 4)
+            ep["arx"].add_frame(state=state, action=action, images=obs["images"])
+        writer.save_episode(ep, start_time={"arx": 0.0})
+    writer.finalize()
+    return root

@@ -29,7 +29,7 @@ from chorus.data.stats import NORM_STATS_NAME, RobotStats, compute_team_stats, l
 from chorus.data.team import TeamDataset, TeamRobot
 from chorus.data.video import VideoReader, decode_all
 from chorus.errors import ChorusError, DataError
-from chorus.transforms import NormMode, RobotPipeline, team_slots
+from chorus.transforms import MIN_SCALE, NormMode, RobotPipeline, team_slots
 
 FrameSource = Literal["video", "memory"]
 
@@ -41,6 +41,7 @@ class TupleConfig:
     horizon: int = 50  # H: action chunk length, in the robot's own control steps (the paper trains with 50)
     image_hw: tuple[int, int] | None = None  # (height, width) every image slot is resized to; None: largest camera
     norm_mode: NormMode = "quantile"  # quantile -> [-1, 1] (π0.5) or zscore
+    min_spread: float = MIN_SCALE  # dims whose spread is below this (data units) are only shifted
     delta_groups: tuple[str, ...] = ()  # action groups relative to the state (stats must be delta stats)
     frame_source: FrameSource = "video"  # decode frames from mp4 per tuple, or decode every episode once into memory
     memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
@@ -129,6 +130,7 @@ class TeamTupleDataset(torch.utils.data.Dataset):
                 slots=self.slots,
                 image_hw=self.image_hw,
                 norm_mode=config.norm_mode,
+                min_spread=config.min_spread,
                 delta_groups=config.delta_groups,
             )
             for r in team.robots

@@ -41,6 +41,7 @@ from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.models.config import Pi05Config
 from chorus.training.config import TrainConfig
+from chorus.transforms import MIN_SCALE
 
 CHECKPOINTS = "checkpoints"
 COMPLETE = "COMPLETE"
@@ -161,6 +162,7 @@ class PolicyMeta:
     source: str  # "team" or "corpus"
     team: str
     delta_groups: tuple[str, ...] = ()  # action groups predicted relative to the state (stats are of deltas)
+    min_spread: float = MIN_SCALE  # checkpoints written before it was recorded were all trained with the default
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -172,6 +174,7 @@ class PolicyMeta:
             "source": self.source,
             "team": self.team,
             "delta_groups": list(self.delta_groups),
+            "min_spread": self.min_spread,
         }
 
     @classmethod
@@ -184,6 +187,7 @@ class PolicyMeta:
             obj["source"],
             obj["team"],
             tuple(obj.get("delta_groups", ())),
+            float(obj.get("min_spread", MIN_SCALE)),
         )
 
 

@@ -14,7 +14,7 @@ from typing import Any, Literal, get_args
 from chorus.embodiments.spec import DimGroup
 from chorus.errors import ChorusError
 from chorus.models.lora import LoraSettings
-from chorus.transforms import NormMode
+from chorus.transforms import MIN_SCALE, NormMode
 
 Finetune = Literal["full", "lora"]
 Precision = Literal["auto", "float32", "bfloat16"]
@@ -29,6 +29,9 @@ class DataConfig:
     synthetic: bool = False  # generate a small toy team inside the run directory instead (debug)
     image_hw: tuple[int, int] | None = None  # every camera resized to this; None: the largest camera
     norm_mode: NormMode = "quantile"
+    #: dims whose q01..q99 half-range (or std) is below this, in the data's own units (m, rad), are only
+    #: shifted, not scaled; recorded in the checkpoint so serving unnormalises as training normalised
+    min_spread: float = MIN_SCALE
     #: action dim groups trained as offsets from the current state ("base", "ee_pos", ...; openpi's
     #: DeltaActions); the policy adds the query's state back, so robots still receive absolute targets
     delta_groups: tuple[str, ...] = ()

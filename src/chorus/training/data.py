@@ -120,6 +120,7 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
         horizon=horizon,
         image_hw=d.image_hw,
         norm_mode=d.norm_mode,
+        min_spread=d.min_spread,
         frame_source=d.frame_source,
         delta_groups=d.delta_groups,
     )

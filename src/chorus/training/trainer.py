@@ -408,6 +408,7 @@ def _policy_meta(data: TrainData, cfg: TrainConfig) -> ck.PolicyMeta:
         "team" if data.source.paired else "corpus",
         data.source.name,
         tuple(cfg.data.delta_groups),
+        cfg.data.min_spread,
     )
 
 
