@@ -122,3 +122,19 @@ def test_the_yam_reaches_roughly_aligns_and_rests_before_closing(task: str, scri
         drop = tr[d - 1][1][2] - tr[d][1][2]  # from the aligned goal above to the bottom
         assert drop > 0.07 and (s - d) / 30.0 >= drop / script.DESCEND_SPEED - 1 / 30  # a slow descent
         assert team.task.outcome.get(held)  # and the grasp holds
+
+
+def test_some_yam_descents_stop_part_way_then_go_on_down() -> None:
+    script = tape_measure._YamScript
+    with _drive(1, 10.0, "tape_measure", _yam_grasp) as (team, trace):  # seed 0 does not hesitate, 1 does
+        tr = trace["yam"]
+        phases = [p for p, _, _ in tr]
+        p, h, d, c = (_first(tr, x) for x in ("part_descend", "hesitate", "descend", "close"))
+        assert _first(tr, "align") < p < h < d < c
+        above = tr[h][1][2] - tr[h][2][2]  # the goal held while hesitating, above the grasp point
+        assert script.HESITATE_Z[0] - 0.003 <= above <= script.HESITATE_Z[1] + 0.003
+        assert set(phases[h:d]) == {"hesitate"}
+        assert all(np.array_equal(g, tr[h][1]) for _, g, _ in tr[h:d])  # still, not creeping down
+        assert script.HESITATE_S[0] <= (d - h) / 30.0 <= script.HESITATE_S[1] + 1 / 30
+        assert tr[d][1][2] - tr[d][2][2] < 0.005  # then all the way down
+        assert team.task.outcome.get("yam_grasped")  # and the grasp still holds

@@ -150,10 +150,11 @@ def grasp_from_above(
     rough: float = 0.0,
     dwell: float = 0.0,
     descend_speed: float | None = None,
+    hesitate: tuple[float, float] | None = None,
 ) -> bool:
-    """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> descend -> [settle]
-    -> close the gripper. Returns whether it changed the phase this tick (scripts make one transition per
-    tick).
+    """wait (the style's delay) -> approach above ``target`` (up and over) -> [align] -> [part of the descent
+    -> hesitate] -> descend -> [settle] -> close the gripper. Returns whether it changed the phase this tick
+    (scripts make one transition per tick).
 
     ``open_to``: the gripper command while approaching (0 = fully open). ``rough`` > 0: the approach heads
     for a first estimate of the target, off by up to ``rough`` m sideways (normal, std rough / 2, clipped),
@@ -163,7 +164,9 @@ def grasp_from_above(
     many seconds before closing, so a close that a policy places a few ticks early still happens around
     the target rather than above it. ``descend_speed``: cap the style's speed (m/s) from the descent on, so
     that a fast robot's action chunk from above the target ends around the bottom rather than after the
-    close."""
+    close. ``hesitate`` = (height m, seconds): the descent stops that high above the target, the hand held
+    still with the gripper open, then goes on down: demonstrations of the state a policy stops in when its
+    descent ends short (DART-style), followed by what to do there."""
     if op.phase == "wait" and t >= op.style.delay:
         op.grip = open_to
         miss = np.zeros(3)
@@ -178,6 +181,15 @@ def grasp_from_above(
     elif (op.phase == "approach" and op.at_goal()) or (op.phase == "align" and op.at_goal(0.004)):
         if descend_speed is not None:
             op.style.speed = min(op.style.speed, descend_speed)
+        if hesitate is not None:
+            op.aim(target + off(0, 0, hesitate[0]))
+            op.set_phase("part_descend", t)
+        else:
+            op.aim(target + off(0, 0, 0.002))
+            op.set_phase("descend", t)
+    elif op.phase == "part_descend" and op.at_goal(0.004):
+        op.set_phase("hesitate", t)
+    elif op.phase == "hesitate" and hesitate is not None and op.elapsed(t) >= hesitate[1]:
         op.aim(target + off(0, 0, 0.002))
         op.set_phase("descend", t)
     elif op.phase == "descend" and op.at_goal(0.006) and dwell > 0:
@@ -199,10 +211,18 @@ class GraspScript:
     REACH_ERROR = 0.0  # ``rough``
     DWELL = 0.0
     DESCEND_SPEED: float | None = None
+    #: Share of episodes whose descent stops part way (``grasp_from_above``'s ``hesitate``), and the
+    #: ranges its height above the target (m) and length (s) are drawn from.
+    HESITATE = 0.0
+    HESITATE_Z = (0.03, 0.07)
+    HESITATE_S = (0.4, 1.0)
 
     def __init__(self, op: Operator) -> None:
         self.op = op
         self.approach_z = float(op.rng.uniform(*self.APPROACH_Z))
+        self.hesitate: tuple[float, float] | None = None
+        if self.HESITATE > 0 and op.rng.random() < self.HESITATE:  # no draw for scripts that never hesitate
+            self.hesitate = (float(op.rng.uniform(*self.HESITATE_Z)), float(op.rng.uniform(*self.HESITATE_S)))
 
     def grasp(self, t: float, target: np.ndarray) -> bool:
         return grasp_from_above(
@@ -214,6 +234,7 @@ class GraspScript:
             rough=self.REACH_ERROR,
             dwell=self.DWELL,
             descend_speed=self.DESCEND_SPEED,
+            hesitate=self.hesitate,
         )
 
 

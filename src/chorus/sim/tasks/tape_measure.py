@@ -43,8 +43,9 @@ class TapeMeasure(Task):
     #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
     #: 5: the case is held higher, well clear of the approach heights; 6: the YAM's head camera sits beside its
     #: arm (on the mast behind the shoulder, the arm at rest hid the case); 7: the case lies within ±3 cm
-    #: (START_X, START_Y; it was ±12 cm).
-    revision = 7
+    #: (START_X, START_Y; it was ±12 cm); 8: half the YAM's descents stop 3-7 cm above the grasp for 0.4-1 s
+    #: and go on down (a policy stopped 5-7 cm short and closed there, a state no demonstration stood still in).
+    revision = 8
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
     record_tail_s = 1.0
 
@@ -147,6 +148,7 @@ class _YamScript(GraspScript):
     DESCEND_SPEED = 0.08
     #: Above the grasp before the descent, m: at least 11 cm under the hold height (revision 5).
     APPROACH_Z = (0.08, 0.12)
+    HESITATE = 0.5  # revision 8
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world = task, world
