@@ -1,12 +1,15 @@
-"""Where a basket_lift policy's grasps go wrong: decentralized rollouts logged per control tick.
+"""Where a policy's grasps go wrong: decentralized rollouts logged per control tick.
 
 Serves a checkpoint on localhost, runs ``--episodes`` scenes from ``--seed`` (torch's generator seeded with
 the scene seed before each, so two checkpoints meet the same policy noise), and records every tick's
-hand and handle positions and gripper commands. Prints, per robot, how often it grasped and where its
-hand was (relative to the handle, mm) on the tick it first closed; then the score, both robots' grasps
-and full successes — the numbers in docs/demo.md's last section:
+hand and grasp-target positions (basket_lift: each arm's handle; tape_measure: the YAM's grasp on the case,
+the Kinova's on the blade's tab; handover: each robot's grasp point on the book) and gripper commands.
+Prints, per robot, how often it grasped and where its hand was (relative to its target, mm) on the tick it
+first closed; then the score and full successes — the numbers in docs/demo.md's last section and
+docs/experiments.md's YAM section. ``--trace`` also prints the first episode every 0.5 s:
 
-    python scripts/diagnose_grasps.py CHECKPOINT [--episodes 30] [--seed 3000] [--execution-s 3]
+    python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
+        [--execution-s 3] [--trace]
 """
 
 from __future__ import annotations
@@ -21,8 +24,23 @@ from chorus.errors import ChorusError
 from chorus.runtime.evaluate import serve_checkpoints
 from chorus.runtime.rollout import mean_ci, run_rollout
 
-ROBOTS = ("arx", "kinova")
 CLOSED = 0.75  # a gripper command above this counts as "closing"
+
+
+def _tape_target(task, w, robot: str) -> np.ndarray:
+    from chorus.sim.tasks.tape_measure import CASE_HALF
+
+    if robot == "yam":  # the scripted YAM's grasp: 3 cm under the case's top
+        return task.case_pos(w) + np.array([0.0, 0.0, CASE_HALF[2] - 0.03])
+    return task.tab_pos(w)
+
+
+#: task -> ({robot: the outcome event that says it got hold of its object}, where each robot's grasp should be)
+TASKS = {
+    "basket_lift": ({"arx": "arx_grasped", "kinova": "kinova_grasped"}, lambda task, w, r: task.handle_pos(w, r)),
+    "tape_measure": ({"yam": "yam_grasped", "kinova": "pulled"}, _tape_target),
+    "handover": ({"yam": "yam_held", "kinova": "kinova_holds"}, lambda task, w, r: task.grasp_point(w, r)),
+}
 
 
 def main() -> int:
@@ -30,42 +48,60 @@ def main() -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--seed", type=int, default=3000)
-    ap.add_argument("--execution-s", type=float, default=None, help="default: the task's (5 s)")
+    ap.add_argument("--task", default="basket_lift", choices=sorted(TASKS))
+    ap.add_argument("--execution-s", type=float, default=None, help="default: the task's")
+    ap.add_argument("--trace", action="store_true", help="print the first episode's hands every 0.5 s")
     a = ap.parse_args()
-    scores, rows = [], {r: [] for r in ROBOTS}
+    held, target = TASKS[a.task]
+    robots = tuple(held)
+    scores, rows = [], {r: [] for r in robots}
     try:
         with serve_checkpoints(a.checkpoint) as connect:
             for seed in range(a.seed, a.seed + a.episodes):
-                log: dict[str, list] = {r: [] for r in ROBOTS}
+                log: dict[str, list] = {r: [] for r in robots}
 
                 def sink(team, _views, t, log=log) -> None:
                     w, task = team.world, team.task
-                    for r in ROBOTS:
+                    for r in robots:
                         ee, _ = w.controllers[r].ee_world(w.data)
-                        log[r].append((t, ee - task.handle_pos(w, r), float(w.targets[r][3])))
+                        log[r].append((t, ee - target(task, w, r), float(w.targets[r][3])))
 
                 torch.manual_seed(seed)
-                rep = run_rollout("basket_lift", connect, seed=seed, execution_s=a.execution_s, frame_sink=sink)
+                rep = run_rollout(a.task, connect, seed=seed, execution_s=a.execution_s, frame_sink=sink)
                 scores.append(rep.score)
-                for r in ROBOTS:
+                if a.trace and seed == a.seed:
+                    _print_trace(log)
+                for r in robots:
                     close = next(((t, off) for t, off, grip in log[r] if grip > CLOSED), None)
-                    rows[r].append((bool(rep.outcome.get(f"{r}_grasped")), close))
+                    rows[r].append((bool(rep.outcome.get(held[r])), close))
     except ChorusError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for r in ROBOTS:
+    for r in robots:
         closes = [c for _, c in rows[r] if c is not None]
         offs = np.array([off for _, off in closes]) * 1000 if closes else np.zeros((0, 3))
         print(
-            f"{r}: grasped {sum(g for g, _ in rows[r])}/{a.episodes}; first close at "
+            f"{r}: {held[r]} {sum(g for g, _ in rows[r])}/{a.episodes}; first close at "
             f"{np.median([t for t, _ in closes]) if closes else float('nan'):.1f} s (median), hand - handle "
             f"|x| {np.median(np.abs(offs[:, 0])):.0f}, |y| {np.median(np.abs(offs[:, 1])):.0f}, "
             f"z {np.median(offs[:, 2]):+.0f} mm (median over {len(closes)} closes)"
         )
-    both = sum(rows["arx"][i][0] and rows["kinova"][i][0] for i in range(a.episodes))
+    both = sum(all(rows[r][i][0] for r in robots) for i in range(a.episodes))
     m, ci = mean_ci(scores)
     print(f"score {m:.2f} ± {ci:.2f} (95%) over {a.episodes}; both grasped {both}; full {scores.count(1.0)}")
     return 0
+
+
+def _print_trace(log: dict[str, list]) -> None:
+    """Every 0.5 s of the episode: each robot's hand - target (mm) and gripper command."""
+    print("t (s)  " + "  ".join(f"{r}: dx dy dz (mm) grip" for r in log))
+    marks = np.arange(0.0, max(t for t, _, _ in next(iter(log.values()))) + 1e-9, 0.5)
+    for m in marks:
+        cols = []
+        for rows in log.values():
+            _, off, grip = min(rows, key=lambda row: abs(row[0] - m))
+            cols.append(" ".join(f"{v:+5.0f}" for v in off * 1000) + f" {grip:4.2f}")
+        print(f"{m:5.1f}  " + "   ".join(cols))
 
 
 if __name__ == "__main__":

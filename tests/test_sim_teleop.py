@@ -124,8 +124,9 @@ def test_the_yam_reaches_roughly_aligns_and_rests_before_closing(task: str, scri
         assert team.task.outcome.get(held)  # and the grasp holds
 
 
-def test_some_yam_descents_stop_part_way_then_go_on_down() -> None:
+def test_some_yam_descents_stop_part_way_then_go_on_down(monkeypatch: pytest.MonkeyPatch) -> None:
     script = tape_measure._YamScript
+    monkeypatch.setattr(script, "HESITATE", 0.5)  # off in every task now; tried on tape_measure (docs/sim.md)
     with _drive(1, 10.0, "tape_measure", _yam_grasp) as (team, trace):  # seed 0 does not hesitate, 1 does
         tr = trace["yam"]
         phases = [p for p, _, _ in tr]

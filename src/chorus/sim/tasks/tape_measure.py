@@ -43,9 +43,11 @@ class TapeMeasure(Task):
     #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
     #: 5: the case is held higher, well clear of the approach heights; 6: the YAM's head camera sits beside its
     #: arm (on the mast behind the shoulder, the arm at rest hid the case); 7: the case lies within ±3 cm
-    #: (START_X, START_Y; it was ±12 cm); 8: half the YAM's descents stop 3-7 cm above the grasp for 0.4-1 s
-    #: and go on down (a policy stopped 5-7 cm short and closed there, a state no demonstration stood still in).
-    revision = 8
+    #: (START_X, START_Y; it was ±12 cm). Tried and undone: half the descents hesitating part way
+    #: (``GraspScript.HESITATE = 0.5``, measured as "revision 8" in docs/experiments.md; the policy then
+    #: closed at the approach height instead). With ``HESITATE = 0`` nothing extra is drawn: revision 7's data.
+    #: The next change is revision 9: results cached under ``-rev8`` are that trial's.
+    revision = 7
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
     record_tail_s = 1.0
 
@@ -148,7 +150,6 @@ class _YamScript(GraspScript):
     DESCEND_SPEED = 0.08
     #: Above the grasp before the descent, m: at least 11 cm under the hold height (revision 5).
     APPROACH_Z = (0.08, 0.12)
-    HESITATE = 0.5  # revision 8
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world = task, world
