@@ -27,18 +27,10 @@ from chorus.runtime.rollout import mean_ci, run_rollout
 CLOSED = 0.75  # a gripper command above this counts as "closing"
 
 
-def _tape_target(task, w, robot: str) -> np.ndarray:
-    from chorus.sim.tasks.tape_measure import CASE_HALF
-
-    if robot == "yam":  # the scripted YAM's grasp: 3 cm under the case's top
-        return task.case_pos(w) + np.array([0.0, 0.0, CASE_HALF[2] - 0.03])
-    return task.tab_pos(w)
-
-
 #: task -> ({robot: the outcome event that says it got hold of its object}, where each robot's grasp should be)
 TASKS = {
     "basket_lift": ({"arx": "arx_grasped", "kinova": "kinova_grasped"}, lambda task, w, r: task.handle_pos(w, r)),
-    "tape_measure": ({"yam": "yam_grasped", "kinova": "pulled"}, _tape_target),
+    "tape_measure": ({"yam": "yam_grasped", "kinova": "pulled"}, lambda task, w, r: task.grasp_point(w, r)),
     "handover": ({"yam": "yam_held", "kinova": "kinova_holds"}, lambda task, w, r: task.grasp_point(w, r)),
 }
 
@@ -82,7 +74,7 @@ def main() -> int:
         offs = np.array([off for _, off in closes]) * 1000 if closes else np.zeros((0, 3))
         print(
             f"{r}: {held[r]} {sum(g for g, _ in rows[r])}/{a.episodes}; first close at "
-            f"{np.median([t for t, _ in closes]) if closes else float('nan'):.1f} s (median), hand - handle "
+            f"{np.median([t for t, _ in closes]) if closes else float('nan'):.1f} s (median), hand - target "
             f"|x| {np.median(np.abs(offs[:, 0])):.0f}, |y| {np.median(np.abs(offs[:, 1])):.0f}, "
             f"z {np.median(offs[:, 2]):+.0f} mm (median over {len(closes)} closes)"
         )

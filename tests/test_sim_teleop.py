@@ -100,8 +100,6 @@ def test_no_dwell_closes_right_after_the_descent(monkeypatch) -> None:
 
 
 def _yam_grasp(team: SimTeam, robot: str) -> np.ndarray:
-    if team.task.name == "tape_measure":
-        return team.task.case_pos(team.world) + np.array([0.0, 0.0, tape_measure.CASE_HALF[2] - 0.03])
     return team.task.grasp_point(team.world, robot)
 
 

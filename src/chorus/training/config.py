@@ -147,6 +147,8 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError("no training data: set --data.path to a team or corpus directory")
     if not 0.0 <= config.data.val_fraction < 1.0:
         raise ChorusError("data.val_fraction must be in [0, 1)")
+    if not config.data.min_spread > 0:
+        raise ChorusError(f"--data.min-spread must be > 0 (data units; default 1e-4), got {config.data.min_spread}")
     if config.ema_decay is not None and not 0.0 < config.ema_decay < 1.0:
         raise ChorusError("ema_decay must be in (0, 1)")
     if config.overwrite and config.resume:

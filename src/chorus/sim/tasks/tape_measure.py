@@ -100,6 +100,12 @@ class TapeMeasure(Task):
     def tab_pos(self, world: SimWorld) -> np.ndarray:
         return world.data.geom_xpos[world.geom_id("tape_tab")].copy()
 
+    def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
+        """Where a robot's grasp goes: the YAM's 3 cm under the case's top, the Kinova's on the tab."""
+        if robot == "yam":
+            return self.case_pos(world) + off(0, 0, CASE_HALF[2] - 0.03)
+        return self.tab_pos(world)
+
     def workspace_geoms(self, world: SimWorld) -> set[int]:
         return {world.geom_id("tape_case"), world.geom_id("tape_tab"), world.geom_id("table")}
 
@@ -158,7 +164,7 @@ class _YamScript(GraspScript):
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        grasp = task.case_pos(w) + off(0, 0, CASE_HALF[2] - 0.03)
+        grasp = task.grasp_point(w, "yam")
         if self.grasp(t, grasp):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
