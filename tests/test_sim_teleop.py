@@ -137,3 +137,18 @@ def test_some_yam_descents_stop_part_way_then_go_on_down(monkeypatch: pytest.Mon
         assert script.HESITATE_S[0] <= (d - h) / 30.0 <= script.HESITATE_S[1] + 1 / 30
         assert tr[d][1][2] - tr[d][2][2] < 0.005  # then all the way down
         assert team.task.outcome.get("yam_grasped")  # and the grasp still holds
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_handover_kinova_reaches_roughly_aligns_and_rests_before_closing(seed: int) -> None:
+    script = handover._KinovaScript
+    with _drive(seed, 18.0, "handover", _yam_grasp) as (team, trace):
+        tr = trace["kinova"]
+        phases = [p for p, _, _ in tr]
+        r, a, d, s, c = (_first(tr, p) for p in ("approach", "align", "descend", "settle", "close"))
+        assert _first(tr, "drive") < r < a < d < s < c
+        first = np.linalg.norm(tr[r][1][:2] - tr[r][2][:2])  # the rough reach, above the book's free side
+        assert first <= script.REACH_ERROR * np.sqrt(2) + 0.005
+        assert np.linalg.norm(tr[d][1][:2] - tr[d][2][:2]) < 0.005  # aligned: the descent starts right above
+        assert set(phases[s:c]) == {"settle"} and abs((c - s) / 15.0 - script.DWELL) <= 1 / 15 + 1e-9
+        assert team.task.outcome.get("kinova_holds")  # the YAM let go and the Kinova has the book

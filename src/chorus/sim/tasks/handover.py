@@ -41,8 +41,9 @@ class Handover(Task):
     #: 2: the YAM reaches roughly, aligns above the book and rests before closing; 3: it descends slowly and
     #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success;
     #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book);
-    #: 6: the book stands within ±3 cm of the middle.
-    revision = 6
+    #: 6: the book stands within ±3 cm of the middle; 7: the Kinova's grasp as basket_lift's (a rough reach
+    #: then align, the gripper wide open, a rest before closing; see _KinovaScript).
+    revision = 7
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
     record_tail_s = 1.0
 
@@ -201,20 +202,37 @@ class _YamScript(GraspScript):
 
 
 class _KinovaScript:
-    """drive up to the table -> wait until the YAM presents the book -> approach above the book's free
-    side -> descend -> close -> hold; once the YAM let go, take the book back toward itself."""
+    """drive up to the table -> wait until the YAM presents the book -> approach roughly above the book's free
+    side -> align -> descend -> settle -> close -> hold; once the YAM let go, take the book back toward itself.
+
+    Revision 7: basket_lift's grasp recipe, which its Kinova policy learned (grasped 10/10 there) — a first
+    reach off by up to 3 cm and the alignment that corrects it, the gripper wide open (9 cm for a 3.4 cm
+    book; at 0.3 closed, 6.3 cm, a policy's 1-3 cm reach error put a finger on the book's edge) and a rest
+    at the bottom before closing. Before, the Kinova policy reached the book in 7 of 20 perturbed trials
+    and held it in none (docs/experiments.md)."""
+
+    REACH_ERROR = 0.03
+    OPEN_TO = 0.0
+    DWELL = 0.6
+    APPROACH_Z = 0.08
+    DESCEND_SPEED = 0.12
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
         self.peer: _YamScript | None = None
         start_y = task.kinova_start[1]
         self.drive = start_y - 0.48  # the base stops 0.48 m from the table centre
+        self.miss = np.zeros(3)  # the first reach's error, drawn when the reach starts
 
     def presented(self) -> bool:
         return self.peer is not None and self.peer.op.phase == "present" and self.peer.op.at_goal(0.02)
 
+    def above(self) -> np.ndarray:
+        return self.task.grasp_point(self.world, "kinova") + off(0, 0, self.APPROACH_Z)
+
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
+        target = task.grasp_point(w, "kinova")
         if op.phase == "wait" and t >= op.style.delay:
             op.base = np.array([0.0, 0.0, 0.0])
             op.base[0] = self.drive  # odometry: forward along the robot's own x
@@ -222,19 +240,30 @@ class _KinovaScript:
             op.set_phase("drive", t)
         elif op.phase == "drive" and op.elapsed(t) > 1.5 and self.presented():
             op.hold_local = False
-            op.grip = 0.3
-            above = task.grasp_point(w, "kinova") + off(0, 0, 0.08)
-            op.aim(above, via_height=above[2])
+            op.grip = self.OPEN_TO
+            r = self.REACH_ERROR
+            self.miss[:2] = np.clip(op.rng.normal(0.0, r / 2, 2), -r, r)
+            first = self.above() + self.miss
+            op.aim(first, via_height=first[2])
             op.set_phase("approach", t)
         elif op.phase == "approach":
-            op.retarget(task.grasp_point(w, "kinova") + off(0, 0, 0.08))  # the book may still sway
-            if op.at_goal() and task.book_speed(w) < 0.03:
-                op.style.speed = min(op.style.speed, 0.12)
-                op.aim(task.grasp_point(w, "kinova"))
+            op.retarget(self.above() + self.miss)  # the book may still sway
+            if op.at_goal():
+                op.aim(self.above())
+                op.set_phase("align", t)
+        elif op.phase == "align":
+            op.retarget(self.above())
+            if op.at_goal(0.004) and task.book_speed(w) < 0.03:
+                op.style.speed = min(op.style.speed, self.DESCEND_SPEED)
+                op.aim(target)
                 op.set_phase("descend", t)
         elif op.phase == "descend":
-            op.retarget(task.grasp_point(w, "kinova"))
+            op.retarget(target)
             if op.at_goal(0.006):
+                op.set_phase("settle", t)
+        elif op.phase == "settle":
+            op.retarget(target)
+            if op.elapsed(t) >= self.DWELL:
                 op.grip = 1.0
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
