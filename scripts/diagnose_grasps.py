@@ -9,7 +9,10 @@ first closed; then the score and full successes — the numbers in docs/demo.md'
 docs/experiments.md's YAM section. ``--trace`` also prints the first episode every 0.5 s:
 
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
-        [--execution-s 3] [--trace]
+        [--execution-s 3] [--trace] [--scripted yam] [--perturb left]
+
+``--scripted ROBOT`` drives that robot with the task's scripted operator (Q2's protocol: only the other
+robot's policy is under test); ``--perturb`` is the handover's teammate perturbation.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ def main() -> int:
     ap.add_argument("--task", default="basket_lift", choices=sorted(TASKS))
     ap.add_argument("--execution-s", type=float, default=None, help="default: the task's")
     ap.add_argument("--trace", action="store_true", help="print the first episode's hands every 0.5 s")
+    ap.add_argument("--scripted", nargs="*", default=[], help="robots driven by the task's scripted operator")
+    ap.add_argument("--perturb", default=None, help="the task's teammate perturbation (handover: left | right)")
     a = ap.parse_args()
     held, target = TASKS[a.task]
     robots = tuple(held)
@@ -59,7 +64,15 @@ def main() -> int:
                         log[r].append((t, ee - target(task, w, r), float(w.targets[r][3])))
 
                 torch.manual_seed(seed)
-                rep = run_rollout(a.task, connect, seed=seed, execution_s=a.execution_s, frame_sink=sink)
+                rep = run_rollout(
+                    a.task,
+                    connect,
+                    seed=seed,
+                    execution_s=a.execution_s,
+                    frame_sink=sink,
+                    scripted=tuple(a.scripted),
+                    perturb=a.perturb,
+                )
                 scores.append(rep.score)
                 if a.trace and seed == a.seed:
                     _print_trace(log)

@@ -185,3 +185,33 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     (ckpt / "COMPLETE").unlink()
     with pytest.raises(ChorusError, match="not a complete diffusion-policy checkpoint"):
         load_diffusion(ckpt)
+
+
+def test_the_normalisation_floor_travels_with_the_diffusion_checkpoint(team_with_stats, tmp_path) -> None:
+    import json
+
+    from chorus.baselines.diffusion.policy import DiffusionRobots
+    from chorus.baselines.diffusion.train import META, DiffusionTrainConfig, load_diffusion, train_diffusion
+    from chorus.transforms import MIN_SCALE, Normalizer
+
+    _, _, stats, _ = load_diffusion(
+        train_diffusion(
+            team_with_stats,
+            "kinova",
+            tmp_path / "probe",
+            DiffusionTrainConfig(steps=1, batch_size=2, image_size=16, horizon=8, warmup_steps=1),
+        )
+    )
+    default = Normalizer.from_stats(stats.state)
+    floor = float(default.scale.max()) + 1.0  # above every dim's spread: every dim is only shifted
+    cfg = DiffusionTrainConfig(steps=1, batch_size=2, image_size=16, horizon=8, warmup_steps=1, min_spread=floor)
+    ckpt = train_diffusion(team_with_stats, "kinova", tmp_path / "kinova", cfg)
+    meta = json.loads((ckpt / META).read_text())
+    assert meta["train"]["min_spread"] == floor
+    state_norm, action_norm = DiffusionRobots([ckpt]).norms["kinova"]
+    assert np.all(state_norm.scale == 1.0) and np.all(action_norm.scale == 1.0)
+    assert not np.all(default.scale == 1.0)  # the default scales some of the kinova's dims
+    del meta["train"]["min_spread"]  # a checkpoint from before the floor was recorded
+    (ckpt / META).write_text(json.dumps(meta))
+    state_norm, _ = DiffusionRobots([ckpt]).norms["kinova"]
+    assert np.array_equal(state_norm.scale, Normalizer.from_stats(stats.state, min_spread=MIN_SCALE).scale)

@@ -14,7 +14,9 @@ from chorus.experiments.table1 import measure
 
 
 @pytest.mark.timeout(1200)
-def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None:
+def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys, monkeypatch) -> None:
+    from chorus.experiments import harness
+
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, rollouts=1, budget=Budget(steps=2), demos=2)
     report = run_experiment("q2", s)
     for method in ("chorus", "wo_ws"):
@@ -50,6 +52,15 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys) -> None
     more = HarnessSettings(s.reports, s.work, seeds=1, rollouts=1, budget=Budget(steps=3), demos=2)
     cell = ("handover", "chorus", 0, "perturb_left")
     assert cell_path(more, *cell) != cell_path(s, *cell)
+    # A new way of evaluating re-evaluates the cached models (new cells and videos), it does not retrain.
+    trained = {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")}
+    monkeypatch.setattr(harness, "EVAL_VERSION", harness.EVAL_VERSION + 1)
+    new = cell_path(s, *cell)
+    assert f"-eval{harness.EVAL_VERSION}" in new.as_posix() and not new.exists()
+    run_experiment("q2", s)
+    assert new.is_file() and json.loads(new.read_text())["scores"]
+    assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
+    assert f"-eval{harness.EVAL_VERSION}_perturb_left.mp4" in report.read_text()
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:
@@ -112,3 +123,19 @@ def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_pa
     after = cell_path(s, "handover", "chorus", 0, "standard")
     assert before != after and "steps1200-demos2-rev8" in after.as_posix()
     assert demos_tag(s, "basket_lift") == "demos2-rev4"
+
+
+def test_another_normalisation_floor_is_another_model_and_cell(tmp_path: Path, monkeypatch) -> None:
+    import dataclasses
+
+    from chorus.training import presets
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    before = budget_tag(s, "handover", "chorus")
+    assert "floor" not in before  # the presets are at π0.5's default
+    cfg, text = presets._PRESETS["handover"]
+    floored = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=0.01))
+    monkeypatch.setitem(presets._PRESETS, "handover", (floored, text))
+    assert budget_tag(s, "handover", "chorus") == before + "-floor0.01"
+    assert budget_tag(s, "handover", "diffusion").endswith("-floor0.01")  # diffusion trains with it too
+    assert "floor" not in budget_tag(s, "basket_lift", "chorus")

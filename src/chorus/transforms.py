@@ -62,11 +62,16 @@ class Normalizer:
     """Maps a robot's raw vectors to ~[-1, 1] (quantile, π0.5's convention) or to z-scores, and back.
 
     quantile: y = 2 (x - q01) / (q99 - q01) - 1; zscore: y = (x - mean) / std. Constant dimensions are
-    shifted by their centre and left unscaled, so they stay finite and invertible.
+    shifted by their centre and left unscaled, so a jittering input stays finite; mapped back they are
+    their centre, since the data never varied them: a model's error there (a few hundredths) would
+    otherwise come out in the data's own units — a base that never moved drifting centimetres, a hand
+    that never turned wobbling. (π0.5's quantile map, dividing by q99 - q01 + 1e-6, does the same to its
+    outputs by shrinking the error a millionfold.)
     """
 
     center: np.ndarray  # (D,) float64
     scale: np.ndarray  # (D,) float64, never below min_spread
+    constant: np.ndarray | None = None  # (D,) bool: dims whose spread was below min_spread (None: none)
 
     @classmethod
     def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile", min_spread: float = MIN_SCALE) -> Normalizer:
@@ -76,8 +81,9 @@ class Normalizer:
         if not min_spread > 0:
             raise ChorusError(f"min_spread must be > 0, got {min_spread}")
         center, spread = _center_spread(stats, mode)
-        scale = np.where(spread < min_spread, 1.0, spread)
-        return cls(center.astype(np.float64), scale.astype(np.float64))
+        constant = spread < min_spread
+        scale = np.where(constant, 1.0, spread)
+        return cls(center.astype(np.float64), scale.astype(np.float64), constant)
 
     @property
     def dim(self) -> int:
@@ -87,7 +93,11 @@ class Normalizer:
         return ((np.asarray(x, np.float64) - self.center) / self.scale).astype(np.float32)
 
     def unnormalize(self, y: np.ndarray) -> np.ndarray:
-        return (np.asarray(y, np.float64) * self.scale + self.center).astype(np.float32)
+        """Back to the data's units; constant dims are their centre, whatever ``y`` holds there."""
+        x = np.asarray(y, np.float64) * self.scale + self.center
+        if self.constant is not None and self.constant.any():
+            x = np.where(self.constant, self.center, x)
+        return x.astype(np.float32)
 
 
 def pad_dims(x: np.ndarray, width: int = MAX_DIM) -> tuple[np.ndarray, np.ndarray]:

@@ -131,19 +131,37 @@ def demos_tag(s: HarnessSettings, task: str) -> str:
 
 
 def budget_tag(s: HarnessSettings, task: str, method: str) -> str:
-    """Cells and models are cached per budget: a run with more steps, other demonstrations or a changed
-    demonstrator never reuses them."""
-    return f"steps{get_method(method).steps(s.budget)}-{demos_tag(s, task)}"
+    """Cells and models are cached per budget: a run with more steps, other demonstrations, a changed
+    demonstrator or another normalisation floor (``-floor<F>`` when the task's preset is not at π0.5's
+    default) never reuses them."""
+    from chorus.training.presets import get_preset
+    from chorus.transforms import MIN_SCALE
+
+    floor = get_preset(task).data.min_spread
+    suffix = f"-floor{floor:g}" if floor != MIN_SCALE else ""
+    return f"steps{get_method(method).steps(s.budget)}-{demos_tag(s, task)}{suffix}"
+
+
+#: Goes up whenever how a trained model is evaluated changes (serving, execution, scoring): cells and
+#: videos carry it (``-eval<V>``), models do not, so a rerun re-evaluates cached models instead of mixing
+#: results of two evaluations. 2: a dimension constant in a robot's data comes out as that constant
+#: (``chorus.transforms.Normalizer``); before, a model's error there went to the robot in its own units.
+EVAL_VERSION = 2
+
+
+def cell_tag(s: HarnessSettings, task: str, method: str) -> str:
+    """``budget_tag`` plus the evaluation version."""
+    return budget_tag(s, task, method) + (f"-eval{EVAL_VERSION}" if EVAL_VERSION > 1 else "")
 
 
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
-    return s.reports / "cache" / task / method / budget_tag(s, task, method) / f"seed{seed}" / f"{protocol}.json"
+    return s.reports / "cache" / task / method / cell_tag(s, task, method) / f"seed{seed}" / f"{protocol}.json"
 
 
 def video_path(s: HarnessSettings, task: str, method: str, protocol: str) -> Path:
     """The first rollout's video of a cell, keyed like the cell (budget, demonstrations, revision), so a
     report never links a video of another model."""
-    return s.reports / "videos" / f"{task}_{method}_{budget_tag(s, task, method)}_{protocol}.mp4"
+    return s.reports / "videos" / f"{task}_{method}_{cell_tag(s, task, method)}_{protocol}.mp4"
 
 
 def read_cell(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> dict[str, Any] | None:

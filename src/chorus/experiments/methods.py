@@ -77,12 +77,17 @@ def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget
     from chorus.baselines.diffusion.train import DiffusionTrainConfig, chunk_horizon, train_diffusion
     from chorus.data.team import TeamDataset
     from chorus.sim.tasks import get_task
+    from chorus.training.presets import get_preset
 
     execution_s = get_task(task).execution_s
+    floor = get_preset(task).data.min_spread  # the same normalisation floor as the task's VLA policies
     out_ckpts = {}
     for r in TeamDataset(data, check_videos=False).robots:
         cfg = DiffusionTrainConfig(
-            steps=budget.diffusion_steps, horizon=chunk_horizon(r.spec.control_hz, execution_s), seed=seed
+            steps=budget.diffusion_steps,
+            horizon=chunk_horizon(r.spec.control_hz, execution_s),
+            seed=seed,
+            min_spread=floor,
         )
         out_ckpts[r.name] = str(train_diffusion(data, r.name, out / r.name, cfg))
     return out_ckpts

@@ -18,6 +18,7 @@ from chorus.data.corpus import open_source
 from chorus.data.stats import NORM_STATS_NAME, RobotStats, load_stats
 from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
 from chorus.errors import ChorusError
+from chorus.transforms import MIN_SCALE
 
 
 def images_to_tensor(images: np.ndarray) -> torch.Tensor:
@@ -69,12 +70,21 @@ class HistoryDataset(torch.utils.data.Dataset):
 
 
 def robot_datasets(
-    root: str | Path, robot: str, *, horizon: int, image_size: int, n_obs_steps: int, val_fraction: float, seed: int
+    root: str | Path,
+    robot: str,
+    *,
+    horizon: int,
+    image_size: int,
+    n_obs_steps: int,
+    val_fraction: float,
+    seed: int,
+    min_spread: float = MIN_SCALE,
 ) -> tuple[HistoryDataset, HistoryDataset | None, RobotStats]:
-    """Train / validation samples of one robot of a team (whole episodes held out), and its norm stats."""
+    """Train / validation samples of one robot of a team (whole episodes held out), and its norm stats;
+    ``min_spread`` is the normalisation floor (``chorus.transforms.Normalizer.from_stats``)."""
     source = open_source(root)
     stats = load_stats(Path(root) / NORM_STATS_NAME)
-    cfg = TupleConfig(horizon=horizon, image_hw=(image_size, image_size), frame_source="memory")
+    cfg = TupleConfig(horizon=horizon, image_hw=(image_size, image_size), frame_source="memory", min_spread=min_spread)
     train_eps, val_eps = split_source(source, val_fraction, seed)
     only = {r: (e if r == robot else []) for r, e in train_eps.items()}
     train = HistoryDataset(TeamTupleDataset(source, stats, cfg, episodes=only), robot, n_obs_steps)

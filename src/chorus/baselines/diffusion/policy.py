@@ -20,7 +20,7 @@ from chorus.baselines.diffusion.train import load_diffusion
 from chorus.errors import ChorusError
 from chorus.policy import ObservationError, Query, check_observation, robot_metadata
 from chorus.training.checkpoints import RobotCard
-from chorus.transforms import Normalizer, resize_image
+from chorus.transforms import MIN_SCALE, Normalizer, resize_image
 
 
 class DiffusionRobots:
@@ -32,13 +32,18 @@ class DiffusionRobots:
         self.robots: dict[str, RobotCard] = {}
         self.norms: dict[str, tuple[Normalizer, Normalizer]] = {}
         for p in paths:
-            model, card, stats, _ = load_diffusion(p)
+            model, card, stats, meta = load_diffusion(p)
             if card.name in self.robots:
                 raise ChorusError(f"two diffusion checkpoints for robot '{card.name}'")
             self.models[card.name] = model.to(device)
             self.robots[card.name] = card
-            # trained through the shared pipeline's default quantile normalisation
-            self.norms[card.name] = (Normalizer.from_stats(stats.state), Normalizer.from_stats(stats.action))
+            # trained through the shared pipeline's quantile normalisation, with the floor it recorded
+            # (checkpoints from before it was recorded were all trained with the default)
+            floor = float(meta.get("train", {}).get("min_spread", MIN_SCALE))
+            self.norms[card.name] = (
+                Normalizer.from_stats(stats.state, min_spread=floor),
+                Normalizer.from_stats(stats.action, min_spread=floor),
+            )
 
     @classmethod
     def load(cls, path: str | Path, *, device: str = "cpu") -> DiffusionRobots:

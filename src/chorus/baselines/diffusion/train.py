@@ -28,6 +28,7 @@ from chorus.data.stats import ArrayStats, RobotStats
 from chorus.errors import ChorusError
 from chorus.training.checkpoints import COMPLETE, RobotCard
 from chorus.training.schedule import warmup_cosine
+from chorus.transforms import MIN_SCALE
 
 FORMAT = "chorus.diffusion/v1"
 META = "diffusion.json"
@@ -52,6 +53,9 @@ class DiffusionTrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     log_every: int = 50
+    #: Normalisation floor (data units): dims whose spread is below it are only shifted (``Normalizer``);
+    #: recorded in the checkpoint and used when serving.
+    min_spread: float = MIN_SCALE
 
 
 def chunk_horizon(hz: float, execution_s: float) -> int:
@@ -101,6 +105,7 @@ def train_diffusion(
         n_obs_steps=config.n_obs_steps,
         val_fraction=config.val_fraction,
         seed=config.seed,
+        min_spread=config.min_spread,
     )
     train.tuples.preload(show_progress=True)
     spec = train.spec
