@@ -42,8 +42,10 @@ class Handover(Task):
     #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success;
     #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book);
     #: 6: the book stands within ±3 cm of the middle; 7: the Kinova's grasp as basket_lift's (a rough reach
-    #: then align, the gripper wide open, a rest before closing; see _KinovaScript).
-    revision = 7
+    #: then align, the gripper wide open, a rest before closing; see _KinovaScript); 8: the Kinova starts
+    #: 73 ± 1 cm from the table (before: 68 or 78) and within ±1.5 cm sideways (before: ±5), see
+    #: configure_episode.
+    revision = 8
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
     record_tail_s = 1.0
 
@@ -58,8 +60,8 @@ class Handover(Task):
 
     def scene(self, rng: np.random.Generator) -> str:
         # The book stands within ±3 cm of the desk's middle (revision 6; before, at one of three places 10 cm
-        # apart, which the tiny CPU policy could not tell apart: docs/experiments.md); the Kinova starts at one
-        # of two distances and drives its base up to the table.
+        # apart, which the tiny CPU policy could not tell apart: docs/experiments.md); the Kinova drives its
+        # base up to the table from where configure_episode put it.
         self.book_start = (float(rng.uniform(-0.03, 0.03)), -0.11)
         hx, hy, hz = BOOK_HALF
         extra = ""
@@ -85,7 +87,12 @@ class Handover(Task):
         return getattr(self, "_kinova_start", (0.0, 0.72))
 
     def configure_episode(self, rng: np.random.Generator) -> None:
-        self._kinova_start = (float(rng.uniform(-0.05, 0.05)), float(rng.choice([0.68, 0.78])))
+        # Revision 8: one start distance (±1 cm) and ±1.5 cm sideways. With two distances 10 cm apart and
+        # ±5 cm sideways, how far to drive and where the book is relative to the base could only be read
+        # from the cameras, which the tiny policy does not localise from (docs/experiments.md): its drive
+        # ended between the two (its base odometry target wandering 2-7 cm per episode) and its reach
+        # fell 5-9 cm short of the book.
+        self._kinova_start = (float(rng.uniform(-0.015, 0.015)), float(rng.uniform(0.72, 0.74)))
 
     # ------------------------------------------------------------------------------------------- state
     def book(self, world: SimWorld) -> tuple[np.ndarray, np.ndarray]:
