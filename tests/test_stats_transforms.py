@@ -59,19 +59,8 @@ def test_constant_dimensions_do_not_blow_up(mode):
     probe = x[0].copy()
     probe[4] = 1.0 + 1e-3
     assert abs(n.normalize(probe)[4]) < 1e-2
-    assert np.all(n.scale >= MIN_SCALE)
-
-
-@pytest.mark.parametrize("mode", ["quantile", "zscore"])
-def test_a_dimension_constant_in_the_data_comes_back_as_that_constant(mode):
-    x = _x()
-    n = Normalizer.from_stats(ArrayStats.compute(x), mode)
-    y = n.normalize(x[:3]).copy()
-    y[:, 4] += np.array([0.05, -0.2, 3.0])  # a model's error on the dim the data never varied
-    back = n.unnormalize(y)
-    assert np.all(back[:, 4] == 1.0)  # the constant: not 1.05, 0.8, 4.0 in the gripper's own units
-    np.testing.assert_allclose(back[:, :4], x[:3, :4], rtol=1e-6, atol=1e-5)  # the other dims invert
-    assert Normalizer(n.center, n.scale).unnormalize(y)[:, 4].tolist() != [1.0] * 3  # without the mask
+    assert n.unnormalize(n.normalize(probe))[4] == pytest.approx(1.0 + 1e-3, abs=1e-6)  # absolute: passed through
+    assert np.all(n.scale >= MIN_SCALE) and n.constant.tolist() == [False] * 4 + [True]
 
 
 def test_a_higher_min_spread_keeps_jitter_on_a_constant_dim_small():
@@ -83,8 +72,7 @@ def test_a_higher_min_spread_keeps_jitter_on_a_constant_dim_small():
     floor = Normalizer.from_stats(ArrayStats.compute(x), min_spread=1e-3)
     assert np.abs(floor.normalize(x)[:, 3]).max() < 2e-3  # only shifted
     assert np.array_equal(floor.scale[:3], default.scale[:3])  # dims with a real spread are unchanged
-    np.testing.assert_allclose(floor.unnormalize(floor.normalize(x))[:, :3], x[:, :3], atol=1e-6)
-    assert np.all(floor.unnormalize(floor.normalize(x))[:, 3] == np.float32(floor.center[3]))  # within the floor
+    np.testing.assert_allclose(floor.unnormalize(floor.normalize(x)), x, atol=1e-6)
     with pytest.raises(ChorusError, match="min_spread"):
         Normalizer.from_stats(ArrayStats.compute(x), min_spread=0.0)
 
@@ -195,6 +183,15 @@ def test_a_base_that_never_drove_holds_still_whatever_the_model_says():
     noisy[:, :3] = 0.04  # the model's error on the base offsets, in normalised units
     back = p.outputs(noisy, state, clip=False)
     assert np.array_equal(back[:, :3], np.tile(state[:3], (4, 1)).astype(np.float32))  # the base stays put
+    assert p.held_offsets.tolist() == [True] * 3 + [False] * 8
+    # Without delta actions nothing is held: a constant absolute dim is the model's to set.
+    offsets[:, 10] = 1.0  # a gripper always closed
+    absolute = RobotPipeline(
+        spec, RobotStats(stats.state, ArrayStats.compute(offsets)), slots=("top", "wrist"), image_hw=(8, 8)
+    )
+    noisy[:, 10] = 0.05
+    assert not absolute.held_offsets.any()
+    assert absolute.outputs(noisy, clip=False)[:, 10] == pytest.approx(1.05, abs=1e-6)
 
 
 def test_delta_heading_takes_the_short_way_round():

@@ -62,16 +62,13 @@ class Normalizer:
     """Maps a robot's raw vectors to ~[-1, 1] (quantile, π0.5's convention) or to z-scores, and back.
 
     quantile: y = 2 (x - q01) / (q99 - q01) - 1; zscore: y = (x - mean) / std. Constant dimensions are
-    shifted by their centre and left unscaled, so a jittering input stays finite; mapped back they are
-    their centre, since the data never varied them: a model's error there (a few hundredths) would
-    otherwise come out in the data's own units — a base that never moved drifting centimetres, a hand
-    that never turned wobbling. (π0.5's quantile map, dividing by q99 - q01 + 1e-6, does the same to its
-    outputs by shrinking the error a millionfold.)
+    shifted by their centre and left unscaled, so they stay finite and invertible (``constant`` marks
+    them; ``RobotPipeline`` holds the delta ones still on the way out).
     """
 
     center: np.ndarray  # (D,) float64
     scale: np.ndarray  # (D,) float64, never below min_spread
-    constant: np.ndarray | None = None  # (D,) bool: dims whose spread was below min_spread (None: none)
+    constant: np.ndarray  # (D,) bool: the dims whose spread was below min_spread
 
     @classmethod
     def from_stats(cls, stats: ArrayStats, mode: NormMode = "quantile", min_spread: float = MIN_SCALE) -> Normalizer:
@@ -93,11 +90,7 @@ class Normalizer:
         return ((np.asarray(x, np.float64) - self.center) / self.scale).astype(np.float32)
 
     def unnormalize(self, y: np.ndarray) -> np.ndarray:
-        """Back to the data's units; constant dims are their centre, whatever ``y`` holds there."""
-        x = np.asarray(y, np.float64) * self.scale + self.center
-        if self.constant is not None and self.constant.any():
-            x = np.where(self.constant, self.center, x)
-        return x.astype(np.float32)
+        return (np.asarray(y, np.float64) * self.scale + self.center).astype(np.float32)
 
 
 def pad_dims(x: np.ndarray, width: int = MAX_DIM) -> tuple[np.ndarray, np.ndarray]:
@@ -222,6 +215,14 @@ class RobotPipeline:
         self.state_norm = Normalizer.from_stats(stats.state, norm_mode, min_spread)
         self.action_norm = Normalizer.from_stats(stats.action, norm_mode, min_spread)
         self.delta = DeltaActions(spec, delta_groups)
+        #: (action_dim,) bool: delta dims whose offsets never varied in the data (a base that never drove).
+        #: Their offset comes out as the data's, whatever the model put there: a model's error on an offset
+        #: adds up tick after tick (the servo follows each new target), and a never-driven base crept
+        #: 0.5-15 cm over an episode. Absolute constant dims are left to the model: holding a YAM's hand
+        #: rotation exactly at its constant cut its handover pick from 4/20 to 0/20 (docs/data.md).
+        self.held_offsets = np.zeros(spec.action_dim, bool)
+        self.held_offsets[self.delta.action_idx] = True
+        self.held_offsets &= self.action_norm.constant
         self._slot_of = {c.name: c.slot_name for c in spec.cameras}
 
     def inputs(self, raw: dict[str, Any]) -> dict[str, Any]:
@@ -253,5 +254,6 @@ class RobotPipeline:
         if self.delta:
             if state is None:
                 raise ChorusError(f"'{self.spec.key}' predicts delta actions: outputs() needs the query's state")
+            a = np.where(self.held_offsets, self.action_norm.center, a)
             a = self.delta.to_absolute(a, state).astype(np.float32)
         return self.spec.clip_action(a).astype(np.float32) if clip else a

@@ -144,9 +144,10 @@ def budget_tag(s: HarnessSettings, task: str, method: str) -> str:
 
 #: Goes up whenever how a trained model is evaluated changes (serving, execution, scoring): cells and
 #: videos carry it (``-eval<V>``), models do not, so a rerun re-evaluates cached models instead of mixing
-#: results of two evaluations. 2: a dimension constant in a robot's data comes out as that constant
-#: (``chorus.transforms.Normalizer``); before, a model's error there went to the robot in its own units.
-EVAL_VERSION = 2
+#: results of two evaluations. 3: delta dims whose offsets never varied in a robot's data (the base of a
+#: robot that never drives) come out as the data's offset, not the model's (``RobotPipeline.outputs``);
+#: before, a model's error there added up into a drifting base. (2, superseded: every constant dim held.)
+EVAL_VERSION = 3
 
 
 def cell_tag(s: HarnessSettings, task: str, method: str) -> str:
