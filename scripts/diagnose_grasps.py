@@ -5,7 +5,9 @@ the scene seed before each, so two checkpoints meet the same policy noise), and 
 hand and grasp-target positions (basket_lift: each arm's handle; tape_measure: the YAM's grasp on the case,
 the Kinova's on the blade's tab; handover: each robot's grasp point on the book) and gripper commands.
 Prints, per robot, how often it grasped and where its hand was (relative to its target, mm) on the tick it
-first closed; then the score and full successes — the numbers in docs/demo.md's last section and
+first closed; then the score and full successes (basket_lift also: in how many episodes the basket once
+rested on the mat with both hands off it after both had held it, and in how many a hand took hold again
+after that) — the numbers in docs/demo.md's last section and
 docs/experiments.md's YAM section. ``--trace`` also prints the first episode every 0.5 s:
 
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
@@ -52,16 +54,20 @@ def main() -> int:
     held, target = TASKS[a.task]
     robots = tuple(held)
     scores, rows = [], {r: [] for r in robots}
+    placements: list[dict[str, bool]] = []
     try:
         with serve_checkpoints(a.checkpoint) as connect:
             for seed in range(a.seed, a.seed + a.episodes):
                 log: dict[str, list] = {r: [] for r in robots}
+                after: dict[str, bool] = {"placed": False, "regrasped": False}
 
-                def sink(team, _views, t, log=log) -> None:
+                def sink(team, _views, t, log=log, after=after) -> None:
                     w, task = team.world, team.task
                     for r in robots:
                         ee, _ = w.controllers[r].ee_world(w.data)
                         log[r].append((t, ee - target(task, w, r), float(w.targets[r][3])))
+                    if a.task == "basket_lift":
+                        _track_placement(task, w, after)
 
                 torch.manual_seed(seed)
                 rep = run_rollout(
@@ -74,6 +80,7 @@ def main() -> int:
                     perturb=a.perturb,
                 )
                 scores.append(rep.score)
+                placements.append(after)
                 if a.trace and seed == a.seed:
                     _print_trace(log)
                 for r in robots:
@@ -94,7 +101,27 @@ def main() -> int:
     both = sum(all(rows[r][i][0] for r in robots) for i in range(a.episodes))
     m, ci = mean_ci(scores)
     print(f"score {m:.2f} ± {ci:.2f} (95%) over {a.episodes}; both grasped {both}; full {scores.count(1.0)}")
+    if a.task == "basket_lift":
+        placed = [p for p in placements if p["placed"]]
+        print(
+            f"placed on the mat and let go {len(placed)}/{a.episodes}; a hand took hold again after that in "
+            f"{sum(p['regrasped'] for p in placed)}; of those placed, off the mat or tilted at the end "
+            f"{sum(not p['on_mat_at_end'] for p in placed)}"
+        )
     return 0
+
+
+def _track_placement(task, world, after: dict[str, bool]) -> None:
+    """basket_lift after the task is done: was the basket set down on the mat (both had held it, neither
+    holds it now), and did a hand take hold of it again later (a policy that does not stop)?"""
+    held = [world.grasping(r, {task.handle_geom(world, r)}) for r in ("arx", "kinova")]
+    both_held = task.outcome.get("arx_grasped", False) and task.outcome.get("kinova_grasped", False)
+    on_mat = task.on_mat(world)
+    if not after["placed"] and both_held and on_mat and not any(held):
+        after["placed"] = True
+    elif after["placed"] and any(held):
+        after["regrasped"] = True
+    after["on_mat_at_end"] = on_mat
 
 
 def _print_trace(log: dict[str, list]) -> None:
