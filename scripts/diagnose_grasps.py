@@ -67,7 +67,7 @@ def main() -> int:
                         ee, _ = w.controllers[r].ee_world(w.data)
                         log[r].append((t, ee - target(task, w, r), float(w.targets[r][3])))
                     if a.task == "basket_lift":
-                        _track_placement(task, w, after)
+                        _track_placement(task, w, robots, after)
 
                 torch.manual_seed(seed)
                 rep = run_rollout(
@@ -111,11 +111,11 @@ def main() -> int:
     return 0
 
 
-def _track_placement(task, world, after: dict[str, bool]) -> None:
+def _track_placement(task, world, robots: tuple[str, ...], after: dict[str, bool]) -> None:
     """basket_lift after the task is done: was the basket set down on the mat (both had held it, neither
     holds it now), and did a hand take hold of it again later (a policy that does not stop)?"""
-    held = [world.grasping(r, {task.handle_geom(world, r)}) for r in ("arx", "kinova")]
-    both_held = task.outcome.get("arx_grasped", False) and task.outcome.get("kinova_grasped", False)
+    held = [world.grasping(r, {task.handle_geom(world, r)}) for r in robots]
+    both_held = all(task.outcome.get(f"{r}_grasped", False) for r in robots)
     on_mat = task.on_mat(world)
     if not after["placed"] and both_held and on_mat and not any(held):
         after["placed"] = True

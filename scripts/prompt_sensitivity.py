@@ -17,7 +17,6 @@ import sys
 
 import numpy as np
 import torch
-from torch.utils.data import default_collate
 
 from chorus.data.team import team_prompt
 from chorus.errors import ChorusError
@@ -25,12 +24,6 @@ from chorus.policy import Policy, Query
 from chorus.sim.tasks import get_task
 from chorus.sim.tasks.base import TaskConfig
 from chorus.sim.team import SimTeam
-
-
-def _raw_chunks(policy: Policy, items: list[dict], noise: torch.Tensor) -> np.ndarray:
-    """(B, H, action_dim) normalised chunks for prepared query items."""
-    obs = policy.inputs.observation(default_collate(items))
-    return policy.model.sample_actions(obs, noise=noise, num_steps=policy.num_steps).float().numpy()
 
 
 def main() -> int:
@@ -44,7 +37,13 @@ def main() -> int:
         policy = Policy.load(a.checkpoint)
         cards = policy.robots
         if len(cards) < 2:
-            raise ChorusError("a shared policy for two or more robots is needed (this checkpoint has one)")
+            raise ChorusError("this checkpoint serves one robot: pass a CHORUS checkpoint trained on the whole team")
+        task = get_task(a.task)
+        if {p.name for p in task.robots()} != set(cards):
+            raise ChorusError(
+                f"the checkpoint serves {sorted(cards)} but task '{a.task}' has "
+                f"{sorted(p.name for p in task.robots())}: pass the task it was trained on"
+            )
         cam = next(iter(next(iter(cards.values())).spec.cameras))
         cfg = policy.model.config
         swap: dict[str, list[float]] = {r: [] for r in cards}
@@ -58,12 +57,12 @@ def main() -> int:
                     for r in names:
                         other = names[(names.index(r) + 1) % len(names)]
                         seen = team.handles[r].observe()
-                        item = policy._item(Query(r, {"images": seen["images"], "state": seen["state"]}))
+                        item = policy.prepare(Query(r, {"images": seen["images"], "state": seen["state"]}))
                         swapped = dict(item, prompt=team_prompt(cards[other].identity, cards[r].task))
                         g = torch.Generator().manual_seed(seed)
                         n1 = torch.randn((1, cfg.action_horizon, cfg.action_dim), generator=g)
                         n2 = torch.randn(n1.shape, generator=g)
-                        c = _raw_chunks(policy, [item, swapped, item], torch.cat([n1, n1, n2]))
+                        c = policy.sample([item, swapped, item], noise=torch.cat([n1, n1, n2]))
                         m = cards[r].spec.action_dim
                         swap[r].append(float(np.abs(c[0, :, :m] - c[1, :, :m]).mean()))
                         draws[r].append(float(np.abs(c[0, :, :m] - c[2, :, :m]).mean()))

@@ -136,7 +136,8 @@ class Policy:
             raise ObservationError("this policy was trained on single-robot tasks: send the 'task' text")
 
     # -------------------------------------------------------------------------------------- inference
-    def _item(self, q: Query) -> dict[str, Any]:
+    def prepare(self, q: Query) -> dict[str, Any]:
+        """One query as the model's input item: the robot's transformed state and images, and its prompt."""
         card, pipe = self.robots[q.robot], self.pipelines[q.robot]
         out = pipe.inputs({"state": np.asarray(q.obs["state"], np.float64), "images": dict(q.obs["images"])})
         task = q.obs.get("task") or card.task
@@ -159,13 +160,17 @@ class Policy:
         if not checked:
             for q in queries:
                 self.check(q.robot, q.obs)
-        batch = default_collate([self._item(q) for q in queries])
-        obs = self.inputs.observation(batch).to(self.device)
-        actions = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()
+        actions = self.sample([self.prepare(q) for q in queries], noise=noise)
         return [
             self.pipelines[q.robot].outputs(a, np.asarray(q.obs["state"], np.float64))
             for q, a in zip(queries, actions, strict=True)
         ]
+
+    @torch.no_grad()
+    def sample(self, items: Sequence[Mapping[str, Any]], *, noise: torch.Tensor | None = None) -> np.ndarray:
+        """Prepared items (:meth:`prepare`) -> (B, H, action_dim) float32 chunks, still normalised and padded."""
+        obs = self.inputs.observation(default_collate(list(items))).to(self.device)
+        return self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()
 
     def infer(self, robot: str, obs: Mapping[str, Any], *, noise: torch.Tensor | None = None) -> np.ndarray:
         return self.infer_batch([Query(robot, obs)], noise=noise)[0]
