@@ -13,6 +13,9 @@ docs/experiments.md's YAM section. ``--trace`` also prints the first episode eve
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
         [--execution-s 3] [--trace] [--scripted yam] [--perturb left]
 
+CHECKPOINT is one checkpoint for the whole team, or a harness ``models.json`` (its ``robots`` map names a
+checkpoint per robot: the per-robot policies of CHORUS w/o WS and the diffusion baseline).
+
 ``--scripted ROBOT`` drives that robot with the task's scripted operator (Q2's protocol: only the other
 robot's policy is under test); ``--perturb`` is the handover's teammate perturbation.
 """
@@ -20,7 +23,9 @@ robot's policy is under test); ``--perturb`` is the handover's teammate perturba
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -56,7 +61,7 @@ def main() -> int:
     scores, rows = [], {r: [] for r in robots}
     placements: list[dict[str, bool]] = []
     try:
-        with serve_checkpoints(a.checkpoint) as connect:
+        with serve_checkpoints(_checkpoints(a.checkpoint, robots)) as connect:
             for seed in range(a.seed, a.seed + a.episodes):
                 log: dict[str, list] = {r: [] for r in robots}
                 after: dict[str, bool] = {"placed": False, "regrasped": False}
@@ -109,6 +114,21 @@ def main() -> int:
             f"{sum(not p['on_mat_at_end'] for p in placed)}"
         )
     return 0
+
+
+def _checkpoints(arg: str, robots: tuple[str, ...]) -> str | dict[str, str]:
+    """A checkpoint directory as it is, or a harness models.json's {robot: checkpoint} for ``robots``."""
+    path = Path(arg)
+    if path.suffix != ".json":
+        return arg
+    try:
+        named = json.loads(path.read_text())["robots"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ChorusError(f"{arg} is not a harness models.json with a 'robots' map ({e})") from None
+    missing = [r for r in robots if r not in named]
+    if missing:
+        raise ChorusError(f"{arg} names no checkpoint for {', '.join(missing)} (it has {', '.join(named)})")
+    return {r: str(named[r]) for r in robots}
 
 
 def _track_placement(task, world, robots: tuple[str, ...], after: dict[str, bool]) -> None:
