@@ -11,7 +11,7 @@ after that) — the numbers in docs/demo.md's last section and
 docs/experiments.md's YAM section. ``--trace`` also prints the first episode every 0.5 s:
 
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
-        [--execution-s 3] [--trace] [--scripted yam] [--perturb left]
+        [--execution-s 3] [--trace] [--scripted yam] [--perturb left] [--gripper-open-below 0.5]
 
 CHECKPOINT is one checkpoint for the whole team, or a harness ``models.json`` (its ``robots`` map names a
 checkpoint per robot: the per-robot policies of CHORUS w/o WS and the diffusion baseline).
@@ -55,6 +55,7 @@ def main() -> int:
     ap.add_argument("--trace", action="store_true", help="print the first episode's hands every 0.5 s")
     ap.add_argument("--scripted", nargs="*", default=[], help="robots driven by the task's scripted operator")
     ap.add_argument("--perturb", default=None, help="the task's teammate perturbation (handover: left | right)")
+    ap.add_argument("--gripper-open-below", type=float, default=0.0, help="the executors' gripper dead band (0 = off)")
     a = ap.parse_args()
     held, target = TASKS[a.task]
     robots = tuple(held)
@@ -83,6 +84,7 @@ def main() -> int:
                     frame_sink=sink,
                     scripted=tuple(a.scripted),
                     perturb=a.perturb,
+                    gripper_open_below=a.gripper_open_below,
                 )
                 scores.append(rep.score)
                 placements.append(after)

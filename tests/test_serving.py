@@ -145,6 +145,26 @@ def test_executor_blend_cross_fades_chunk_boundaries() -> None:
         ChunkExecutor(FakeRequester(make, delay=1), hz=10, execute=5, low=[0], high=[1], blend=-1)
 
 
+def test_executor_gripper_dead_band_opens_small_commands_only() -> None:
+    # dim 1 is a gripper on [0, 2]; every chunk plans the gripper at 0.1, 0.9, 1.5 (of 2) and dim 0 at 0.1
+    plan = np.array([[0.1, 0.1], [0.1, 0.9], [0.1, 1.5]] * 4, np.float32)
+    mk = lambda q: plan  # noqa: E731
+
+    def run(**kw) -> np.ndarray:
+        ex = ChunkExecutor(FakeRequester(mk, delay=1), hz=10, execute=12, low=[0, 0], high=[2, 2],
+                           initial=np.zeros(2), **kw)  # fmt: skip
+        return np.stack([ex.tick({}) for _ in range(7)])[1:]  # ticks 1..6 run the chunk asked at tick 0
+
+    np.testing.assert_allclose(run(), plan[1:7])  # off by default: the plan as it is
+    cut = run(grippers=[1], open_below=0.5)  # below half the range (1.0) -> fully open (low = 0)
+    np.testing.assert_allclose(cut[:, 1], [0.0, 1.5, 0.0, 0.0, 1.5, 0.0])
+    np.testing.assert_allclose(cut[:, 0], 0.1)  # other dims untouched, however small
+    with pytest.raises(ValueError, match="open_below"):
+        ChunkExecutor(FakeRequester(mk, delay=0), hz=10, execute=4, low=[0], high=[1], grippers=[0], open_below=1.0)
+    with pytest.raises(ValueError, match="outside"):
+        ChunkExecutor(FakeRequester(mk, delay=0), hz=10, execute=4, low=[0], high=[1], grippers=[3], open_below=0.5)
+
+
 def test_execution_chunks_scale_with_the_rate() -> None:
     assert (execution_chunk(30), execution_chunk(15), execution_chunk(10, 3.0)) == (40, 20, 30)
 
@@ -195,6 +215,9 @@ def test_two_robots_query_at_once_and_get_their_own_layouts(server) -> None:
         assert a.shape == (pol.horizon, spec.action_dim) and a.dtype == np.float32
         assert (a >= spec.action_low - 1e-6).all() and (a <= spec.action_high + 1e-6).all()
     assert replies["kinova"]["actions"].shape[1] == 11 and replies["yam"]["actions"].shape[1] == 7
+    for name in ("kinova", "yam"):  # the metadata says which dims are grippers (the executor's dead band)
+        meta = pol.metadata()["robots"][name]
+        assert [meta["action_names"][i] for i in meta["gripper_dims"]] == ["gripper"]
     assert 2 in srv.batcher.batches[before:]  # one forward pass for both robots
     assert replies["kinova"]["server_timing"]["batch_size"] == 2
 
@@ -328,3 +351,32 @@ def test_realtime_rollout_keeps_wall_clock_pace(tmp_path: Path, checkpoint_sim: 
         srv.stop()
     assert wall >= 1.9  # the simulation never ran ahead of the wall clock (its last tick is at 1.9 s)
     assert all(s["requests"] >= 1 and s["chunks"] >= 1 for s in rep.robots.values()), rep.robots
+
+
+def test_rollout_gripper_dead_band_reaches_the_robots(checkpoint_sim: Path, monkeypatch) -> None:
+    """``gripper_open_below`` travels from the rollout to every robot's executor: the grippers the
+    simulator is told to drive are fully open or at least half closed, never in between."""
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 3.0)
+    srv = PolicyServer(Policy.load(checkpoint_sim), port=0)
+    port = srv.start_in_thread()
+
+    def grippers(open_below: float) -> np.ndarray:
+        seen: list[float] = []
+
+        def sink(team, _views, _t) -> None:
+            seen.extend(float(team.world.targets[r][3]) for r in ("arx", "kinova"))
+
+        run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), seed=5, frame_sink=sink,
+                    gripper_open_below=open_below)  # fmt: skip
+        return np.array(seen)
+
+    try:
+        free, banded = grippers(0.0), grippers(0.5)
+    finally:
+        srv.stop()
+    between = lambda g: (g > 1e-6) & (g < 0.5)  # noqa: E731
+    assert between(free).any()  # the barely trained policy's grippers do sit part-way closed
+    assert not between(banded).any() and len(banded) == len(free)

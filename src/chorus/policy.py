@@ -69,8 +69,8 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
 
 
 def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[str, Any]:
-    """One robot's entry of a server's metadata: rate, action layout and limits, cameras, prompt, horizon,
-    and how many consecutive observations each query carries (``n_obs_steps``)."""
+    """One robot's entry of a server's metadata: rate, action layout (which dims are grippers) and limits,
+    cameras, prompt, horizon, and how many consecutive observations each query carries (``n_obs_steps``)."""
     s = card.spec
     return {
         "embodiment": s.key,
@@ -78,6 +78,7 @@ def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[
         "action_dim": s.action_dim,
         "state_dim": s.state_dim,
         "action_names": s.action_names,
+        "gripper_dims": [int(i) for i in np.flatnonzero(s.gripper_action_mask)],
         "action_low": s.action_low.astype(np.float32),
         "action_high": s.action_high.astype(np.float32),
         "cameras": {c.name: [c.height, c.width] for c in s.cameras},

@@ -40,6 +40,9 @@ class Rollout:
     distractors: bool = False  # evaluation clutter absent from the demonstrations
     execution_s: float | None = None  # seconds of each chunk executed; default: the task's (paper App. B)
     blend_s: float = 0.0  # cross-fade each new chunk into the old one's plan over this many seconds
+    #: gripper dead band: commands below this fraction of the gripper's range are sent fully open (0 = off;
+    #: 0.5 cures the YAM's early close on tape_measure, docs/experiments.md)
+    gripper_open_below: float = 0.0
     server: str | None = None  # HOST:PORT of a running `chorus serve`; default: serve in this process
     api_key: str | None = None
     video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
@@ -60,6 +63,8 @@ class Rollout:
             raise ChorusError("--episodes must be at least 1")
         if self.blend_s < 0:
             raise ChorusError(f"--blend-s must be >= 0 seconds, got {self.blend_s}")
+        if not 0.0 <= self.gripper_open_below < 1.0:
+            raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {self.gripper_open_below}")
         if self.execution_s is not None and self.execution_s <= 0:
             raise ChorusError(f"--execution-s must be > 0 seconds, got {self.execution_s}")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
@@ -72,6 +77,7 @@ class Rollout:
             self.execution_s,
             centralized=self.centralized,
             blend_s=self.blend_s,
+            gripper_open_below=self.gripper_open_below,
         )
         with contextlib.ExitStack() as stack:
             if self.server is None:

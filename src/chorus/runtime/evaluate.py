@@ -31,6 +31,7 @@ class EvalSettings:
     execution_s: float | None = None
     perturb: str | None = None
     blend_s: float = 0.0  # cross-fade of chunk boundaries (ChunkExecutor's blend), seconds
+    gripper_open_below: float = 0.0  # gripper commands below this fraction of the range sent fully open; 0 = off
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (perturbation protocol)
     centralized: bool = False  # one policy for the whole team, fed every robot's observation (a baseline)
 
@@ -99,6 +100,7 @@ def evaluate(
                 distractors=settings.distractors,
                 execution_s=settings.execution_s,
                 blend_s=settings.blend_s,
+                gripper_open_below=settings.gripper_open_below,
                 perturb=settings.perturb,
                 scripted=settings.scripted,
                 centralized=settings.centralized,

@@ -128,6 +128,13 @@ def _gather(handles: dict[str, Any]) -> dict[str, Any]:
     return {"images": images, "state": np.concatenate(states)}
 
 
+def _gripper_dims(spec: dict[str, Any]) -> list[int]:
+    """The action dims that are grippers, from a server's metadata (older servers: by their names)."""
+    if "gripper_dims" in spec:
+        return [int(i) for i in spec["gripper_dims"]]
+    return [i for i, a in enumerate(spec["action_names"]) if a.split(".")[-1] == "gripper"]
+
+
 def _team_slices(spec: dict[str, Any], names: list[str]) -> dict[str, np.ndarray]:
     """Which part of the joint action each robot executes (dims named ``<robot>.<dim>``)."""
     out = {n: np.array([i for i, a in enumerate(spec["action_names"]) if a.startswith(f"{n}.")]) for n in names}
@@ -148,6 +155,7 @@ def run_rollout(
     image_hw: tuple[int, int] | None = None,
     execution_s: float | None = None,
     blend_s: float = 0.0,
+    gripper_open_below: float = 0.0,
     perturb: str | None = None,
     scripted: tuple[str, ...] = (),
     centralized: bool = False,
@@ -160,7 +168,8 @@ def run_rollout(
     perturbation protocol: a scripted YAM moves the book, the policy under test drives the Kinova);
     ``perturb`` selects the task's perturbation. ``centralized``: the centralized baseline instead — one
     client (``connect("team")``) gathers every robot's observation at the policy's shared rate and each
-    robot executes its part of the joint action at its own ticks."""
+    robot executes its part of the joint action at its own ticks. ``gripper_open_below``: each executor's
+    gripper dead band (``ChunkExecutor``'s ``open_below``; 0 = off)."""
     t_wall = time.perf_counter()
     clients: dict[str, PolicyClient] = {}
     team: SimTeam | None = None
@@ -215,6 +224,8 @@ def run_rollout(
                     expected_latency_s=(latency.inference_ms + latency.network_ms.get(cname, 0.0)) / 1e3,
                     initial=initial,
                     blend=round(blend_s * hz),
+                    grippers=_gripper_dims(spec),
+                    open_below=gripper_open_below,
                 ),
                 req,
                 observe,

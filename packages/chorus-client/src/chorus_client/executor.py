@@ -9,6 +9,11 @@ the execution chunk is spent, it keeps to the old chunk until ``deadline_s`` has
 request (or the chunk ends), then holds its last command; a chunk with non-finite values or the wrong
 shape is refused. Every command is clipped to the embodiment's limits.
 
+``open_below`` > 0 is a gripper dead band: a command on one of the ``grippers`` dims below that fraction of
+its [low, high] range is sent as ``low`` (fully open). A policy's open gripper is rarely exactly open; a few
+percent of closing moves the fingers, the robot's state reports it, and a policy that reads its own
+gripper state can take that for the start of a grasp and close early (docs/experiments.md, the YAM).
+
 ``blend`` > 0 cross-fades chunk boundaries (like ACT's temporal ensembling, over a fixed window): for the
 first ``blend`` ticks of a new chunk the command is ``w·new + (1 - w)·old`` with ``w`` rising linearly
 to 1, where ``old`` is what the previous chunk planned for that tick (while it still has one).
@@ -101,6 +106,8 @@ class ChunkExecutor:
         deadline_s: float = 1.0,
         initial: np.ndarray | None = None,
         blend: int = 0,
+        grippers: list[int] | tuple[int, ...] | np.ndarray = (),
+        open_below: float = 0.0,
     ) -> None:
         self.requester: Requester = requester if hasattr(requester, "poll") else ThreadRequester(requester)  # type: ignore[arg-type]
         self.hz, self.execute = float(hz), int(execute)
@@ -109,6 +116,12 @@ class ChunkExecutor:
         if blend < 0:
             raise ValueError(f"blend must be >= 0 ticks, got {blend}")
         self.blend = int(blend)
+        if not 0.0 <= open_below < 1.0:
+            raise ValueError(f"open_below is a fraction of the gripper's range in [0, 1), got {open_below}")
+        self.grippers = np.asarray(grippers, dtype=np.int64).reshape(-1)
+        if len(self.grippers) and (self.grippers.min() < 0 or self.grippers.max() >= len(self.low)):
+            raise ValueError(f"gripper dims {self.grippers.tolist()} are outside the {len(self.low)} action dims")
+        self.open_below = float(open_below)
         self._prev: tuple[np.ndarray, int] | None = None  # the replaced chunk and its start tick
         self._latency = expected_latency_s * self.hz  # ticks, tracked as a moving average
         self.chunk: np.ndarray | None = None
@@ -126,6 +139,15 @@ class ChunkExecutor:
 
     def clip(self, a: np.ndarray) -> np.ndarray:
         return np.clip(a, self.low, self.high).astype(np.float32)
+
+    def _dead_band(self, cmd: np.ndarray) -> np.ndarray:
+        """Gripper commands below ``open_below`` of their range -> fully open (``low``)."""
+        if self.open_below <= 0.0 or not len(self.grippers):
+            return cmd
+        g, lo, hi = self.grippers, self.low[self.grippers], self.high[self.grippers]
+        cmd = cmd.copy()
+        cmd[g] = np.where(cmd[g] < lo + self.open_below * (hi - lo), lo, cmd[g])
+        return cmd
 
     def _accept(self, chunk: np.ndarray, q: int) -> None:
         d = len(self.low)
@@ -172,7 +194,7 @@ class ChunkExecutor:
         late = self.asked_at is not None and k - self.asked_at > self.deadline_ticks
         usable = self.chunk is not None and idx is not None and idx < len(self.chunk)
         if usable and (ran < self.execute or not late):
-            self.last = self._blended(idx, ran)
+            self.last = self._dead_band(self._blended(idx, ran))
         else:
             self.stats.held += 1 if self.chunk is not None or self.last is not None else 0
         self.k += 1
