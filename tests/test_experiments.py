@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -61,6 +62,25 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys, monkeyp
     assert new.is_file() and json.loads(new.read_text())["scores"]
     assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
     assert f"-eval{harness.EVAL_VERSION}_perturb_left.mp4" in report.read_text()
+    # A gripper dead band is an evaluation of its own: new cells, the same models, every episode run with it.
+    from chorus.runtime import evaluate as runtime_evaluate
+
+    seen: list[float] = []
+    real = runtime_evaluate.evaluate
+
+    def spy(task, connect, settings, **kw):
+        seen.append(settings.gripper_open_below)
+        return real(task, connect, settings, **kw)
+
+    monkeypatch.setattr(runtime_evaluate, "evaluate", spy)
+    banded = dataclasses.replace(s, gripper_open_below=0.5, methods=("chorus",))
+    assert cell_path(banded, *cell).as_posix() == new.as_posix().replace(
+        f"-eval{harness.EVAL_VERSION}/", f"-eval{harness.EVAL_VERSION}-open0.5/"
+    )
+    run_experiment("q2", banded)
+    assert seen and set(seen) == {0.5} and cell_path(banded, *cell).is_file()
+    assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
+    assert "--gripper-open-below 0.5" in report.read_text() and "fully open" in report.read_text()
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:

@@ -30,6 +30,9 @@ class ExperimentCommand:
     workers: int = 2
     tasks: tuple[str, ...] = ()  # run only these of the experiment's tasks (default: all)
     methods: tuple[str, ...] = ()  # run only these of its methods (default: all); the report lists every cell
+    #: evaluate with every robot's gripper dead band (commands below this fraction of the range sent fully
+    #: open; 0 = off): cells of their own (``-open<F>``), models shared with the runs without
+    gripper_open_below: float = 0.0
 
     def run(self) -> None:
         from chorus.experiments.harness import ALL, HarnessSettings, get_experiment, run_experiment
@@ -41,6 +44,8 @@ class ExperimentCommand:
         for k in ("seeds", "rollouts", "steps", "diffusion_steps", "workers"):
             if getattr(self, k) < 1:
                 raise ChorusError(f"--{k} must be at least 1")
+        if not 0.0 <= self.gripper_open_below < 1.0:
+            raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {self.gripper_open_below}")
         s = HarnessSettings(
             self.reports,
             self.work,
@@ -51,6 +56,7 @@ class ExperimentCommand:
             self.workers,
             tasks=self.tasks,
             methods=self.methods,
+            gripper_open_below=self.gripper_open_below,
         )
         for n in names:
             report = run_experiment(n, s)

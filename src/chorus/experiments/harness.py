@@ -119,6 +119,7 @@ class HarnessSettings:
     videos: bool = True  # a video of each (task, method)'s first rollout
     tasks: tuple[str, ...] = ()  # fill only these tasks' cells (default: all of the experiment's)
     methods: tuple[str, ...] = ()  # fill only these methods' cells (default: all)
+    gripper_open_below: float = 0.0  # every executor's gripper dead band (ChunkExecutor.open_below); 0 = off
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -151,8 +152,9 @@ EVAL_VERSION = 3
 
 
 def cell_tag(s: HarnessSettings, task: str, method: str) -> str:
-    """``budget_tag`` plus the evaluation version."""
-    return budget_tag(s, task, method) + (f"-eval{EVAL_VERSION}" if EVAL_VERSION > 1 else "")
+    """``budget_tag`` plus the evaluation version, and ``-open<F>`` when the grippers have a dead band."""
+    band = f"-open{s.gripper_open_below:g}" if s.gripper_open_below > 0 else ""
+    return budget_tag(s, task, method) + (f"-eval{EVAL_VERSION}" if EVAL_VERSION > 1 else "") + band
 
 
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
@@ -218,11 +220,13 @@ def evaluate_cell(
     robots = {r: c for r, c in models["robots"].items() if r not in protocol.scripted}
     central = get_method(method).centralized
     clean = protocol.episodes - protocol.distractor_episodes
+    band = s.gripper_open_below
     runs = [
-        EvalSettings(clean, EVAL_SEED, perturb=protocol.perturb, scripted=protocol.scripted, centralized=central),
+        EvalSettings(clean, EVAL_SEED, perturb=protocol.perturb, scripted=protocol.scripted, centralized=central,
+                     gripper_open_below=band),
         EvalSettings(
             protocol.distractor_episodes, DISTRACTOR_SEED, distractors=True, perturb=protocol.perturb,
-            scripted=protocol.scripted, centralized=central,
+            scripted=protocol.scripted, centralized=central, gripper_open_below=band,
         ),
     ]  # fmt: skip
     episodes = []

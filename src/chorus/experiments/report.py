@@ -65,9 +65,18 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
         + (f", {s.budget.diffusion_steps} steps per diffusion policy" if "diffusion" in exp.methods else "")
         + f", seeds {s.seeds}, "
         f"demonstrations per task {', '.join(f'{t} {s.demos or DEMOS[t]}' for t in exp.tasks)}",
+        *(
+            [
+                f"- grippers: every executor sends gripper commands below {s.gripper_open_below:.0%} of their range "
+                "fully open (`ChunkExecutor(open_below=...)`, a dead band)"
+            ]
+            if s.gripper_open_below > 0
+            else []
+        ),
         f"- command: `chorus experiment {exp.name} --seeds {s.seeds} --rollouts {s.rollouts} "
         f"--steps {s.budget.steps}"
         + (f" --diffusion-steps {s.budget.diffusion_steps}" if "diffusion" in exp.methods else "")
+        + (f" --gripper-open-below {s.gripper_open_below:g}" if s.gripper_open_below > 0 else "")
         + "` (cached cells are reused; rerun to continue)",
         "",
     ]
