@@ -57,6 +57,8 @@ def main() -> int:
     ap.add_argument("--perturb", default=None, help="the task's teammate perturbation (handover: left | right)")
     ap.add_argument("--gripper-open-below", type=float, default=0.0, help="the executors' gripper dead band (0 = off)")
     a = ap.parse_args()
+    if not 0.0 <= a.gripper_open_below < 1.0:
+        ap.error(f"--gripper-open-below is a fraction in [0, 1), got {a.gripper_open_below}")
     held, target = TASKS[a.task]
     robots = tuple(held)
     scores, rows = [], {r: [] for r in robots}

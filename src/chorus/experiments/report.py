@@ -56,6 +56,14 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     protocols = [p.name for p in exp.protocols(s.rollouts)]
     lines = [f"# {exp.name.upper()}: {exp.question}", ""]
+    band = (
+        [
+            f"- grippers: every executor sends gripper commands below {s.gripper_open_below:.0%} of their range "
+            "fully open (`ChunkExecutor(open_below=...)`, a dead band)"
+        ]
+        if s.gripper_open_below > 0
+        else []
+    )
     lines += [
         "Simulated teams (`chorus.sim`), rollouts through the policy server: one client per robot (decentralized "
         "methods) or one client gathering the whole team's observations (centralized); scores with the paper's "
@@ -65,14 +73,7 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
         + (f", {s.budget.diffusion_steps} steps per diffusion policy" if "diffusion" in exp.methods else "")
         + f", seeds {s.seeds}, "
         f"demonstrations per task {', '.join(f'{t} {s.demos or DEMOS[t]}' for t in exp.tasks)}",
-        *(
-            [
-                f"- grippers: every executor sends gripper commands below {s.gripper_open_below:.0%} of their range "
-                "fully open (`ChunkExecutor(open_below=...)`, a dead band)"
-            ]
-            if s.gripper_open_below > 0
-            else []
-        ),
+        *band,
         f"- command: `chorus experiment {exp.name} --seeds {s.seeds} --rollouts {s.rollouts} "
         f"--steps {s.budget.steps}"
         + (f" --diffusion-steps {s.budget.diffusion_steps}" if "diffusion" in exp.methods else "")

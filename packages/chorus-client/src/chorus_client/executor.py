@@ -122,6 +122,8 @@ class ChunkExecutor:
         if len(self.grippers) and (self.grippers.min() < 0 or self.grippers.max() >= len(self.low)):
             raise ValueError(f"gripper dims {self.grippers.tolist()} are outside the {len(self.low)} action dims")
         self.open_below = float(open_below)
+        lo, hi = self.low[self.grippers], self.high[self.grippers]
+        self._open_at = lo + self.open_below * (hi - lo)  # per gripper dim: below this it is sent as ``low``
         self._prev: tuple[np.ndarray, int] | None = None  # the replaced chunk and its start tick
         self._latency = expected_latency_s * self.hz  # ticks, tracked as a moving average
         self.chunk: np.ndarray | None = None
@@ -144,9 +146,9 @@ class ChunkExecutor:
         """Gripper commands below ``open_below`` of their range -> fully open (``low``)."""
         if self.open_below <= 0.0 or not len(self.grippers):
             return cmd
-        g, lo, hi = self.grippers, self.low[self.grippers], self.high[self.grippers]
+        g = self.grippers
         cmd = cmd.copy()
-        cmd[g] = np.where(cmd[g] < lo + self.open_below * (hi - lo), lo, cmd[g])
+        cmd[g] = np.where(cmd[g] < self._open_at, self.low[g], cmd[g])
         return cmd
 
     def _accept(self, chunk: np.ndarray, q: int) -> None:
