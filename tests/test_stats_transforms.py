@@ -164,6 +164,26 @@ def test_delta_actions_are_relative_to_the_state_and_come_back_absolute():
         p.outputs(out["actions"])
 
 
+def test_a_delta_group_can_name_one_embodiment():
+    """'yam/mobile:base': the YAM's base targets become offsets, the Kinova's stay absolute (the same
+    pipeline code builds both robots of a team from one config)."""
+    ramp = np.linspace(0, 0.03, 4)[:, None]
+    base_seen = {}
+    for key in ("yam/mobile", "kinova/mobile"):
+        spec = get_embodiment(key)
+        state = np.full(spec.state_dim, 0.4)
+        actions = np.tile(state, (4, 1)) + ramp
+        p = RobotPipeline(
+            spec, _mobile_stats(spec), slots=("top", "wrist"), image_hw=(8, 8), delta_groups=("yam/mobile:base",)
+        )
+        model_actions = p.inputs({"state": state, "actions": actions, "images": {}})["actions"]
+        base = [i for i, d in enumerate(spec.action) if d.group == "base"]
+        base_seen[key] = p.action_norm.unnormalize(model_actions[:, : spec.action_dim])[:, base]
+        assert np.allclose(p.outputs(model_actions, state, clip=False), actions, atol=1e-5)  # round trip
+    assert np.allclose(base_seen["yam/mobile"], ramp, atol=1e-5)  # offsets from the state
+    assert np.allclose(base_seen["kinova/mobile"], 0.4 + ramp, atol=1e-5)  # absolute targets
+
+
 def test_a_base_that_never_drove_holds_still_whatever_the_model_says():
     """Delta base targets that are always 0 in the data: a model's error there must not become a drive
     (it would add up tick after tick, the base servo following each new target)."""

@@ -351,3 +351,8 @@ def test_delta_action_policy_serves_absolute_targets(tmp_path: Path) -> None:
     assert np.abs((a1[:, ee] - a0[:, ee]).mean() - 0.05) < 0.02
     with pytest.raises(ChorusError, match="not dim groups"):
         train(debug(tmp_path, "bad", data=dataclasses.replace(data, delta_groups=("elbow",))), show_progress=False)
+    with pytest.raises(ChorusError, match="not registered"):  # a typo would silently leave the group absolute
+        train(
+            debug(tmp_path, "bad", data=dataclasses.replace(data, delta_groups=("yam/mobil:base",))),
+            show_progress=False,
+        )

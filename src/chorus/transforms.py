@@ -8,6 +8,7 @@ Delta actions (``delta_groups``, as openpi's ``DeltaActions``): the action dims 
 trained as offsets from the robot's current state, ``a[t+k] - s[t]`` over the whole chunk, and turned
 back into absolute targets with the state the query was made from. A base's odometry target (0 m at
 the start, 1.8 m after a carry) becomes "where to go from here", which the robot's own cameras show.
+A group may name one embodiment (``"yam/mobile:base"``): the others keep that group absolute.
 
 >>> import numpy as np
 >>> from chorus.data.stats import ArrayStats, RobotStats
@@ -115,11 +116,29 @@ def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def groups_of(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[str, ...]:
+    """The entries of ``groups`` that apply to ``spec``: a plain group (``"base"``) applies to every robot, a
+    qualified one (``"yam/mobile:base"``) to robots of that embodiment only.
+
+    >>> from chorus.embodiments import get_embodiment
+    >>> groups_of(get_embodiment("kinova/mobile"), ("yam/mobile:base", "ee_pos"))
+    ('ee_pos',)
+    """
+    out = []
+    for g in groups:
+        key, _, name = g.rpartition(":")
+        if not key or key == spec.key:
+            out.append(name)
+    return tuple(out)
+
+
 def delta_indices(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Action dims of ``groups`` and the state dims of the same names: ((k,) action idx, (k,) state idx).
+    """Action dims of ``groups`` (see :func:`groups_of`) and the state dims of the same names:
+    ((k,) action idx, (k,) state idx).
 
     A delta dim needs a state dim of its name to be relative to; an embodiment without one is an error.
     """
+    groups = groups_of(spec, groups)
     if not groups:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     state_of = {n: i for i, n in enumerate(spec.state_names)}

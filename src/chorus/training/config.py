@@ -11,6 +11,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
+from chorus.embodiments import is_registered
 from chorus.embodiments.spec import DimGroup
 from chorus.errors import ChorusError
 from chorus.models.lora import LoraSettings
@@ -158,7 +159,13 @@ def check_config(config: TrainConfig) -> None:
     if config.strategy == "fsdp" and config.ema_decay is not None:
         raise ChorusError("EMA is not kept under strategy fsdp; drop --ema-decay or use ddp")
     groups = set(get_args(DimGroup))
-    unknown = [g for g in config.data.delta_groups if g not in groups]
+    unknown = [g for g in config.data.delta_groups if g.rpartition(":")[2] not in groups]
     if unknown:
-        raise ChorusError(f"data.delta_groups {unknown} are not dim groups (choose from {sorted(groups)})")
+        raise ChorusError(
+            f"data.delta_groups {unknown} are not dim groups (choose from {sorted(groups)}, optionally "
+            "prefixed by an embodiment: 'yam/mobile:base')"
+        )
+    unregistered = [g for g in config.data.delta_groups if ":" in g and not is_registered(g.rpartition(":")[0])]
+    if unregistered:
+        raise ChorusError(f"data.delta_groups {unregistered} name embodiments that are not registered")
     micro_batch(config, 1)

@@ -150,13 +150,18 @@ _PI05_FINETUNE = TrainConfig(
 #: over a carry (0 m before, 1.8 m after) and a small model regresses to their middle, driving off before
 #: grasping. Arm targets stay absolute, as in the tiny base's pretraining.
 SIM_DELTA_GROUPS = ("base",)
+#: three_robot_transport: only the YAMs' bases as offsets. The Kinova's base goes 0 -> +0.1 m (the push) ->
+#: 0 -> 0.63 m aside, and as offsets it drove on at the push's speed past anything in its data (+1.7 m,
+#: through the doorway, in the revision 2 model): once its odometry leaves the data's range its state
+#: saturates and no offset says "stop". Its absolute targets stay inside the range it was shown.
+TASK_DELTA_GROUPS = {"three_robot_transport": ("yam/mobile:base",)}
 for _task, _weights in TEAM_TASKS.items():
     _data = DataConfig(
         path=f"outputs/data/{_task}",
         robot_weights=dict(_weights),
         augment_shift=4,
         num_workers=0,
-        delta_groups=SIM_DELTA_GROUPS,
+        delta_groups=TASK_DELTA_GROUPS.get(_task, SIM_DELTA_GROUPS),
     )
     register_preset(
         _task,
