@@ -13,6 +13,9 @@ docs/experiments.md's YAM section. ``--trace`` also prints the first episode eve
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
         [--execution-s 3] [--trace] [--scripted yam] [--perturb left] [--gripper-open-below 0.5]
 
+three_robot_transport's targets are the YAMs' basket handles and the Kinova's door handle (its "grasped" is
+the door opened).
+
 CHECKPOINT is one checkpoint for the whole team, or a harness ``models.json`` (its ``robots`` map names a
 checkpoint per robot: the per-robot policies of CHORUS w/o WS and the diffusion baseline).
 
@@ -42,6 +45,10 @@ TASKS = {
     "basket_lift": ({"arx": "arx_grasped", "kinova": "kinova_grasped"}, lambda task, w, r: task.handle_pos(w, r)),
     "tape_measure": ({"yam": "yam_grasped", "kinova": "pulled"}, lambda task, w, r: task.grasp_point(w, r)),
     "handover": ({"yam": "yam_held", "kinova": "kinova_holds"}, lambda task, w, r: task.grasp_point(w, r)),
+    "three_robot_transport": (
+        {"kinova": "door_opened", "yam1": "yam1_grasped", "yam2": "yam2_grasped"},
+        lambda task, w, r: task.door_handle_pos(w) if r == "kinova" else task.handle_pos(w, r),
+    ),
 }
 
 
@@ -73,7 +80,7 @@ def main() -> int:
                     w, task = team.world, team.task
                     for r in robots:
                         ee, _ = w.controllers[r].ee_world(w.data)
-                        log[r].append((t, ee - target(task, w, r), float(w.targets[r][3])))
+                        log[r].append((t, ee - target(task, w, r), float(w.targets[r][3]), _base_xy(w, r)))
                     if a.task == "basket_lift":
                         _track_placement(task, w, robots, after)
 
@@ -93,7 +100,7 @@ def main() -> int:
                 if a.trace and seed == a.seed:
                     _print_trace(log)
                 for r in robots:
-                    close = next(((t, off) for t, off, grip in log[r] if grip > CLOSED), None)
+                    close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
                     rows[r].append((bool(rep.outcome.get(held[r])), close))
     except ChorusError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -148,15 +155,23 @@ def _track_placement(task, world, robots: tuple[str, ...], after: dict[str, bool
     after["on_mat_at_end"] = on_mat
 
 
+def _base_xy(world, robot: str) -> np.ndarray:
+    """A robot's base position in the world (m)."""
+    return world.data.xpos[world.controllers[robot].base_body][:2].copy()
+
+
 def _print_trace(log: dict[str, list]) -> None:
-    """Every 0.5 s of the episode: each robot's hand - target (mm) and gripper command."""
-    print("t (s)  " + "  ".join(f"{r}: dx dy dz (mm) grip" for r in log))
-    marks = np.arange(0.0, max(t for t, _, _ in next(iter(log.values()))) + 1e-9, 0.5)
+    """Every 0.5 s of the episode: each robot's hand - target (mm), gripper command and how far its base
+    has moved from its start (mm, world x y)."""
+    print("t (s)  " + "  ".join(f"{r}: dx dy dz (mm) grip [base dx dy]" for r in log))
+    marks = np.arange(0.0, max(row[0] for row in next(iter(log.values()))) + 1e-9, 0.5)
     for m in marks:
         cols = []
         for rows in log.values():
-            _, off, grip = min(rows, key=lambda row: abs(row[0] - m))
-            cols.append(" ".join(f"{v:+5.0f}" for v in off * 1000) + f" {grip:4.2f}")
+            _, off, grip, base = min(rows, key=lambda row: abs(row[0] - m))
+            moved = (base - rows[0][3]) * 1000
+            hand = " ".join(f"{v:+5.0f}" for v in off * 1000)
+            cols.append(f"{hand} {grip:4.2f} [{moved[0]:+4.0f} {moved[1]:+4.0f}]")
         print(f"{m:5.1f}  " + "   ".join(cols))
 
 

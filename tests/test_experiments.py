@@ -134,7 +134,7 @@ def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_pa
     from chorus.sim.tasks.three_robot_transport import ThreeRobotTransport
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
-    assert demos_tag(s, "three_robot_transport") == "demos2-rev2"  # its YAMs' cameras moved
+    assert demos_tag(s, "three_robot_transport") == "demos2-rev3"  # cameras moved, then the start and grasps
     monkeypatch.setattr(ThreeRobotTransport, "revision", 1)
     assert demos_tag(s, "three_robot_transport") == "demos2"  # revision 1: the tags cells were first cached under
     before = cell_path(s, "handover", "chorus", 0, "standard")

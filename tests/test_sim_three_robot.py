@@ -14,7 +14,7 @@ from chorus.data.validate import validate_team
 from chorus.errors import ChorusError
 from chorus.sim.collect import collect
 from chorus.sim.tasks import TaskConfig, get_task
-from chorus.sim.tasks.three_robot_transport import BASKET_HALF, WALL_HALF_T, WALL_Y
+from chorus.sim.tasks.three_robot_transport import BASKET_HALF, BASKET_Y, WALL_HALF_T, WALL_Y, YAM_GAP
 from chorus.sim.team import SimTeam, run_episode
 from tests.helpers import place_free_body
 
@@ -78,7 +78,7 @@ def test_collisions_robot_robot_frame_and_door(team: SimTeam) -> None:
     assert ("kinova", "yam1") in task.collisions(w)
     _move_base(team, "yam1", 0.3, 0.0)
     # YAM-2 drives up to the wall beside the doorway (robot x is world +y, robot y is world -x)
-    _move_base(team, "yam2", WALL_Y - (-0.67) - 0.2, -0.55)
+    _move_base(team, "yam2", WALL_Y - (BASKET_Y - YAM_GAP) - 0.2, -0.55)
     assert ("yam2", "wall_r") in task.collisions(w)
     team.task.outcome = dict(DONE)
     team.task.track(w)
@@ -91,7 +91,7 @@ def test_the_kinova_touching_its_door_is_no_collision_but_a_yam_is(team: SimTeam
     assert ("kinova", "door") in w.collisions(static=("door",))
     assert not [h for h in task.collisions(w) if "door" in h]
     _move_base(team, "kinova", -0.3, 0.0)
-    _move_base(team, "yam2", WALL_Y - (-0.67) - 0.15, 0.0)  # drives straight into the closed door
+    _move_base(team, "yam2", WALL_Y - (BASKET_Y - YAM_GAP) - 0.15, 0.0)  # drives straight into the closed door
     assert ("yam2", "door") in task.collisions(w)
 
 

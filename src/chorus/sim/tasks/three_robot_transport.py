@@ -44,10 +44,10 @@ KINOVA_CLEAR_X = 0.55  # the doorway is clear once the Kinova's base is past thi
 BASKET_HALF = (0.14, 0.10, 0.07)  # bottom half extents x, y; wall half height
 BASKET_HANDLE_OUT = 0.06
 BASKET_HANDLE_Z = 0.12
-BASKET_Y = -0.25  # basket centre at start (varies by ±2 cm)
+BASKET_Y = -0.40  # basket centre at start (varies by ±2 cm); -0.25 before revision 3
 YAM_GAP = 0.42  # each YAM's base centre from the basket centre, along y
 LIFT = 0.22  # m the YAMs raise the basket
-CARRY = 1.80  # m the team drives through the doorway
+CARRY = 1.90  # m the team drives through the doorway
 CARRY_SPEED = 0.15  # m/s of both bases
 ADJUST_AT = WALL_Y - WALL_HALF_T - 0.30  # YAM-2 re-centres when its chassis front reaches this y
 CHASSIS_FRONT = 0.22  # chassis half length along the robot's x
@@ -70,9 +70,13 @@ def handle_at(theta: float) -> tuple[np.ndarray, np.ndarray]:
 class ThreeRobotTransport(Task):
     name = "three_robot_transport"
     task_text = "open the door and carry the basket into the other room"
-    horizon_s = 34.0
+    horizon_s = 36.0
     #: 2: the YAMs' head cameras sit beside their arms (on the mast behind the shoulder, the arm hid the basket).
-    revision = 2
+    #: 3: the team starts 15 cm further back (YAM-1's chassis was 9 cm from the Kinova's, and every policy
+    #: rollout collided there in the first 4 s), the carry is 10 cm longer to end where it did, and all three
+    #: grasps use basket_lift's recipe (a rough first reach, align, gripper wide open, a 0.6 s rest before
+    #: closing): with exact reaches and a half-open gripper the policies closed 5-14 cm above the handles.
+    revision = 3
     overview = ((-2.3, 0.55, 2.3), (0.0, 0.65, 0.25))  # from the side: the wall edge-on, both rooms in view
 
     def configure_episode(self, rng: np.random.Generator) -> None:
@@ -154,6 +158,9 @@ class ThreeRobotTransport(Task):
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
         return world.data.geom_xpos[self.handle_geom(world, robot)].copy()
 
+    def door_handle_pos(self, world: SimWorld) -> np.ndarray:
+        return world.data.geom_xpos[world.geom_id("door_handle")].copy()
+
     def basket(self, world: SimWorld) -> tuple[np.ndarray, np.ndarray]:
         b = world.body_id("basket")
         return world.data.xpos[b].copy(), world.data.xmat[b].reshape(3, 3).copy()
@@ -224,7 +231,7 @@ class _DoorScript:
         op, task, w = self.op, self.task, self.world
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if grasp_from_above(op, t, handle_at(0.0)[0], 0.09):
+        if grasp_from_above(op, t, handle_at(0.0)[0], 0.09, open_to=0.0, rough=0.03, dwell=0.6):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("push", t)
@@ -274,6 +281,9 @@ class _CarryScript(GraspScript):
     carry a basket between them (each feels the other through it)."""
 
     ORDER = CARRY_PHASES
+    REACH_ERROR = 0.03  # basket_lift's grasp (revision 3)
+    OPEN_TO = 0.0
+    DWELL = 0.6
 
     def __init__(self, task: ThreeRobotTransport, world: SimWorld, op: Operator, lead: _CarryScript | None) -> None:
         self.task, self.world, self.lead = task, world, lead
