@@ -380,3 +380,35 @@ def test_rollout_gripper_dead_band_reaches_the_robots(checkpoint_sim: Path, monk
     between = lambda g: (g > 1e-6) & (g < 0.5)  # noqa: E731
     assert between(free).any()  # the barely trained policy's grippers do sit part-way closed
     assert not between(banded).any() and len(banded) == len(free)
+
+
+def test_diagnose_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: Path, monkeypatch, capsys) -> None:
+    """scripts/diagnose_grasps.py, the tool behind docs/experiments.md's grasp numbers: one line per robot
+    with its grasps out of the episodes, the score line, and a trace whose every row has each robot's hand
+    offset, gripper command and base travel."""
+    import runpy
+    import sys
+
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
+    script = Path(__file__).parents[1] / "scripts" / "diagnose_grasps.py"
+    argv = [str(script), str(checkpoint_sim), "--task", "basket_lift", "--episodes", "1", "--seed", "7", "--trace"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path(str(script), run_name="__main__")
+    out = capsys.readouterr().out
+    assert done.value.code == 0, out
+    lines = out.splitlines()
+    assert lines[0].startswith("t (s)") and "[base dx dy]" in lines[0]
+    rows = [ln for ln in lines if ln[:5].strip().replace(".", "").isdigit()]
+    assert len(rows) == 4  # 0, 0.5, 1.0, 1.5 s (the last tick is before 2 s)
+    assert all(ln.count("[") == 2 for ln in rows)  # a base column per robot
+    assert rows[0].count("[  +0   +0]") == 2  # no robot has moved at the first tick
+    assert any(ln.startswith("arx: arx_grasped ") and "/1;" in ln for ln in lines)
+    assert any(ln.startswith("kinova: kinova_grasped ") for ln in lines)
+    assert any(ln.startswith("score ") and "over 1" in ln for ln in lines)
+    monkeypatch.setattr(sys, "argv", [str(script), str(checkpoint_sim), "--gripper-open-below", "1.5"])
+    with pytest.raises(SystemExit) as bad:
+        runpy.run_path(str(script), run_name="__main__")
+    assert bad.value.code == 2 and "fraction in [0, 1)" in capsys.readouterr().err
