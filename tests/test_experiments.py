@@ -138,10 +138,10 @@ def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_pa
     monkeypatch.setattr(ThreeRobotTransport, "revision", 1)
     assert demos_tag(s, "three_robot_transport") == "demos2"  # revision 1: the tags cells were first cached under
     before = cell_path(s, "handover", "chorus", 0, "standard")
-    assert demos_tag(s, "handover") == "demos2-rev8"  # its task changed seven times
-    monkeypatch.setattr(Handover, "revision", 9)
+    assert demos_tag(s, "handover") == "demos2-rev9"  # its task changed eight times
+    monkeypatch.setattr(Handover, "revision", 10)
     after = cell_path(s, "handover", "chorus", 0, "standard")
-    assert before != after and "steps1200-demos2-rev9" in after.as_posix()
+    assert before != after and "steps1200-demos2-rev10" in after.as_posix()
     assert demos_tag(s, "basket_lift") == "demos2-rev4"
 
 

@@ -105,6 +105,7 @@ def test_perturbation_moves_the_book_and_the_scripted_kinova_recovers(capsys, tm
     import json
 
     from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.tasks.handover import HANDOVER_POINT
     from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 
     ends = {}
@@ -116,7 +117,9 @@ def test_perturbation_moves_the_book_and_the_scripted_kinova_recovers(capsys, tm
         finally:
             team.close()
         assert res.score == 1.0, side  # the sanity policy tracks the moved book and completes the grasp
-    assert ends["left"][0] < ends[None][0] - 0.07 and ends["right"][0] > ends[None][0] + 0.07
+    # perturbed, the book starts at the handover point (unperturbed it is presented anywhere within the spread)
+    x0 = HANDOVER_POINT[0]
+    assert ends["left"][0] < x0 - 0.07 and ends["right"][0] > x0 + 0.07
     code, out, _ = run(
         capsys,
         "sim",

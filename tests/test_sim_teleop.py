@@ -152,3 +152,34 @@ def test_the_handover_kinova_reaches_roughly_aligns_and_rests_before_closing(see
         assert np.linalg.norm(tr[d][1][:2] - tr[d][2][:2]) < 0.005  # aligned: the descent starts right above
         assert set(phases[s:c]) == {"settle"} and abs((c - s) / 15.0 - script.DWELL) <= 1 / 15 + 1e-9
         assert team.task.outcome.get("kinova_holds")  # the YAM let go and the Kinova has the book
+
+
+def test_the_handover_yam_presents_the_book_at_varied_places_and_the_kinova_follows() -> None:
+    """Revision 9: unperturbed, the book is presented up to PRESENT_SPREAD sideways of the handover point,
+    and the scripted Kinova takes it wherever it is — demonstrations of following the book, which Q2's
+    shifted book asks of the policy. Under perturbation it starts from the handover point itself."""
+    from chorus.sim.team import scripted_controllers
+
+    dxs = []
+    for seed in range(12):
+        task = get_task("handover", TaskConfig((16, 16)))
+        SimTeam(task, seed=seed).close()
+        dxs.append(task.present_dx)
+    assert max(dxs) - min(dxs) > 1.2 * handover.PRESENT_SPREAD and max(map(abs, dxs)) <= handover.PRESENT_SPREAD
+    perturbed = get_task("handover", TaskConfig((16, 16), perturb="left"))
+    SimTeam(perturbed, seed=0).close()
+    assert perturbed.present_dx == 0.0
+    for seed in (int(np.argmin(dxs)), int(np.argmax(dxs))):  # the two presentations farthest apart
+        team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=seed)
+        taken: list[float] = []
+
+        def on_tick(_t: float, tm: SimTeam, taken=taken) -> None:
+            if not taken and tm.world.grasping("kinova", {tm.world.geom_id("book")}):
+                taken.append(float(tm.task.book(tm.world)[0][0]))
+
+        try:
+            res = run_episode(team, scripted_controllers(team), on_tick=on_tick)
+        finally:
+            team.close()
+        assert res.score == 1.0 and taken, res.outcome
+        assert taken[0] == pytest.approx(dxs[seed] + handover.HANDOVER_POINT[0], abs=0.02)

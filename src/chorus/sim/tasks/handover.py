@@ -22,6 +22,10 @@ BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
 #: at 8 cm it was about where a policy's reach ended, and the policy went there first).
 HANDOVER_POINT = np.array([0.0, 0.03, TABLE_Z + 0.25])
 PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left" = its own left, -x)
+#: Revision 9: unperturbed, the YAM presents the book up to this far sideways of HANDOVER_POINT (uniform per
+#: episode). At one fixed point the Kinova's demonstrations always went to the same place, so no policy
+#: could learn to follow the book, and Q2's shifted book was never recovered (0/20, either method).
+PRESENT_SPREAD = 0.12
 PERTURB_SPEED = 0.05  # m/s along that set trajectory
 GRASP_DX = 0.04  # each robot grasps the top edge this far from the book's centre (YAM -x, Kinova +x)
 REACH_TOL = 0.06  # the Kinova "reached" when its end effector came this close to its grasp point
@@ -44,8 +48,9 @@ class Handover(Task):
     #: 6: the book stands within ±3 cm of the middle; 7: the Kinova's grasp as basket_lift's (a rough reach
     #: then align, the gripper wide open, a rest before closing; see _KinovaScript); 8: the Kinova starts
     #: 73 ± 1 cm from the table (before: 68 or 78) and within ±1.5 cm sideways (before: ±5), see
-    #: configure_episode.
-    revision = 8
+    #: configure_episode; 9: the YAM presents the book up to 12 cm sideways of the handover point (PRESENT_SPREAD;
+    #: at the point itself under perturbation).
+    revision = 9
     #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
     record_tail_s = 1.0
 
@@ -93,6 +98,13 @@ class Handover(Task):
         # ended between the two (its base odometry target wandering 2-7 cm per episode) and its reach
         # fell 5-9 cm short of the book.
         self._kinova_start = (float(rng.uniform(-0.015, 0.015)), float(rng.uniform(0.72, 0.74)))
+        spread = 0.0 if self.config.perturb else PRESENT_SPREAD
+        self._present_dx = float(rng.uniform(-spread, spread))
+
+    @property
+    def present_dx(self) -> float:
+        """How far sideways (world x, m) of HANDOVER_POINT the YAM presents the book this episode."""
+        return getattr(self, "_present_dx", 0.0)
 
     # ------------------------------------------------------------------------------------------- state
     def book(self, world: SimWorld) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +201,7 @@ class _YamScript(GraspScript):
             op.aim(op.goal + off(0, 0, 0.1))
             op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
-            op.aim(HANDOVER_POINT + off(-GRASP_DX, 0, 0))
+            op.aim(HANDOVER_POINT + off(task.present_dx - GRASP_DX, 0, 0))
             op.set_phase("present", t)
         elif op.phase == "present" and self.shift is None and task.config.perturb and self.peer_reaching():
             # Perturbation: once the Kinova starts to reach, carry the book sideways on a set trajectory.
