@@ -215,3 +215,19 @@ def test_the_normalisation_floor_travels_with_the_diffusion_checkpoint(team_with
     (ckpt / META).write_text(json.dumps(meta))
     state_norm, _ = DiffusionRobots([ckpt]).norms["kinova"]
     assert np.array_equal(state_norm.scale, Normalizer.from_stats(stats.state, min_spread=MIN_SCALE).scale)
+
+
+def test_a_finished_robot_is_recognised_only_for_its_own_data_and_settings(team_with_stats, tmp_path) -> None:
+    """What lets the harness resume a two-robot diffusion cell without retraining the robot it finished."""
+    import dataclasses
+
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, finished_with, train_diffusion
+
+    cfg = DiffusionTrainConfig(steps=1, batch_size=2, image_size=16, horizon=8, warmup_steps=1)
+    ckpt = train_diffusion(team_with_stats, "kinova", tmp_path / "kinova", cfg)
+    assert finished_with(ckpt, team_with_stats, cfg)
+    assert not finished_with(ckpt, team_with_stats, dataclasses.replace(cfg, steps=2))  # another budget
+    assert not finished_with(ckpt, tmp_path / "other_team", cfg)  # other demonstrations
+    assert not finished_with(tmp_path / "yam", team_with_stats, cfg)  # never trained
+    (ckpt / "COMPLETE").unlink()  # interrupted while saving
+    assert not finished_with(ckpt, team_with_stats, cfg)

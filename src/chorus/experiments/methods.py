@@ -74,7 +74,7 @@ def _train_centralized(rate: str) -> Trainer:
 
 
 def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
-    from chorus.baselines.diffusion.train import DiffusionTrainConfig, chunk_horizon, train_diffusion
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, chunk_horizon, finished_with, train_diffusion
     from chorus.data.team import TeamDataset
     from chorus.sim.tasks import get_task
     from chorus.training.presets import get_preset
@@ -89,7 +89,8 @@ def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget
             seed=seed,
             min_spread=floor,
         )
-        out_ckpts[r.name] = str(train_diffusion(data, r.name, out / r.name, cfg))
+        done = finished_with(out / r.name, data, cfg)  # a robot trained before an interruption is not retrained
+        out_ckpts[r.name] = str(out / r.name if done else train_diffusion(data, r.name, out / r.name, cfg))
     return out_ckpts
 
 

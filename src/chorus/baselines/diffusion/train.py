@@ -195,6 +195,19 @@ def is_diffusion_checkpoint(path: str | Path) -> bool:
     return (Path(path) / META).is_file()
 
 
+def finished_with(path: str | Path, data: str | Path, config: DiffusionTrainConfig) -> bool:
+    """``path`` holds a complete checkpoint trained on ``data`` with exactly ``config``: a multi-robot run
+    interrupted after some robots need not train those again."""
+    path = Path(path)
+    if not (path / COMPLETE).is_file():
+        return False
+    try:
+        meta = json.loads((path / META).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return meta.get("train") == dataclasses.asdict(config) and meta.get("data") == str(data)
+
+
 def load_diffusion(path: str | Path) -> tuple[DiffusionPolicy, RobotCard, RobotStats, dict[str, Any]]:
     """A saved policy, its robot card and norm stats; one-line errors for an incomplete or foreign directory."""
     path = Path(path)
