@@ -116,6 +116,12 @@ def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def split_delta_group(entry: str) -> tuple[str, str]:
+    """``"yam/mobile:base"`` -> (``"yam/mobile"``, ``"base"``); a plain ``"base"`` -> (``""``, ``"base"``)."""
+    key, _, group = entry.rpartition(":")
+    return key, group
+
+
 def groups_of(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[str, ...]:
     """The entries of ``groups`` that apply to ``spec``: a plain group (``"base"``) applies to every robot, a
     qualified one (``"yam/mobile:base"``) to robots of that embodiment only.
@@ -124,12 +130,7 @@ def groups_of(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[str, ...]:
     >>> groups_of(get_embodiment("kinova/mobile"), ("yam/mobile:base", "ee_pos"))
     ('ee_pos',)
     """
-    out = []
-    for g in groups:
-        key, _, name = g.rpartition(":")
-        if not key or key == spec.key:
-            out.append(name)
-    return tuple(out)
+    return tuple(group for key, group in map(split_delta_group, groups) if key in ("", spec.key))
 
 
 def delta_indices(spec: EmbodimentSpec, groups: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:

@@ -11,11 +11,11 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
-from chorus.embodiments import is_registered
+from chorus.embodiments import is_registered, list_embodiments
 from chorus.embodiments.spec import DimGroup
 from chorus.errors import ChorusError
 from chorus.models.lora import LoraSettings
-from chorus.transforms import MIN_SCALE, NormMode
+from chorus.transforms import MIN_SCALE, NormMode, split_delta_group
 
 Finetune = Literal["full", "lora"]
 Precision = Literal["auto", "float32", "bfloat16"]
@@ -159,13 +159,17 @@ def check_config(config: TrainConfig) -> None:
     if config.strategy == "fsdp" and config.ema_decay is not None:
         raise ChorusError("EMA is not kept under strategy fsdp; drop --ema-decay or use ddp")
     groups = set(get_args(DimGroup))
-    unknown = [g for g in config.data.delta_groups if g.rpartition(":")[2] not in groups]
+    split = {g: split_delta_group(g) for g in config.data.delta_groups}
+    unknown = [g for g, (_, group) in split.items() if group not in groups]
     if unknown:
         raise ChorusError(
             f"data.delta_groups {unknown} are not dim groups (choose from {sorted(groups)}, optionally "
             "prefixed by an embodiment: 'yam/mobile:base')"
         )
-    unregistered = [g for g in config.data.delta_groups if ":" in g and not is_registered(g.rpartition(":")[0])]
+    unregistered = [g for g, (key, _) in split.items() if key and not is_registered(key)]
     if unregistered:
-        raise ChorusError(f"data.delta_groups {unregistered} name embodiments that are not registered")
+        keys = [e.key for e in list_embodiments()]
+        raise ChorusError(
+            f"data.delta_groups {unregistered} name embodiments that are not registered (choose from {keys})"
+        )
     micro_batch(config, 1)

@@ -231,7 +231,8 @@ class _DoorScript:
         op, task, w = self.op, self.task, self.world
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
-        if grasp_from_above(op, t, handle_at(0.0)[0], 0.09, open_to=0.0, rough=0.03, dwell=0.6):
+        c = _CarryScript  # the same grasp recipe as the YAMs'
+        if grasp_from_above(op, t, handle_at(0.0)[0], 0.09, open_to=c.OPEN_TO, rough=c.REACH_ERROR, dwell=c.DWELL):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("push", t)
