@@ -12,6 +12,7 @@ docs/experiments.md's YAM section. ``--trace`` also prints the first episode eve
 
     python scripts/diagnose_grasps.py CHECKPOINT [--task basket_lift] [--episodes 30] [--seed 3000]
         [--execution-s 3] [--trace] [--scripted yam] [--perturb left] [--gripper-open-below 0.5]
+        [--noise-scale 0]
 
 three_robot_transport's targets are the YAMs' basket handles and the Kinova's door handle (its "grasped" is
 the door opened).
@@ -63,7 +64,10 @@ def main() -> int:
     ap.add_argument("--scripted", nargs="*", default=[], help="robots driven by the task's scripted operator")
     ap.add_argument("--perturb", default=None, help="the task's teammate perturbation (handover: left | right)")
     ap.add_argument("--gripper-open-below", type=float, default=0.0, help="the executors' gripper dead band (0 = off)")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="sampling noise scale (0: deterministic)")
     a = ap.parse_args()
+    if not (0.0 <= a.noise_scale < float("inf")):
+        ap.error(f"--noise-scale is a number >= 0, got {a.noise_scale}")
     if not 0.0 <= a.gripper_open_below < 1.0:
         ap.error(f"--gripper-open-below is a fraction in [0, 1), got {a.gripper_open_below}")
     held, target = TASKS[a.task]
@@ -71,7 +75,7 @@ def main() -> int:
     scores, rows = [], {r: [] for r in robots}
     placements: list[dict[str, bool]] = []
     try:
-        with serve_checkpoints(_checkpoints(a.checkpoint, robots)) as connect:
+        with serve_checkpoints(_checkpoints(a.checkpoint, robots), noise_scale=a.noise_scale) as connect:
             for seed in range(a.seed, a.seed + a.episodes):
                 log: dict[str, list] = {r: [] for r in robots}
                 after: dict[str, bool] = {"placed": False, "regrasped": False}

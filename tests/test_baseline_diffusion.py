@@ -182,6 +182,11 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
         assert served.shape == (8, spec.action_dim) and all(b.shape == served.shape for b in batch)
     finally:
         server.stop()
+    still = load_served_policy(ckpt, noise_scale=0.0)  # DDIM from the origin: one chunk per observation
+    assert still.metadata()["noise_scale"] == 0.0
+    first, again = still.infer_batch([Query("kinova", obs)] * 2)
+    assert np.allclose(first, again, atol=1e-5)  # (a batch of two: the same up to float rounding)
+    assert np.allclose(first, policy.infer("kinova", obs, noise=torch.zeros(1, 8, spec.action_dim)), atol=1e-6)
     (ckpt / "COMPLETE").unlink()
     with pytest.raises(ChorusError, match="not a complete diffusion-policy checkpoint"):
         load_diffusion(ckpt)

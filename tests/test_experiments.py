@@ -62,25 +62,34 @@ def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys, monkeyp
     assert new.is_file() and json.loads(new.read_text())["scores"]
     assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
     assert f"-eval{harness.EVAL_VERSION}_perturb_left.mp4" in report.read_text()
-    # A gripper dead band is an evaluation of its own: new cells, the same models, every episode run with it.
+    # A gripper dead band and a sampling noise scale are evaluations of their own: new cells, the same
+    # models, every episode run with the band and every server sampling with the scale.
     from chorus.runtime import evaluate as runtime_evaluate
 
     seen: list[float] = []
-    real = runtime_evaluate.evaluate
+    scales: list[float] = []
+    real, real_serve = runtime_evaluate.evaluate, runtime_evaluate.serve_checkpoints
 
     def spy(task, connect, settings, **kw):
         seen.append(settings.gripper_open_below)
         return real(task, connect, settings, **kw)
 
+    def spy_serve(checkpoints, **kw):
+        scales.append(kw.get("noise_scale", 1.0))
+        return real_serve(checkpoints, **kw)
+
     monkeypatch.setattr(runtime_evaluate, "evaluate", spy)
-    banded = dataclasses.replace(s, gripper_open_below=0.5, methods=("chorus",))
+    monkeypatch.setattr(runtime_evaluate, "serve_checkpoints", spy_serve)
+    banded = dataclasses.replace(s, gripper_open_below=0.5, noise_scale=0.0, methods=("chorus",))
     assert cell_path(banded, *cell).as_posix() == new.as_posix().replace(
-        f"-eval{harness.EVAL_VERSION}/", f"-eval{harness.EVAL_VERSION}-open0.5/"
+        f"-eval{harness.EVAL_VERSION}/", f"-eval{harness.EVAL_VERSION}-open0.5-noise0/"
     )
     run_experiment("q2", banded)
     assert seen and set(seen) == {0.5} and cell_path(banded, *cell).is_file()
+    assert scales and set(scales) == {0.0}
     assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
-    assert "--gripper-open-below 0.5" in report.read_text() and "fully open" in report.read_text()
+    text = report.read_text()
+    assert "--gripper-open-below 0.5 --noise-scale 0" in text and "fully open" in text and "scaled by 0" in text
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:

@@ -234,6 +234,43 @@ def test_batched_answers_are_the_single_answers(checkpoint: Path) -> None:
         assert np.allclose(both[i], alone, atol=1e-5)
 
 
+def test_noise_scale_multiplies_the_starting_noise_and_zero_is_deterministic(checkpoint: Path) -> None:
+    import torch
+
+    from chorus.errors import ChorusError
+
+    standard, still = Policy.load(checkpoint), Policy.load(checkpoint, noise_scale=0.0)
+    half = Policy.load(checkpoint, noise_scale=0.5)
+    obs = good_obs(standard, "kinova", 3)
+    draws = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        draws.append(standard.infer("kinova", obs))
+    assert not np.allclose(draws[0], draws[1], atol=1e-4)  # standard sampling: another draw, another chunk
+    torch.manual_seed(1)
+    a = still.infer("kinova", obs)
+    torch.manual_seed(2)
+    assert np.array_equal(a, still.infer("kinova", obs))  # scale 0: one chunk per observation
+    zero = torch.zeros(1, standard.horizon, 32)
+    assert np.allclose(a, standard.infer("kinova", obs, noise=zero), atol=1e-6)
+    torch.manual_seed(7)
+    eps = torch.randn(1, standard.horizon, 32)
+    torch.manual_seed(7)
+    assert np.allclose(half.infer("kinova", obs), standard.infer("kinova", obs, noise=0.5 * eps), atol=1e-5)
+    assert still.metadata()["noise_scale"] == 0.0 and standard.metadata()["noise_scale"] == 1.0
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ChorusError, match="noise scale must be a finite number >= 0"):
+            Policy.load(checkpoint, noise_scale=bad)
+
+
+def test_rollout_refuses_a_bad_noise_scale_before_loading(checkpoint: Path, capsys) -> None:
+    assert main(["rollout", str(checkpoint), "basket_lift", "--noise-scale", "-1"]) == 2
+    assert "noise scale must be a finite number >= 0" in capsys.readouterr().err
+    args = ["rollout", str(checkpoint), "basket_lift", "--server", "127.0.0.1:9", "--noise-scale", "0"]
+    assert main(args) == 2
+    assert "pass it to `chorus serve`" in capsys.readouterr().err
+
+
 def test_malformed_frames_get_an_error_and_leave_others_alone(server) -> None:
     srv, port = server
     pol = srv.policy

@@ -291,6 +291,7 @@ class Demo:
     workers: int = _DEMO.workers  # simulation processes while collecting
     base: Path = _DEMO.base  # the pretrained tiny backbone (pretrained first if missing)
     execution_s: float | None = _DEMO.execution_s  # seconds of each chunk executed; default: the task's
+    noise_scale: float = _DEMO.noise_scale  # sampling noise scale (0: deterministic chunks; 1: π0.5's sampling)
 
     def run(self) -> None:
         from chorus.demo import run_demo
@@ -304,6 +305,7 @@ class Demo:
                 self.workers,
                 self.base,
                 execution_s=self.execution_s,
+                noise_scale=self.noise_scale,
             )
         )
 

@@ -40,6 +40,9 @@ class DemoSettings:
     eval_seed: int = 1000
     pretrain_episodes_per_task: int = 40  # only when the base has to be pretrained
     execution_s: float | None = None  # seconds of each chunk executed; default: the task's
+    #: the served policy's sampling noise scale: 0 = each observation's deterministic chunk, which scored
+    #: 1.00 on the demo checkpoint's 30 scenes where π0.5's standard sampling (1) scored 0.80 (docs/demo.md)
+    noise_scale: float = 0.0
 
 
 def _prepare(out: Path) -> None:
@@ -114,6 +117,9 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
             raise ChorusError(f"--{name} must be at least 1")
     if settings.execution_s is not None and settings.execution_s <= 0:
         raise ChorusError(f"--execution-s must be > 0 seconds, got {settings.execution_s}")
+    from chorus.policy import check_noise_scale
+
+    check_noise_scale(settings.noise_scale)
     out = settings.out
     _prepare(out)
     timings: dict[str, float] = {}
@@ -131,7 +137,7 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
         console.print(f"   {result.steps} steps, final loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
     with (
         _stage("serving + decentralized rollouts", timings),
-        serve_checkpoints(result.run) as connect,
+        serve_checkpoints(result.run, noise_scale=settings.noise_scale) as connect,
         progress() as bar,
     ):
         job = bar.add_task(f"rollouts {settings.task}", total=settings.rollouts)
@@ -197,9 +203,13 @@ def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) 
         "validation loss per robot " + ", ".join(f"{k} {v:.4f}" for k, v in summary["val"].items()),
         f"- execution: the first {_execution_s(s):g} s of every chunk, then the next chunk "
         + ("(the task's default)" if s.execution_s is None else "(`--execution-s`)"),
+        f"- sampling: starting noise scaled by {s.noise_scale:g} "
+        + ("(deterministic chunks, the demo's default; " if s.noise_scale == 0 else "(")
+        + "1 is π0.5's standard sampling: `--noise-scale`)",
         "- command: `make demo` (`chorus demo "
         f"--episodes {s.episodes} --steps {s.steps} --rollouts {s.rollouts} --workers {s.workers}"
         + ("" if s.execution_s is None else f" --execution-s {s.execution_s:g}")
+        + ("" if s.noise_scale == DemoSettings.noise_scale else f" --noise-scale {s.noise_scale:g}")
         + "`)",
         "",
         "| seed | score | outcome |",

@@ -68,6 +68,14 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
         raise ObservationError("'task' must be a string of at most 500 characters")
 
 
+def check_noise_scale(noise_scale: float) -> float:
+    """The sampling noise scale as a float, or ChorusError: a finite number >= 0 (1 = π0.5's sampling)."""
+    x = float(noise_scale)
+    if not np.isfinite(x) or x < 0:
+        raise ChorusError(f"the noise scale must be a finite number >= 0 (1: standard sampling), got {noise_scale}")
+    return x
+
+
 def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[str, Any]:
     """One robot's entry of a server's metadata: rate, action layout (which dims are grippers) and limits,
     cameras, prompt, horizon, and how many consecutive observations each query carries (``n_obs_steps``)."""
@@ -89,8 +97,17 @@ def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[
 
 
 class Policy:
+    """``noise_scale`` multiplies the flow's starting noise: 1 samples as π0.5 does, 0 returns each
+    observation's deterministic chunk (docs/serving.md has what each measured)."""
+
     def __init__(
-        self, model: torch.nn.Module, ckpt: Path, *, device: str = "cpu", num_steps: int | None = None
+        self,
+        model: torch.nn.Module,
+        ckpt: Path,
+        *,
+        device: str = "cpu",
+        num_steps: int | None = None,
+        noise_scale: float = 1.0,
     ) -> None:
         self.model, self.checkpoint, self.device = model.to(device), ckpt, device
         self.meta, self.stats = read_meta(ckpt)
@@ -109,13 +126,21 @@ class Policy:
             for r in self.meta.robots
         }
         self.num_steps = num_steps
+        self.noise_scale = check_noise_scale(noise_scale)
 
     @classmethod
     def load(
-        cls, path: str | Path, *, device: str = "cpu", use_ema: bool = True, num_steps: int | None = None
+        cls,
+        path: str | Path,
+        *,
+        device: str = "cpu",
+        use_ema: bool = True,
+        num_steps: int | None = None,
+        noise_scale: float = 1.0,
     ) -> Policy:
+        check_noise_scale(noise_scale)  # before the weights load
         model, ckpt = load_policy_model(path, device=device, use_ema=use_ema)
-        return cls(model, ckpt, device=device, num_steps=num_steps)
+        return cls(model, ckpt, device=device, num_steps=num_steps, noise_scale=noise_scale)
 
     @property
     def horizon(self) -> int:
@@ -124,7 +149,13 @@ class Policy:
     def metadata(self) -> dict[str, Any]:
         """What a client needs to know: per robot its rate, action layout and limits, cameras, horizon."""
         out = {name: robot_metadata(r, self.horizon) for name, r in self.robots.items()}
-        return {"robots": out, "team": self.meta.team, "source": self.meta.source, "horizon": self.horizon}
+        return {
+            "robots": out,
+            "team": self.meta.team,
+            "source": self.meta.source,
+            "horizon": self.horizon,
+            "noise_scale": self.noise_scale,
+        }
 
     # ------------------------------------------------------------------------------------- validation
     def check(self, robot: str, obs: Mapping[str, Any]) -> None:
@@ -171,7 +202,8 @@ class Policy:
     def sample(self, items: Sequence[Mapping[str, Any]], *, noise: torch.Tensor | None = None) -> np.ndarray:
         """Prepared items (:meth:`prepare`) -> (B, H, action_dim) float32 chunks, still normalised and padded."""
         obs = self.inputs.observation(default_collate(list(items))).to(self.device)
-        return self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps).float().cpu().numpy()
+        out = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps, noise_scale=self.noise_scale)
+        return out.float().cpu().numpy()
 
     def infer(self, robot: str, obs: Mapping[str, Any], *, noise: torch.Tensor | None = None) -> np.ndarray:
         return self.infer_batch([Query(robot, obs)], noise=noise)[0]

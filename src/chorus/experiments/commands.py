@@ -33,6 +33,9 @@ class ExperimentCommand:
     #: evaluate with every robot's gripper dead band (commands below this fraction of the range sent fully
     #: open; 0 = off): cells of their own (``-open<F>``), models shared with the runs without
     gripper_open_below: float = 0.0
+    #: multiply every policy's sampling noise by this (1: π0.5's sampling; 0: deterministic chunks): cells of
+    #: their own (``-noise<S>``), models shared with the other runs
+    noise_scale: float = 1.0
 
     def run(self) -> None:
         from chorus.experiments.harness import ALL, HarnessSettings, get_experiment, run_experiment
@@ -46,6 +49,9 @@ class ExperimentCommand:
                 raise ChorusError(f"--{k} must be at least 1")
         if not 0.0 <= self.gripper_open_below < 1.0:
             raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {self.gripper_open_below}")
+        from chorus.policy import check_noise_scale
+
+        check_noise_scale(self.noise_scale)
         s = HarnessSettings(
             self.reports,
             self.work,
@@ -57,6 +63,7 @@ class ExperimentCommand:
             tasks=self.tasks,
             methods=self.methods,
             gripper_open_below=self.gripper_open_below,
+            noise_scale=self.noise_scale,
         )
         for n in names:
             report = run_experiment(n, s)

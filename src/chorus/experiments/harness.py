@@ -120,6 +120,7 @@ class HarnessSettings:
     tasks: tuple[str, ...] = ()  # fill only these tasks' cells (default: all of the experiment's)
     methods: tuple[str, ...] = ()  # fill only these methods' cells (default: all)
     gripper_open_below: float = 0.0  # every executor's gripper dead band (ChunkExecutor.open_below); 0 = off
+    noise_scale: float = 1.0  # every policy's sampling noise scale (1: standard; 0: deterministic chunks)
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -152,9 +153,11 @@ EVAL_VERSION = 3
 
 
 def cell_tag(s: HarnessSettings, task: str, method: str) -> str:
-    """``budget_tag`` plus the evaluation version, and ``-open<F>`` when the grippers have a dead band."""
+    """``budget_tag`` plus the evaluation version, ``-open<F>`` when the grippers have a dead band and
+    ``-noise<S>`` when the policies sample with a noise scale other than 1."""
     band = f"-open{s.gripper_open_below:g}" if s.gripper_open_below > 0 else ""
-    return budget_tag(s, task, method) + (f"-eval{EVAL_VERSION}" if EVAL_VERSION > 1 else "") + band
+    noise = f"-noise{s.noise_scale:g}" if s.noise_scale != 1.0 else ""
+    return budget_tag(s, task, method) + (f"-eval{EVAL_VERSION}" if EVAL_VERSION > 1 else "") + band + noise
 
 
 def cell_path(s: HarnessSettings, task: str, method: str, seed: int, protocol: str) -> Path:
@@ -230,7 +233,7 @@ def evaluate_cell(
         ),
     ]  # fmt: skip
     episodes = []
-    with serve_checkpoints(robots) as connect, progress() as bar:
+    with serve_checkpoints(robots, noise_scale=s.noise_scale) as connect, progress() as bar:
         job = bar.add_task(f"{task} / {method} / seed {seed} / {protocol.name}", total=protocol.episodes)
         for i, es in enumerate(runs):
             if es.episodes == 0:

@@ -64,6 +64,11 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
         if s.gripper_open_below > 0
         else []
     )
+    if s.noise_scale != 1.0:
+        band.append(
+            f"- sampling: every policy's starting noise scaled by {s.noise_scale:g} (`--noise-scale`; 1 is the "
+            "standard sampling, 0 each observation's deterministic chunk)"
+        )
     lines += [
         "Simulated teams (`chorus.sim`), rollouts through the policy server: one client per robot (decentralized "
         "methods) or one client gathering the whole team's observations (centralized); scores with the paper's "
@@ -78,6 +83,8 @@ def write_report(exp: Experiment, s: HarnessSettings) -> Path:
         f"--steps {s.budget.steps}"
         + (f" --diffusion-steps {s.budget.diffusion_steps}" if "diffusion" in exp.methods else "")
         + (f" --gripper-open-below {s.gripper_open_below:g}" if s.gripper_open_below > 0 else "")
+        + (f" --noise-scale {s.noise_scale:g}" if s.noise_scale != 1.0 else "")
+        + (f" --reports {s.reports}" if s.reports != Path("reports") else "")
         + "` (cached cells are reused; rerun to continue)",
         "",
     ]

@@ -43,6 +43,9 @@ class Rollout:
     #: gripper dead band: commands below this fraction of the gripper's range are sent fully open (0 = off;
     #: 0.5 cures the YAM's early close on tape_measure, docs/experiments.md)
     gripper_open_below: float = 0.0
+    #: multiply the sampler's starting noise by this (1: π0.5's sampling; 0: deterministic chunks); for a
+    #: policy served here (a running `--server` has its own)
+    noise_scale: float = 1.0
     server: str | None = None  # HOST:PORT of a running `chorus serve`; default: serve in this process
     api_key: str | None = None
     video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
@@ -65,6 +68,11 @@ class Rollout:
             raise ChorusError(f"--blend-s must be >= 0 seconds, got {self.blend_s}")
         if not 0.0 <= self.gripper_open_below < 1.0:
             raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {self.gripper_open_below}")
+        if self.server is not None and self.noise_scale != 1.0:
+            raise ChorusError("--noise-scale applies to a policy served here; pass it to `chorus serve` instead")
+        from chorus.policy import check_noise_scale
+
+        check_noise_scale(self.noise_scale)
         if self.execution_s is not None and self.execution_s <= 0:
             raise ChorusError(f"--execution-s must be > 0 seconds, got {self.execution_s}")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
@@ -81,7 +89,8 @@ class Rollout:
         )
         with contextlib.ExitStack() as stack:
             if self.server is None:
-                connect = stack.enter_context(serve_checkpoints(self.checkpoint, device=self.device))
+                served = serve_checkpoints(self.checkpoint, device=self.device, noise_scale=self.noise_scale)
+                connect = stack.enter_context(served)
             else:
                 host, _, p = self.server.rpartition(":")
                 host = host or "127.0.0.1"

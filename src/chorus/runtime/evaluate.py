@@ -36,26 +36,33 @@ class EvalSettings:
     centralized: bool = False  # one policy for the whole team, fed every robot's observation (a baseline)
 
 
-def load_served_policy(path: str | Path, *, device: str = "cpu"):  # -> Policy | DiffusionRobots
+def load_served_policy(
+    path: str | Path, *, device: str = "cpu", noise_scale: float = 1.0
+):  # -> Policy | DiffusionRobots
     """A CHORUS checkpoint (or run) as a :class:`chorus.policy.Policy`, a diffusion-policy checkpoint as
-    :class:`chorus.baselines.diffusion.policy.DiffusionRobots`: both serve through the same server."""
+    :class:`chorus.baselines.diffusion.policy.DiffusionRobots`: both serve through the same server.
+    ``noise_scale`` multiplies either sampler's starting noise (1: standard; 0: deterministic)."""
     from chorus.baselines.diffusion.train import is_diffusion_checkpoint
 
     if is_diffusion_checkpoint(path):
         from chorus.baselines.diffusion.policy import DiffusionRobots
 
-        return DiffusionRobots.load(path, device=device)
+        return DiffusionRobots.load(path, device=device, noise_scale=noise_scale)
     from chorus.policy import Policy
 
-    return Policy.load(path, device=device)
+    return Policy.load(path, device=device, noise_scale=noise_scale)
 
 
 @contextlib.contextmanager
 def serve_checkpoints(
-    checkpoints: str | Path | Mapping[str, str | Path], *, device: str = "cpu", api_key: str | None = None
+    checkpoints: str | Path | Mapping[str, str | Path],
+    *,
+    device: str = "cpu",
+    api_key: str | None = None,
+    noise_scale: float = 1.0,
 ) -> Iterator[Connect]:
     """Serve one checkpoint for the whole team, or ``{robot: checkpoint}``; yields ``connect(robot)``.
-    Servers listen on 127.0.0.1 (free ports) and stop on exit."""
+    Servers listen on 127.0.0.1 (free ports) and stop on exit; every policy samples with ``noise_scale``."""
     from chorus.serving.server import PolicyServer
 
     per_robot = dict(checkpoints) if isinstance(checkpoints, Mapping) else None
@@ -63,7 +70,9 @@ def serve_checkpoints(
     servers: dict[str, tuple[PolicyServer, int]] = {}
     try:
         for path in paths:
-            server = PolicyServer(load_served_policy(path, device=device), port=0, api_key=api_key)
+            server = PolicyServer(
+                load_served_policy(path, device=device, noise_scale=noise_scale), port=0, api_key=api_key
+            )
             servers[path] = (server, server.start_in_thread())
 
         def connect(robot: str) -> PolicyClient:

@@ -23,6 +23,9 @@ class Serve:
     max_batch: int = 8  # queries per forward pass at most
     window_ms: float = 5.0  # how long the first query of a batch waits for others
     device: str = "cpu"
+    #: multiply the sampler's starting noise by this (1: π0.5's sampling; 0: deterministic chunks, which
+    #: scored best on basket_lift, docs/serving.md)
+    noise_scale: float = 1.0
 
     def run(self) -> None:
         import logging
@@ -31,7 +34,7 @@ class Serve:
         from chorus.serving.server import PolicyServer
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        policy = load_served_policy(self.checkpoint, device=self.device)
+        policy = load_served_policy(self.checkpoint, device=self.device, noise_scale=self.noise_scale)
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=self.api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms)  # fmt: skip
         robots = ", ".join(server.metadata["robots"])

@@ -245,11 +245,16 @@ class DiffusionPolicy(nn.Module):
         return (err * keep).sum(1) / keep.sum(1).clamp(min=1)
 
     @torch.no_grad()
-    def sample(self, images: dict[str, Tensor], state: Tensor, *, noise: Tensor | None = None) -> Tensor:
-        """DDIM (eta = 0) from pure noise -> (B, horizon, action_dim), normalised."""
+    def sample(
+        self, images: dict[str, Tensor], state: Tensor, *, noise: Tensor | None = None, noise_scale: float = 1.0
+    ) -> Tensor:
+        """DDIM (eta = 0) from pure noise -> (B, horizon, action_dim), normalised. ``noise_scale`` multiplies
+        the drawn starting noise (0: deterministic); a given ``noise`` is used as it is."""
         cfg = self.cfg
         b = state.shape[0]
-        x = torch.randn(b, cfg.horizon, cfg.action_dim, device=state.device) if noise is None else noise
+        if noise is None:
+            noise = noise_scale * torch.randn(b, cfg.horizon, cfg.action_dim, device=state.device)
+        x = noise
         cond = self.condition(images, state)
         ac = self.schedule.alphas_cumprod.to(state.device)
         ts = self.schedule.ddim_timesteps(cfg.sample_steps)

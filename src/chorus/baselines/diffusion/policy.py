@@ -18,7 +18,7 @@ from chorus.baselines.diffusion.data import images_to_tensor
 from chorus.baselines.diffusion.model import DiffusionPolicy
 from chorus.baselines.diffusion.train import load_diffusion
 from chorus.errors import ChorusError
-from chorus.policy import ObservationError, Query, check_observation, robot_metadata
+from chorus.policy import ObservationError, Query, check_noise_scale, check_observation, robot_metadata
 from chorus.training.checkpoints import RobotCard
 from chorus.transforms import MIN_SCALE, Normalizer, resize_image
 
@@ -26,8 +26,9 @@ from chorus.transforms import MIN_SCALE, Normalizer, resize_image
 class DiffusionRobots:
     """One or more robots' diffusion policies (one network each), served together."""
 
-    def __init__(self, paths: Sequence[str | Path], *, device: str = "cpu") -> None:
+    def __init__(self, paths: Sequence[str | Path], *, device: str = "cpu", noise_scale: float = 1.0) -> None:
         self.device = device
+        self.noise_scale = check_noise_scale(noise_scale)  # multiplies DDIM's starting noise (0: deterministic)
         self.models: dict[str, DiffusionPolicy] = {}
         self.robots: dict[str, RobotCard] = {}
         self.norms: dict[str, tuple[Normalizer, Normalizer]] = {}
@@ -46,8 +47,8 @@ class DiffusionRobots:
             )
 
     @classmethod
-    def load(cls, path: str | Path, *, device: str = "cpu") -> DiffusionRobots:
-        return cls([path], device=device)
+    def load(cls, path: str | Path, *, device: str = "cpu", noise_scale: float = 1.0) -> DiffusionRobots:
+        return cls([path], device=device, noise_scale=noise_scale)
 
     def metadata(self) -> dict[str, Any]:
         out = {
@@ -59,6 +60,7 @@ class DiffusionRobots:
             "team": "",
             "source": "diffusion",
             "horizon": max(m.cfg.horizon for m in self.models.values()),
+            "noise_scale": self.noise_scale,
         }
 
     def check(self, robot: str, obs: Mapping[str, Any]) -> None:
@@ -92,7 +94,8 @@ class DiffusionRobots:
             images = {c: torch.cat([p[0][c] for p in parts]).to(self.device) for c in parts[0][0]}
             state = torch.cat([p[1] for p in parts]).to(self.device)
             z = None if noise is None else noise[: len(idx)].to(self.device)
-            actions = self.models[robot].sample(images, state, noise=z).float().cpu().numpy()
+            actions = self.models[robot].sample(images, state, noise=z, noise_scale=self.noise_scale)
+            actions = actions.float().cpu().numpy()
             spec = self.robots[robot].spec
             for i, a in zip(idx, actions, strict=True):
                 out[i] = spec.clip_action(self.norms[robot][1].unnormalize(a)).astype(np.float32)

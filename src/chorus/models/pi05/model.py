@@ -278,18 +278,27 @@ class Pi05Model(nn.Module):
 
     @torch.no_grad()
     def sample_actions(
-        self, obs: Observation, *, noise: Tensor | None = None, num_steps: int | None = None, use_cache: bool = True
+        self,
+        obs: Observation,
+        *,
+        noise: Tensor | None = None,
+        num_steps: int | None = None,
+        use_cache: bool = True,
+        noise_scale: float = 1.0,
     ) -> Tensor:
         """Integrate the flow from tau = 1 (noise) to 0 with Euler steps -> actions (B, H, 32), normalised.
 
-        ``use_cache=False`` re-encodes the prefix jointly at every step (slower; the same result).
+        ``noise_scale`` multiplies the drawn starting noise (1: π0.5's sampling; 0: the deterministic chunk
+        the flow carries the origin to); a given ``noise`` is used as it is. ``use_cache=False`` re-encodes
+        the prefix jointly at every step (slower; the same result).
         """
         c = self.config
         steps = num_steps or c.num_steps
         b = obs.batch_size
         device = obs.tokens.device
-        x = noise if noise is not None else torch.randn(b, c.action_horizon, c.action_dim, device=device)
-        x = x.float()
+        if noise is None:
+            noise = noise_scale * torch.randn(b, c.action_horizon, c.action_dim, device=device)
+        x = noise.float()
         cache = self.encode_prefix(obs) if use_cache else None
         dt = -1.0 / steps
         for i in range(steps):
