@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from chorus.errors import ChorusError
+from chorus.policy import check_noise_scale
 from chorus.runtime.evaluate import serve_checkpoints
 from chorus.runtime.rollout import mean_ci, run_rollout
 
@@ -66,8 +67,10 @@ def main() -> int:
     ap.add_argument("--gripper-open-below", type=float, default=0.0, help="the executors' gripper dead band (0 = off)")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="sampling noise scale (0: deterministic)")
     a = ap.parse_args()
-    if not (0.0 <= a.noise_scale < float("inf")):
-        ap.error(f"--noise-scale is a number >= 0, got {a.noise_scale}")
+    try:
+        check_noise_scale(a.noise_scale)  # before anything is served
+    except ChorusError as e:
+        ap.error(str(e))
     if not 0.0 <= a.gripper_open_below < 1.0:
         ap.error(f"--gripper-open-below is a fraction in [0, 1), got {a.gripper_open_below}")
     held, target = TASKS[a.task]

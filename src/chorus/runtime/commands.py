@@ -70,9 +70,6 @@ class Rollout:
             raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {self.gripper_open_below}")
         if self.server is not None and self.noise_scale != 1.0:
             raise ChorusError("--noise-scale applies to a policy served here; pass it to `chorus serve` instead")
-        from chorus.policy import check_noise_scale
-
-        check_noise_scale(self.noise_scale)
         if self.execution_s is not None and self.execution_s <= 0:
             raise ChorusError(f"--execution-s must be > 0 seconds, got {self.execution_s}")
         latency = LatencyModel(self.inference_ms, parse_latency(self.latency_ms), self.jitter_ms)
