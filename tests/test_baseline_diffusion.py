@@ -186,7 +186,9 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     assert still.metadata()["noise_scale"] == 0.0
     first, again = still.infer_batch([Query("kinova", obs)] * 2)
     assert np.allclose(first, again, atol=1e-5)  # (a batch of two: the same up to float rounding)
-    assert np.allclose(first, policy.infer("kinova", obs, noise=torch.zeros(1, 8, spec.action_dim)), atol=1e-6)
+    # A batch of two against a batch of one: the same chunk up to float rounding, which depends on the
+    # CPU's vector width (3e-6 measured on an AVX-512 host); a wrong noise would move it by ~1e-1.
+    assert np.allclose(first, policy.infer("kinova", obs, noise=torch.zeros(1, 8, spec.action_dim)), atol=1e-5)
     (ckpt / "COMPLETE").unlink()
     with pytest.raises(ChorusError, match="not a complete diffusion-policy checkpoint"):
         load_diffusion(ckpt)
