@@ -12,9 +12,18 @@ from chorus.data import lerobot_v3 as lr
 from chorus.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from chorus.data.video import VideoReader, decode_all
 from chorus.errors import DataError
+from tests.lerobot_recording import schema_of, write_lerobot_recording
 
-REF = json.loads((Path(__file__).parent / "fixtures" / "lerobot_v30_reference.json").read_text())
 CAMS = {"top": (16, 24), "wrist": (8, 8)}
+STATS = ["count", "max", "mean", "min", "q01", "q10", "q50", "q90", "q99", "std"]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict:
+    """The layout LeRobot's own writer produces (tests/lerobot_recording.py, checked against LeRobot 0.4.4)."""
+    root = tmp_path_factory.mktemp("reference") / "ds"
+    write_lerobot_recording(root, fps=15, state_dim=2, action_dim=2, lengths=(12, 7), cameras=CAMS)
+    return schema_of(root) | {"root": root}
 
 
 def _frame(t: int, cams=CAMS) -> dict:
@@ -33,76 +42,66 @@ def _write(root: Path, lengths=(12, 7), tasks=("reach", "reach")) -> LeRobotV3Wr
     return w
 
 
-def test_info_json_matches_the_published_layout(tmp_path):
+def test_info_json_matches_lerobots_layout(tmp_path, reference):
     _write(tmp_path / "ds")
-    info = json.loads((tmp_path / "ds" / REF["stats_path"].replace("stats", "info")).read_text())
-    assert list(info) == REF["info_keys"]
-    for key in (
-        "codebase_version",
-        "chunks_size",
-        "data_files_size_in_mb",
-        "video_files_size_in_mb",
-        "data_path",
-        "video_path",
-    ):
-        assert info[key] == REF[key], key
+    info = json.loads((tmp_path / "ds" / lr.INFO_PATH).read_text())
+    assert list(info) == reference["info_keys"]
+    ref = reference["info"]
+    for key in ("codebase_version", "chunks_size", "data_files_size_in_mb", "video_files_size_in_mb", "data_path",
+                "video_path"):  # fmt: skip
+        assert info[key] == ref[key], key
     assert info["fps"] == 15
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, 19, 1)
     assert info["splits"] == {"train": "0:2"}
-    feats = info["features"]
-    for key, ft in REF["default_features"].items():
-        assert feats[key] == ft
+    feats, ref_feats = info["features"], ref["features"]
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert feats[key] == ref_feats[key], key
     assert feats["observation.state"] == {"dtype": "float32", "shape": [2], "names": ["x", "y"]}
     assert feats["action"] == {"dtype": "float32", "shape": [2], "names": ["x", "g"]}
-    top = feats["observation.images.top"]
-    assert top["dtype"] == "video"
-    assert top["shape"] == [16, 24, 3]
-    assert top["names"] == REF["video_feature_names"]
-    assert sorted(top["info"]) == sorted(REF["video_info_keys"])
+    top, ref_top = feats["observation.images.top"], ref_feats["observation.images.top"]
+    assert {k: v for k, v in top.items() if k != "info"} == {k: v for k, v in ref_top.items() if k != "info"}
+    assert list(top["info"]) == list(ref_top["info"])
     assert top["info"]["video.fps"] == 15
-    assert top["info"]["video.codec"] == "h264"
+    assert top["info"]["video.codec"] == "h264"  # ours; LeRobot's default is AV1 and both are read
 
 
-def test_parquet_tables_match_the_published_layout(tmp_path):
+def test_parquet_tables_match_lerobots_layout(tmp_path, reference):
     root = tmp_path / "ds"
     _write(root, tasks=("reach", "push"))
-    data = pq.read_table(root / REF["data_path"].format(chunk_index=0, file_index=1))
-    for col, kind in REF["data_columns"].items():
-        assert col in data.column_names
-        assert kind in str(data.schema.field(col).type)
+    ours = schema_of(root)
+    for rel in ("data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet"):
+        assert sorted(ours[rel]["columns"]) == sorted(reference[rel]["columns"]), rel
+        assert ours[rel]["metadata"] == reference[rel]["metadata"], rel
+    data_rel = "data/chunk-000/file-000.parquet"
+    assert ours[data_rel]["hf_features"] == reference[data_rel]["hf_features"]
+    tasks_rel = "meta/tasks.parquet"
+    assert ours[tasks_rel]["pandas_index"] == reference[tasks_rel]["pandas_index"] == ["__index_level_0__"]
+    assert ours["stats"] == reference["stats"]
+
+    data = pq.read_table(root / lr.DATA_PATH.format(chunk_index=0, file_index=1))
     assert data.column("episode_index").to_pylist() == [1] * 7
     assert data.column("index").to_pylist() == list(range(12, 19))  # global index continues across episodes
     assert data.column("task_index").to_pylist() == [1] * 7
     assert np.allclose(data.column("timestamp").to_numpy(), np.arange(7) / 15)
     assert data.column("observation.state").to_pylist()[3] == [3.0, -3.0]
-    hf = json.loads(data.schema.metadata[b"huggingface"])["info"]["features"]
-    assert hf["action"] == {"feature": {"dtype": "float32", "_type": "Value"}, "length": 2, "_type": "Sequence"}
-
-    eps = pq.read_table(root / REF["episodes_path"].format(chunk_index=0, file_index=0)).to_pylist()
-    for col in REF["episode_columns"]:
-        assert col in eps[0], col
-    for cam in CAMS:
-        for part in REF["episode_video_columns"]:
-            assert f"videos/observation.images.{cam}/{part}" in eps[0]
-        for stat in REF["stats_names"]:
-            assert f"stats/observation.images.{cam}/{stat}" in eps[0]
+    eps = pq.read_table(root / lr.EPISODES_PATH.format(chunk_index=0, file_index=0)).to_pylist()
     assert [e["length"] for e in eps] == [12, 7]
     assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in eps] == [(0, 12), (12, 19)]
     assert eps[1]["tasks"] == ["push"]
     assert eps[1]["videos/observation.images.top/to_timestamp"] == pytest.approx(7 / 15)
 
-    # Read the way LeRobot reads it: pandas, task strings as the index.
-    tasks = pd.read_parquet(root / REF["tasks_path"])
-    assert tasks.index.name == REF["tasks_index_name"]
-    assert tasks.loc["push"][REF["tasks_column"]] == 1
+    # Read the way LeRobot reads it: pandas, task strings as the (unnamed) index, as in LeRobot's own files.
+    tasks, ref_tasks = pd.read_parquet(root / lr.TASKS_PATH), pd.read_parquet(reference["root"] / lr.TASKS_PATH)
+    assert tasks.index.name == ref_tasks.index.name
+    assert tasks.loc["push"]["task_index"] == 1
     assert tasks.iloc[0].name == "reach"
 
 
 def test_stats_json_has_every_lerobot_stat(tmp_path):
     _write(tmp_path / "ds")
-    stats = json.loads((tmp_path / "ds" / REF["stats_path"]).read_text())
+    stats = json.loads((tmp_path / "ds" / lr.STATS_PATH).read_text())
     for key in ("observation.state", "action", "observation.images.top", "timestamp", "index"):
-        assert sorted(stats[key]) == sorted(REF["stats_names"]), key
+        assert sorted(stats[key]) == STATS, key
     assert stats["observation.state"]["count"] == [19]
     assert stats["observation.state"]["max"] == [11.0, 0.0]
     assert stats["observation.state"]["min"] == [0.0, -11.0]
@@ -115,11 +114,11 @@ def test_stats_json_has_every_lerobot_stat(tmp_path):
 def test_finalize_writes_exact_global_stats(tmp_path):
     w = _write(tmp_path / "ds", lengths=(12, 7, 30), tasks=("reach",) * 3)
     ds = w.finalize()
-    stats = json.loads((tmp_path / "ds" / REF["stats_path"]).read_text())
+    stats = json.loads((tmp_path / "ds" / lr.STATS_PATH).read_text())
     x = np.concatenate([np.arange(12), np.arange(7), np.arange(30)]).astype(np.float64)
     for name, q in (("q01", 0.01), ("q10", 0.1), ("q50", 0.5), ("q90", 0.9), ("q99", 0.99)):
         assert stats["observation.state"][name][0] == pytest.approx(np.quantile(x, q)), name
-    assert sorted(stats["observation.state"]) == sorted(REF["stats_names"])
+    assert sorted(stats["observation.state"]) == STATS
     assert ds.num_episodes == 3
     with pytest.raises(DataError, match="nothing to finalize"):
         LeRobotV3Writer.create(tmp_path / "empty", fps=10, state_names=["x"], action_names=["x"], cameras={}).finalize()

@@ -47,6 +47,14 @@ class TupleConfig:
     memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
 
 
+def action_chunk(ep: Episode, k: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """A_r^t from frame ``k``: the next ``horizon`` actions (H, action_dim), and which of them lie past the
+    episode's end (H,) bool. Those repeat the last action and are flagged, as LeRobot's ``action_is_pad``."""
+    idx = np.arange(k, k + horizon)
+    is_pad = idx >= ep.length
+    return ep.action[np.minimum(idx, ep.length - 1)], is_pad
+
+
 def decode_episode_frames(ep: Episode, cam: str) -> np.ndarray:
     """All frames of one camera of one episode, (T, H, W, 3) uint8; a short stream is a data error."""
     sl = ep.videos[cam]
@@ -195,16 +203,13 @@ class TeamTupleDataset(torch.utils.data.Dataset):
     def raw(self, i: int) -> dict[str, Any]:
         """Tuple ``i`` before transforms: the robot's own state, H actions (edge-repeated) and camera frames."""
         robot, ep, k = self.locate(i)
-        h = self.config.horizon
-        idx = np.arange(k, k + h)
-        is_pad = idx >= ep.length
-        idx = np.minimum(idx, ep.length - 1)  # repeat the last action past the episode end, flagged as padding
+        actions, is_pad = action_chunk(ep, k, self.config.horizon)
         return {
             "robot": robot,
             "episode": ep,
             "frame_index": k,
             "state": ep.state[k],
-            "actions": ep.action[idx],
+            "actions": actions,
             "action_is_pad": is_pad,
             "images": self.views(robot, ep, k),
         }

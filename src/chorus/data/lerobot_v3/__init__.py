@@ -4,7 +4,7 @@ Layout (exactly LeRobot's published v3.0 format, so ``LeRobotDataset`` loads wha
 
     meta/info.json                               codebase_version "v3.0", fps, features, path templates, totals
     meta/stats.json                              per-feature mean/std/min/max/count/q01/q10/q50/q90/q99
-    meta/tasks.parquet                           task strings (pandas index "task") -> task_index
+    meta/tasks.parquet                           task strings (pandas index, unnamed as LeRobot writes it) -> task_index
     meta/episodes/chunk-000/file-000.parquet     one row per episode: lengths, file locations, per-episode stats
     data/chunk-XXX/file-YYY.parquet              index, episode_index, frame_index, timestamp, task_index, state, action
     videos/<camera key>/chunk-XXX/file-YYY.mp4   one stream per camera

@@ -18,7 +18,7 @@ from chorus.errors import DataError
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_FILES_SIZE_MB = 100
-VIDEO_FILES_SIZE_MB = 500
+VIDEO_FILES_SIZE_MB = 200  # LeRobot 0.4.4's default
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
@@ -126,9 +126,10 @@ def make_features(
 
 
 def _array_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's per-feature stats over axis 0 (x: (N, D) float)."""
-    x = x.astype(np.float64)
-    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    """LeRobot's per-feature stats over axis 0 (x: (N, D)); min and max keep an integer column's type."""
+    raw, x = x, x.astype(np.float64)
+    lo, hi = (raw.min(0), raw.max(0)) if raw.dtype.kind in "iu" else (x.min(0), x.max(0))
+    out = {"min": lo, "max": hi, "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
     qs = np.quantile(x, list(QUANTILES.values()), axis=0)
     out.update({k: qs[i] for i, k in enumerate(QUANTILES)})
     return out
@@ -170,10 +171,12 @@ def _stats_to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[st
 
 
 def _tasks_table(tasks: list[str]) -> pa.Table:
-    """tasks.parquet as pandas writes a DataFrame indexed by task: pandas/LeRobot read the index back."""
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+    """tasks.parquet as LeRobot writes it: a pandas DataFrame of ``task_index`` indexed by the (unnamed)
+    task strings, which pandas stores in a column ``__index_level_0__`` and names in its metadata."""
+    index = "__index_level_0__"
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), index: pa.array(tasks, pa.string())})
     pandas_meta = {
-        "index_columns": ["task"],
+        "index_columns": [index],
         "column_indexes": [
             {
                 "name": None,
@@ -191,7 +194,7 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
                 "numpy_type": "int64",
                 "metadata": None,
             },
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+            {"name": None, "field_name": index, "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.0",
@@ -200,13 +203,14 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
 
 
 def _hf_features(features: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """The ``huggingface`` schema metadata that ``datasets`` writes, so HF/LeRobot loaders see the same types."""
+    """The ``huggingface`` schema metadata that ``datasets`` 4 writes (LeRobot 0.4 needs datasets >= 4), so
+    HF/LeRobot loaders see the same types."""
     out: dict[str, Any] = {}
     for key, ft in features.items():
         if ft["dtype"] == "video":
             continue
         value = {"dtype": ft["dtype"], "_type": "Value"}
-        out[key] = value if ft["shape"] == [1] else {"feature": value, "length": ft["shape"][0], "_type": "Sequence"}
+        out[key] = value if ft["shape"] == [1] else {"feature": value, "length": ft["shape"][0], "_type": "List"}
     return {"info": {"features": out}}
 
 

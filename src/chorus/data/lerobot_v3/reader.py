@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,11 +89,7 @@ class LeRobotV3Dataset:
             self.episodes_table = pa.table({c: pa.array([], pa.int64()) for c in ("episode_index",)})
             self._episodes: list[Episode] = []
             return
-        tasks = read_parquet(self.root / TASKS_PATH, "tasks")
-        if "task" not in tasks.column_names or "task_index" not in tasks.column_names:
-            raise DataError(self.root / TASKS_PATH, "task", "needs columns 'task' and 'task_index'")
-        order = np.argsort(tasks.column("task_index").to_numpy())
-        self.tasks = [tasks.column("task").to_pylist()[i] for i in order]
+        self.tasks = read_tasks(self.root / TASKS_PATH)
         self.episodes_table = self._read_episodes()
         self._episodes = self._read_data()
         if check_videos:
@@ -215,6 +212,44 @@ class LeRobotV3Dataset:
                 key, stat = col[len("stats/") :].rsplit("/", 1)
                 stats.setdefault(key, {})[stat] = np.asarray(value)
         return stats
+
+
+def read_tasks(path: Path) -> list[str]:
+    """tasks.parquet -> task strings in task_index order, however pandas stored the task strings.
+
+    LeRobot writes a DataFrame of ``task_index`` indexed by the task strings. pandas keeps that index as
+    a column named after it (``task``) or, when unnamed, ``__index_level_0__`` (LeRobot's writer, its
+    aggregation tools and its v2.1 -> v3.0 converter); a DataFrame with a plain RangeIndex keeps the
+    strings in an ordinary ``task`` column. The pandas schema metadata says which column holds them.
+    """
+    table = read_parquet(path, "tasks")
+    names = table.column_names
+    if "task_index" not in names:
+        raise DataError(path, "task_index", f"tasks table column is missing (columns: {names})")
+    candidates = ["task"]
+    meta = (table.schema.metadata or {}).get(b"pandas")
+    if meta is not None:
+        try:
+            index_columns = json.loads(meta).get("index_columns", [])
+        except (ValueError, AttributeError):
+            raise DataError(path, "pandas", "schema metadata is not valid JSON") from None
+        # A stored index is a column name; a RangeIndex is a {"kind": "range", ...} descriptor (no column).
+        candidates = [c for c in index_columns if isinstance(c, str)] + candidates
+    column = next((c for c in candidates if c in names and c != "task_index"), None)
+    if column is None:
+        raise DataError(path, "task", f"no column holds the task strings (columns: {names})")
+    tasks, index = table.column(column), table.column("task_index")
+    if not (pa.types.is_string(tasks.type) or pa.types.is_large_string(tasks.type)):
+        raise DataError(path, column, f"task strings must be text, got {tasks.type}")
+    if not pa.types.is_integer(index.type):
+        raise DataError(path, "task_index", f"must be integers, got {index.type}")
+    idx = index.to_numpy(zero_copy_only=False)
+    if not np.array_equal(np.sort(idx), np.arange(len(idx))):
+        raise DataError(path, "task_index", f"must number the tasks 0..{len(idx) - 1}, got {sorted(idx.tolist())}")
+    texts = tasks.to_pylist()
+    if any(t is None for t in texts):
+        raise DataError(path, column, "a task string is missing (null)")
+    return [texts[i] for i in np.argsort(idx)]
 
 
 def _matrix(table: pa.Table, key: str, path: Path, ep: int) -> np.ndarray:
