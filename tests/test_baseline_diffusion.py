@@ -169,6 +169,9 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     assert np.all(a <= spec.action_high + 1e-6) and np.all(a >= spec.action_low - 1e-6)  # clipped (float32)
     with pytest.raises(ObservationError, match=r"must be uint8 \(2, "):  # one frame where two are due
         policy.check("kinova", {"images": {k: v[0] for k, v in obs["images"].items()}, "state": obs["state"][0]})
+    policy.check("kinova", {**obs, "prompt": card.task})  # openpi's clients send the task they run
+    with pytest.raises(ObservationError, match="takes no language"):
+        policy.check("kinova", {**obs, "prompt": "fold the towel"})
     server = PolicyServer(policy, port=0)
     port = server.start_in_thread()
     try:

@@ -340,6 +340,36 @@ def test_policy_checks_observations(checkpoint: Path) -> None:
         pol.check("yam", {**ok, "images": {k: v[:8] for k, v in ok["images"].items()}})
 
 
+def test_an_openpi_style_query_with_a_prompt_is_answered_for_that_task(server, checkpoint: Path) -> None:
+    """openpi's clients send ``prompt`` with every observation: it is the task instruction of that query."""
+    srv, port = server
+    obs = good_obs(srv.policy, "yam", 5)
+    with connect(f"ws://127.0.0.1:{port}", additional_headers={"Authorization": "Api-Key k"}) as ws:
+        meta = unpackb(ws.recv())
+        assert meta["instruction"]["keys"] == ["prompt", "task"] and meta["instruction"]["max_tokens"] == 64
+        ws.send(packb({**obs, "robot": "yam", "prompt": "stack the cups"}))
+        reply = unpackb(ws.recv(timeout=60))
+        assert reply["actions"].shape == (srv.policy.horizon, 7)
+        ws.send(packb({**obs, "robot": "yam", "prompt": "stack the cups " * 30}))  # 450 characters, ~100 tokens
+        refused = ws.recv(timeout=30)
+    assert isinstance(refused, str) and refused.startswith("bad request: the prompt needs up to")
+    assert "the model takes 64" in refused
+    # The prompt reaches the model as the task text, after the checkpoint's identity and role.
+    still = Policy.load(checkpoint, noise_scale=0.0)
+    item = still.prepare(Query("yam", {**obs, "prompt": "stack the cups"}))
+    assert item["prompt"] == f"{still.robots['yam'].identity} Task: stack the cups"
+    with_prompt = still.infer("yam", {**obs, "prompt": "stack the cups"})
+    assert np.array_equal(with_prompt, still.infer("yam", {**obs, "task": "stack the cups"}))
+    assert np.array_equal(still.infer("yam", obs), still.infer("yam", {**obs, "prompt": still.robots["yam"].task}))
+    assert not np.allclose(with_prompt, still.infer("yam", obs), atol=1e-4)  # another task, another chunk
+    with pytest.raises(ObservationError, match="'prompt' and 'task' differ"):
+        still.check("yam", {**obs, "prompt": "a", "task": "b"})
+    with pytest.raises(ObservationError, match="at most 500 characters"):
+        still.check("yam", {**obs, "prompt": "x" * 501})
+    with pytest.raises(ObservationError, match=r"unexpected keys \['observation/image'\]"):
+        still.check("yam", {**obs, "observation/image": 1})
+
+
 # -------------------------------------------------------------------------------------------- rollouts
 @pytest.fixture(scope="module")
 def checkpoint_sim(tmp_path_factory) -> Path:

@@ -10,6 +10,7 @@ several robots' queries go through one forward pass with ``infer_batch``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from chorus.data.team import team_prompt
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.models.inputs import inputs_for_checkpoint
@@ -28,6 +30,12 @@ from chorus.transforms import RobotPipeline
 
 class ObservationError(ChorusError):
     """An observation that does not fit the robot it claims to come from."""
+
+
+#: What a query may hold: the robot's name, its own cameras and state, and optionally a task instruction,
+#: as ``prompt`` (openpi's clients) or ``task``. Any other key is an error.
+OBSERVATION_KEYS = frozenset({"robot", "images", "state", "task", "prompt"})
+MAX_INSTRUCTION_CHARS = 500
 
 
 @dataclass(frozen=True)
@@ -42,9 +50,9 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
     the last n observations stacked on a leading axis, oldest first ((n, H, W, 3) and (n, state_dim))."""
     if not isinstance(obs, Mapping):
         raise ObservationError("an observation is a map with 'images' and 'state'")
-    extra = set(obs) - {"images", "state", "task", "robot"}
+    extra = set(obs) - OBSERVATION_KEYS
     if extra:
-        raise ObservationError(f"unexpected keys {sorted(extra)}")
+        raise ObservationError(f"unexpected keys {sorted(extra)[:8]} (a query holds {sorted(OBSERVATION_KEYS)})")
     images, state = obs.get("images"), obs.get("state")
     if not isinstance(images, Mapping):
         raise ObservationError("'images' must map camera names to arrays")
@@ -63,9 +71,20 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
         raise ObservationError(f"'state' must be numeric {s_shape}, got {got}")
     if not np.isfinite(state).all():
         raise ObservationError("'state' holds NaN or inf")
-    task = obs.get("task")
-    if task is not None and (not isinstance(task, str) or len(task) > 500):
-        raise ObservationError("'task' must be a string of at most 500 characters")
+    instruction(obs)  # 'task' / 'prompt' well formed
+
+
+def instruction(obs: Mapping[str, Any]) -> str | None:
+    """The query's task instruction, if it sends one: ``prompt`` (openpi's clients send it with every
+    observation) or ``task``, a string of at most MAX_INSTRUCTION_CHARS characters; both only if equal."""
+    given = {k: obs[k] for k in ("prompt", "task") if obs.get(k) is not None}
+    for key, text in given.items():
+        if not isinstance(text, str) or len(text) > MAX_INSTRUCTION_CHARS:
+            raise ObservationError(f"'{key}' must be a string of at most {MAX_INSTRUCTION_CHARS} characters")
+    if len(set(given.values())) > 1:
+        raise ObservationError("'prompt' and 'task' differ; send one instruction")
+    text = next(iter(given.values()), "").strip()
+    return text or None
 
 
 def check_noise_scale(noise_scale: float) -> float:
@@ -155,6 +174,13 @@ class Policy:
             "source": self.meta.source,
             "horizon": self.horizon,
             "noise_scale": self.noise_scale,
+            "instruction": {
+                "keys": ["prompt", "task"],
+                "max_chars": MAX_INSTRUCTION_CHARS,
+                "max_tokens": self.model.config.max_token_len,
+                "format": "<identity> <role> Task: <prompt>",
+                "note": "optional; replaces the task text only, the robot's identity and role stay the checkpoint's",
+            },
         }
 
     # ------------------------------------------------------------------------------------- validation
@@ -164,17 +190,29 @@ class Policy:
         if robot not in self.robots:
             raise ObservationError(f"unknown robot {robot!r}; this policy serves {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs)
-        if self.meta.source == "corpus" and not obs.get("task"):
-            raise ObservationError("this policy was trained on single-robot tasks: send the 'task' text")
+        text = instruction(obs)
+        if self.meta.source == "corpus" and text is None:
+            raise ObservationError("this policy was trained on single-robot tasks: send the 'task' (or 'prompt') text")
+        if text is not None:
+            self._check_prompt_fits(robot, text)
+
+    @functools.lru_cache(maxsize=256)  # noqa: B019 (bounded; a policy lives as long as its server)
+    def _check_prompt_fits(self, robot: str, text: str) -> None:
+        card = self.robots[robot]
+        need = self.inputs.prompt_length(team_prompt(card.identity, text), card.spec.state_dim)
+        limit = self.model.config.max_token_len
+        if need > limit:
+            raise ObservationError(
+                f"the prompt needs up to {need} tokens with {robot}'s identity and state, the model takes {limit}; "
+                "send a shorter task instruction"
+            )
 
     # -------------------------------------------------------------------------------------- inference
     def prepare(self, q: Query) -> dict[str, Any]:
         """One query as the model's input item: the robot's transformed state and images, and its prompt."""
         card, pipe = self.robots[q.robot], self.pipelines[q.robot]
         out = pipe.inputs({"state": np.asarray(q.obs["state"], np.float64), "images": dict(q.obs["images"])})
-        task = q.obs.get("task") or card.task
-        from chorus.data.team import team_prompt
-
+        task = instruction(q.obs) or card.task
         return {
             "prompt": team_prompt(card.identity, task),
             "state": torch.from_numpy(out["state"]),

@@ -35,6 +35,7 @@ from chorus.models.tokenizer import (
     PromptTokenizer,
     SentencePieceTokenizer,
     find_tokenizer_file,
+    format_prompt,
     tokenize,
 )
 
@@ -92,6 +93,13 @@ class ModelInputs:
         # Cut the prompt columns that are padding in every sample of the batch. Padding is masked, so
         # the result is the same; only the work shrinks (prompts are far shorter than max_token_len).
         self.trim_padding = trim_padding
+
+    def prompt_length(self, prompt: str, state_dim: int) -> int:
+        """Tokens ``prompt`` takes with a state of ``state_dim`` dims whose bins all print widest (the top bin):
+        what a query may need at most, so a prompt that fits here never overflows in a batch."""
+        widest = np.ones(state_dim)  # normalised +1 -> the top bin, the longest number
+        text = format_prompt(prompt, widest, self.config.state_bins)
+        return 1 + len(self.tokenizer.encode(text))  # BOS first
 
     def tokens(self, prompts: Sequence[str], states: Tensor, state_dim_masks: Tensor) -> tuple[Tensor, Tensor]:
         """Per sample: only the robot's real state dims go into the text (not the zero padding)."""

@@ -18,7 +18,15 @@ from chorus.baselines.diffusion.data import images_to_tensor
 from chorus.baselines.diffusion.model import DiffusionPolicy
 from chorus.baselines.diffusion.train import load_diffusion
 from chorus.errors import ChorusError
-from chorus.policy import ObservationError, Query, check_noise_scale, check_observation, robot_metadata
+from chorus.policy import (
+    MAX_INSTRUCTION_CHARS,
+    ObservationError,
+    Query,
+    check_noise_scale,
+    check_observation,
+    instruction,
+    robot_metadata,
+)
 from chorus.training.checkpoints import RobotCard
 from chorus.transforms import MIN_SCALE, Normalizer, resize_image
 
@@ -61,12 +69,23 @@ class DiffusionRobots:
             "source": "diffusion",
             "horizon": max(m.cfg.horizon for m in self.models.values()),
             "noise_scale": self.noise_scale,
+            "instruction": {
+                "keys": ["prompt", "task"],
+                "max_chars": MAX_INSTRUCTION_CHARS,
+                "note": "not language-conditioned: only the robot's trained task is accepted",
+            },
         }
 
     def check(self, robot: str, obs: Mapping[str, Any]) -> None:
         if robot not in self.robots:
             raise ObservationError(f"unknown robot {robot!r}; this server holds {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs, history=self.models[robot].cfg.n_obs_steps)
+        text, trained = instruction(obs), self.robots[robot].task
+        if text is not None and text != trained.strip():
+            raise ObservationError(
+                f"a diffusion policy takes no language: it runs the task it was trained on ({trained[:80]!r}); "
+                "send that prompt or none"
+            )
 
     def _inputs(self, robot: str, obs: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         cfg = self.models[robot].cfg
