@@ -181,4 +181,7 @@ def test_recordings_written_by_lerobot_itself_import_and_match_the_test_generato
     assert run(capsys, "data", "team-create", spec, "--out", team)[0] == 0
     assert run(capsys, "data", "validate", team)[0] == 0
     assert run(capsys, "data", "stats", team)[0] == 0
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "lerobot", "--runs-dir", tmp_path / "runs",
+                       "--data.no-synthetic", "--data.path", team, "--num-steps", "2")  # fmt: skip
+    assert code == 0, err
     shutil.rmtree(tmp_path / "ours")
