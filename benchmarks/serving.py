@@ -74,16 +74,21 @@ def obs_for(policy: Policy, robot: str, rng: np.random.Generator) -> dict:
 
 
 def start_server(
-    ckpt: Path, max_batch: int, window_ms: float, threads: int, device: str
+    ckpt: Path, max_batch: int, window_ms: float, threads: int, device: str, log: Path | None = None
 ) -> tuple[subprocess.Popen, int]:
-    """`chorus serve` in its own process, as deployed (clients in this process never share its GIL)."""
+    """`chorus serve` in its own process, as deployed (clients in this process never share its GIL);
+    its log goes to ``log`` (default: nowhere)."""
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, "-m", "chorus.cli", "serve", str(ckpt), "--port", str(port), "--max-batch", str(max_batch),
            "--window-ms", str(window_ms), "--device", device]  # fmt: skip
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if log is None:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    else:
+        with log.open("wb") as f:
+            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=f)
     for _ in range(600):
         try:
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as r:

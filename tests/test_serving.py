@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 from chorus_client import ChunkExecutor, PolicyClient, PolicyError, execution_chunk, packb, unpackb
-from chorus_client.msgpack_numpy import FrameError
+from chorus_client.msgpack_numpy import FrameError, check_structure
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -49,6 +49,21 @@ def test_codec_round_trip_and_refusals() -> None:
         unpackb(b"\xc1\xff\x00garbage")
     with pytest.raises(FrameError, match="over the limit"):
         unpackb(packb({"x": np.zeros(100)}), max_bytes=50)
+    # Structure first: counted from the headers, before anything is built.
+    # 35 items: the map, 4 keys, and e.g. the state's array map of 4 keys, 4 values and a shape of 1
+    assert check_structure(packb(msg), max_items=100, max_depth=4) == 35
+    assert unpackb(packb(msg), max_items=35, max_depth=3)["s"] == "x"  # map -> array map -> shape list
+    with pytest.raises(FrameError, match="more than 34 items"):
+        unpackb(packb(msg), max_items=34)
+    with pytest.raises(FrameError, match="deeper than 2 levels"):
+        unpackb(packb(msg), max_items=100, max_depth=2)
+    n = 1 << 24
+    with pytest.raises(FrameError, match="more than 1024 items"):  # 16 MiB of empty lists: refused unbuilt
+        unpackb(b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n, max_items=1024)
+    for bad, why in ((b"\xc1", "reserved"), (b"\x92\x01", "declares more items"), (b"\x91\x01\x02", "bytes after"),
+                     (b"\xc4\x05ab", "truncated"), (b"\xdb\xff\xff\xff\xff", "truncated")):  # fmt: skip
+        with pytest.raises(FrameError, match=why):
+            check_structure(bad, max_items=100, max_depth=8)
 
 
 # -------------------------------------------------------------------------------------- the executor

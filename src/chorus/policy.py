@@ -32,6 +32,13 @@ class ObservationError(ChorusError):
     """An observation that does not fit the robot it claims to come from."""
 
 
+def shown(value: Any, limit: int = 60) -> str:
+    """A client's value as it may appear in an error: its repr, cut to ``limit`` characters, so an error
+    (and the log line behind it) never grows with what the client sent."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 #: What a query may hold: the robot's name, its own cameras and state, and optionally a task instruction,
 #: as ``prompt`` (openpi's clients) or ``task``. Any other key is an error.
 OBSERVATION_KEYS = frozenset({"robot", "images", "state", "task", "prompt"})
@@ -52,14 +59,15 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
         raise ObservationError("an observation is a map with 'images' and 'state'")
     extra = set(obs) - OBSERVATION_KEYS
     if extra:
-        raise ObservationError(f"unexpected keys {sorted(extra)[:8]} (a query holds {sorted(OBSERVATION_KEYS)})")
+        keys = shown(sorted(map(str, extra))[:8], 200)
+        raise ObservationError(f"unexpected keys {keys} (a query holds {sorted(OBSERVATION_KEYS)})")
     images, state = obs.get("images"), obs.get("state")
     if not isinstance(images, Mapping):
         raise ObservationError("'images' must map camera names to arrays")
     lead = () if history is None else (history,)
     want = {c.name: (*lead, c.height, c.width, 3) for c in spec.cameras}
     if set(images) != set(want):
-        raise ObservationError(f"{robot} sends cameras {sorted(want)}, got {sorted(images)}")
+        raise ObservationError(f"{robot} sends cameras {sorted(want)}, got {shown(sorted(map(str, images)), 200)}")
     for cam, shape in want.items():
         img = images[cam]
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != shape:
@@ -188,7 +196,7 @@ class Policy:
         """Raise ObservationError unless ``obs`` is exactly what ``robot`` sends: its cameras as uint8
         (H, W, 3) at their recorded size, its state as finite (state_dim,) numbers."""
         if robot not in self.robots:
-            raise ObservationError(f"unknown robot {robot!r}; this policy serves {sorted(self.robots)}")
+            raise ObservationError(f"unknown robot {shown(robot)}; this policy serves {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs)
         text = instruction(obs)
         if self.meta.source == "corpus" and text is None:

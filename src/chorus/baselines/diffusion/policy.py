@@ -26,6 +26,7 @@ from chorus.policy import (
     check_observation,
     instruction,
     robot_metadata,
+    shown,
 )
 from chorus.training.checkpoints import RobotCard
 from chorus.transforms import MIN_SCALE, Normalizer, resize_image
@@ -78,7 +79,7 @@ class DiffusionRobots:
 
     def check(self, robot: str, obs: Mapping[str, Any]) -> None:
         if robot not in self.robots:
-            raise ObservationError(f"unknown robot {robot!r}; this server holds {sorted(self.robots)}")
+            raise ObservationError(f"unknown robot {shown(robot)}; this server holds {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs, history=self.models[robot].cfg.n_obs_steps)
         text, trained = instruction(obs), self.robots[robot].task
         if text is not None and text != trained.strip():
