@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,7 @@ class Rollout:
     #: policy served here (a running `--server` has its own)
     noise_scale: float = 1.0
     server: str | None = None  # HOST:PORT of a running `chorus serve`; default: serve in this process
-    api_key: str | None = None
+    api_key: str | None = None  # the --server's key; default $CHORUS_API_KEY (a flag shows in `ps`)
     video: Path | None = None  # mp4 of the first episode (every robot's views tiled)
     out: Path | None = None  # results JSON; default <checkpoint>/rollouts/<task>.json
     device: str = "cpu"
@@ -92,8 +93,10 @@ class Rollout:
                 host, _, p = self.server.rpartition(":")
                 host = host or "127.0.0.1"
 
+                key = self.api_key or os.environ.get("CHORUS_API_KEY") or None
+
                 def connect(robot: str) -> PolicyClient:
-                    return PolicyClient(host, int(p), robot=robot, api_key=self.api_key)
+                    return PolicyClient(host, int(p), robot=robot, api_key=key)
 
             bar = stack.enter_context(progress())
             job = bar.add_task(f"rollouts {self.task}", total=self.episodes)
