@@ -123,8 +123,50 @@ def _drop_camera_feature(info):
     del info["features"]["observation.images.wrist"]
 
 
-def _more_than_32(info):
-    info["features"]["action"]["shape"] = [33]
+def _more_than_32(team: Path) -> None:
+    """The Kinova recorded with 33 action dims: info.json and every data file agree on it."""
+    _edit_json(team / "robots/kinova/meta/info.json", lambda i: i["features"]["action"].update(shape=[33]))
+    for path in sorted((team / "robots/kinova/data").rglob("*.parquet")):
+        table = pq.read_table(path)
+        a = np.asarray(table.column("action").to_pylist(), np.float32)
+        a = np.concatenate([a, np.zeros((len(a), 33 - a.shape[1]), np.float32)], axis=1)
+        i = table.schema.get_field_index("action")
+        pq.write_table(table.set_column(i, "action", pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), 33)),
+                       path)  # fmt: skip
+
+
+def _drop_state_value(table):
+    """State vectors of 10 values where info.json (and the embodiment) say 11."""
+    s = np.asarray(table.column("observation.state").to_pylist(), np.float32)[:, :-1]
+    i = table.schema.get_field_index("observation.state")
+    return table.set_column(i, "observation.state", pa.FixedSizeListArray.from_arrays(pa.array(s.reshape(-1)), 10))
+
+
+def _frame_gap(table):
+    f = table.column("frame_index").to_numpy().copy()
+    f[5:] += 1  # a frame lost in the middle of the episode
+    return _set_column(table, "frame_index", pa.array(f))
+
+
+def _shift_index(table):
+    return _set_column(table, "index", pa.array(table.column("index").to_numpy() + 3))
+
+
+def _swap_episode_rows(team: Path) -> None:
+    """Episodes 0 and 1 of the YAM swap their lengths and row ranges in the episodes table."""
+    path = team / "robots/yam" / lr.EPISODES_PATH.format(chunk_index=0, file_index=0)
+    rows = pq.read_table(path).to_pylist()
+    for key in ("length", "dataset_from_index", "dataset_to_index"):
+        rows[0][key], rows[1][key] = rows[1][key], rows[0][key]
+    pq.write_table(pa.Table.from_pylist(rows), path)
+
+
+def _symlink_loop(team: Path) -> None:
+    path = team / "robots/kinova/meta/stats.json"
+    info = team / "robots/kinova/meta/info.json"
+    info.unlink()
+    info.symlink_to(info.name)  # info.json -> info.json
+    path.touch()
 
 
 BAD = {
@@ -147,10 +189,44 @@ BAD = {
         "fps",
     ),
     "NaN in action": (lambda t: _rewrite_data(t, "yam", _nan_action), "robots/yam/data", "action"),
-    "more than 32 action dims": (
-        lambda t: _edit_json(t / "robots/kinova/meta/info.json", _more_than_32),
+    "more than 32 action dims": (_more_than_32, "robots/kinova/meta/info.json", "features.action.shape"),
+    "state narrower than info.json says": (
+        lambda t: _rewrite_data(t, "kinova", _drop_state_value),
+        "robots/kinova/data/chunk-000/file-001.parquet",
+        "observation.state: episode 1: vectors of 10 values, but info.json says 11",
+    ),
+    "a frame_index gap": (
+        lambda t: _rewrite_data(t, "yam", _frame_gap),
+        "robots/yam/data/chunk-000/file-001.parquet",
+        "frame_index: episode 1: frames must be numbered 0..",
+    ),
+    "index column off the episodes table": (
+        lambda t: _rewrite_data(t, "yam", _shift_index),
+        "robots/yam/meta/episodes/chunk-000/file-000.parquet",
+        "dataset_from_index: episode 1: the episodes table says rows 30..59, file-001.parquet numbers them 33..62",
+    ),
+    "swapped episodes-table rows": (
+        _swap_episode_rows,
+        "robots/yam/meta/episodes/chunk-000/file-000.parquet",
+        "dataset_from_index: episode 0: the episodes table says rows",
+    ),
+    "info.json total_frames wrong": (
+        lambda t: _edit_json(
+            t / "robots/kinova/meta/info.json", lambda i: i.update(total_frames=i["total_frames"] + 7)
+        ),
         "robots/kinova/meta/info.json",
-        "features.action.shape",
+        "total_frames",
+    ),
+    "info.json total_episodes wrong": (
+        lambda t: _edit_json(t / "robots/yam/meta/info.json", lambda i: i.update(total_episodes=5)),
+        "robots/yam/meta/info.json",
+        "total_episodes",
+    ),
+    "a symlink loop": (_symlink_loop, "robots/kinova/meta/info.json", "is a symlink loop"),
+    "a 0-byte mp4": (
+        lambda t: (t / "robots/yam/videos/observation.images.wrist/chunk-000/file-001.mp4").write_bytes(b""),
+        "observation.images.wrist/chunk-000/file-001.mp4",
+        "video",
     ),
     "unknown embodiment": (lambda t: _manifest(t, _unknown_embodiment), "team.json", "robots.yam.embodiment"),
     "missing camera feature": (
@@ -181,6 +257,10 @@ BAD = {
 }
 
 
+#: Damage that stats never trips on (it reads no video and no totals); validate must still catch it.
+VALIDATE_ONLY = ("truncated mp4", "a 0-byte mp4", "info.json total_frames wrong", "info.json total_episodes wrong")
+
+
 def _truncate(path: Path) -> None:
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
@@ -192,8 +272,8 @@ def test_bad_input_gets_a_one_line_error_and_writes_nothing(capsys, toy_team, ca
     damage(toy_team)
     before = snapshot(toy_team)
     for cmd in (["data", "validate"], ["data", "stats"]):
-        if case == "truncated mp4" and cmd[1] == "stats":
-            continue  # stats read numeric data only; the stream is checked by validate
+        if case in VALIDATE_ONLY and cmd[1] == "stats":
+            continue  # stats read numeric data only and rely on no totals; validate checks these
         code, out, err = run(capsys, *cmd, toy_team)
         assert code == 2, (case, cmd, out)
         lines = [ln for ln in err.splitlines() if ln.strip()]
@@ -314,3 +394,20 @@ def test_team_create_rejects_bad_input_and_writes_nothing(capsys, tmp_path, case
     assert msg in err
     assert not (tmp_path / "team").exists()
     assert not any(p.name.endswith(".partial") for p in tmp_path.iterdir())
+
+
+def test_an_unwritable_team_is_one_line_and_keeps_the_team(capsys, toy_team, monkeypatch):
+    real_open = Path.open
+
+    def refuse(self: Path, mode: str = "r", *args, **kwargs):
+        if "w" in mode and toy_team in self.parents:  # the user may read the team but not write into it
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_open(self, mode, *args, **kwargs)
+
+    before = snapshot(toy_team)
+    monkeypatch.setattr(Path, "open", refuse)
+    code, _, err = run(capsys, "data", "stats", toy_team)
+    assert code == 2 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {toy_team}/") and lines[0].endswith(": Permission denied")
+    assert snapshot(toy_team) == before

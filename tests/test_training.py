@@ -318,6 +318,31 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys, toy_team: Path) -> None:
     assert code == 2 and "--exp-name" in err
 
 
+def test_an_unreadable_stream_fails_before_step_one_and_an_unwritable_runs_dir_is_one_line(
+    tmp_path: Path, capsys, toy_team: Path, monkeypatch
+) -> None:
+    assert run_stats(toy_team) == 0
+    capsys.readouterr()
+    (toy_team / "robots/yam/videos/observation.images.wrist/chunk-000/file-001.mp4").write_bytes(b"")
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "v", "--runs-dir", tmp_path / "runs",
+                       "--data.no-synthetic", "--data.path", toy_team, "--num-steps", "1")  # fmt: skip
+    assert code == 2 and "Traceback" not in err
+    assert "observation.images.wrist/chunk-000/file-001.mp4" in err and "cannot be opened" in err
+    assert not (tmp_path / "runs/debug/v/metrics.jsonl").exists()  # no step ran
+    # A runs directory the user may not write to: the OS's refusal, as one line.
+    real_mkdir = Path.mkdir
+
+    def refuse(self: Path, *args, **kwargs):
+        if "locked" in self.parts:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "w", "--runs-dir", tmp_path / "locked")
+    assert code == 2 and "Traceback" not in err
+    assert err.strip() == f"error: {tmp_path / 'locked/debug/w'}: Permission denied"
+
+
 def test_corrupt_checkpoint_on_resume_is_one_line(tmp_path: Path, capsys) -> None:
     res = train(debug(tmp_path, "x", num_steps=2), show_progress=False)
     opt = res.checkpoint / "training_state" / "optimizer.safetensors"

@@ -337,6 +337,12 @@ def main(argv: list[str] | None = None) -> int:
     except ChorusError as e:
         err_console.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)
         return 2
+    except OSError as e:
+        if e.filename is None:  # not about a file the user named or owns: a bug, keep its traceback
+            raise
+        where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
+        err_console.print(f"error: {where}: {e.strerror or e}", markup=False, highlight=False, soft_wrap=True)
+        return 2
     except KeyboardInterrupt:
         err_console.print("interrupted")
         return 130

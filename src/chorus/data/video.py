@@ -109,6 +109,25 @@ def _open(path: Path) -> av.container.InputContainer:
     return container
 
 
+def probe(path: str | Path) -> tuple[int, int, float | None]:
+    """A stream's header without decoding: (height, width, duration in seconds or None if not recorded).
+    A file that cannot be opened as a video (empty, truncated before its index, not an mp4) is a DataError."""
+    path = Path(path)
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        h, w = stream.codec_context.height, stream.codec_context.width
+        if stream.duration is not None and stream.time_base is not None:
+            duration: float | None = float(stream.duration * stream.time_base)
+        elif container.duration is not None:
+            duration = container.duration / 1e6
+        else:
+            duration = None
+    finally:
+        container.close()
+    return int(h), int(w), duration
+
+
 def _scaler_takes_threads() -> bool:
     """Newer PyAV exposes swscale's thread count; older releases have no such argument (and no thread pool)."""
     probe = av.VideoFrame(2, 2, "yuv420p")

@@ -30,6 +30,7 @@ from chorus.data.stats import (
     save_stats,
 )
 from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
+from chorus.data.validate import check_video_headers
 from chorus.errors import ChorusError
 from chorus.training.config import TrainConfig
 
@@ -111,6 +112,7 @@ def training_root(config: TrainConfig, run: Path, *, is_main: bool) -> Path:
 
 def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
     source = open_source(root)
+    check_video_headers(source)  # a stream that cannot open fails here, not at the step that first reads it
     stats_path = Path(root) / NORM_STATS_NAME
     if not stats_path.is_file():
         raise ChorusError(f"{root}: norm stats are missing; compute them with `chorus data stats {root}`")

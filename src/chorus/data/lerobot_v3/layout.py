@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import stat
 import uuid
 from pathlib import Path
 from typing import Any
@@ -70,18 +72,41 @@ def atomic_write_parquet(path: Path, table: pa.Table) -> None:
     atomic_write_bytes(path, sink.getvalue().to_pybytes())
 
 
+def why_unreadable(path: Path, kind: str = "file") -> str | None:
+    """Why ``path`` cannot be read as a ``kind`` ("file" or "directory"), or None when it can: missing,
+    a symlink loop or a broken symlink, the wrong kind of thing, or no permission."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return f"{kind} is missing" + (" (a broken symlink)" if path.is_symlink() else "")
+    except PermissionError:
+        return f"{kind} cannot be reached (permission denied)"
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return "is a symlink loop"
+        return f"{kind} cannot be reached ({e.strerror or e})"
+    want_dir = kind == "directory"
+    if stat.S_ISDIR(st.st_mode) != want_dir:
+        return f"is not a {kind}"
+    if not os.access(path, os.R_OK | (os.X_OK if want_dir else 0)):
+        return f"{kind} is not readable (permission denied)"
+    return None
+
+
 def read_json(path: Path, what: str) -> Any:
-    if not path.is_file():
-        raise DataError(path, what, "file is missing")
+    if (why := why_unreadable(path)) is not None:
+        raise DataError(path, what, why)
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DataError(path, what, f"is not valid JSON ({e})") from None
+    except OSError as e:
+        raise DataError(path, what, f"cannot be read ({e.strerror or e})") from None
 
 
 def read_parquet(path: Path, what: str) -> pa.Table:
-    if not path.is_file():
-        raise DataError(path, what, "parquet file is missing")
+    if (why := why_unreadable(path)) is not None:
+        raise DataError(path, what, why.replace("file", "parquet file", 1))
     try:
         return pq.read_table(path)
     except (pa.ArrowException, OSError) as e:

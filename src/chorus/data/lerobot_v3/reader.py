@@ -115,6 +115,9 @@ class LeRobotV3Dataset:
         for key in (self.state_key, self.action_key):
             if key not in info["features"]:
                 raise DataError(path, f"features.{key}", "feature is missing")
+            shape = info["features"][key].get("shape")
+            if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] > 0):
+                raise DataError(path, f"features.{key}.shape", f"must be [n] with n > 0, got {shape!r:.60}")
         if info.get("video_path") is None and any(v.get("dtype") == "video" for v in info["features"].values()):
             raise DataError(path, "video_path", "video features exist but no video_path template")
 
@@ -125,6 +128,7 @@ class LeRobotV3Dataset:
             return pa.table({"episode_index": pa.array([], pa.int64())})
         if not files:
             raise DataError(ep_dir, "episodes", "no episodes table; the dataset has no saved episode")
+        self._episode_files = files
         table = pa.concat_tables([read_parquet(f, "episodes") for f in files], promote_options="permissive")
         for col in _EPISODE_COLUMNS:
             if col not in table.column_names:
@@ -134,6 +138,13 @@ class LeRobotV3Dataset:
         if not np.array_equal(idx, np.arange(len(idx))):
             raise DataError(files[0], "episode_index", "episodes must be numbered 0..N-1 without gaps")
         return table
+
+    def _episodes_file(self, row: dict) -> Path:
+        """The episodes-table file that holds ``row`` (LeRobot records it; else the first file)."""
+        chunk, file = row.get("meta/episodes/chunk_index"), row.get("meta/episodes/file_index")
+        if chunk is not None and file is not None:
+            return self.root / EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+        return self._episode_files[0]
 
     def _read_data(self) -> list[Episode]:
         rows = self.episodes_table.to_pylist()
@@ -156,16 +167,45 @@ class LeRobotV3Dataset:
             length = sel.num_rows
             if length == 0:
                 raise DataError(path, "episode_index", f"episode {ep} has no frames (empty episode)")
+            table_path = self._episodes_file(row)
             if length != row["length"]:
                 raise DataError(
-                    path, "length", f"episode {ep} has {length} rows but the episodes table says {row['length']}"
+                    table_path,
+                    "length",
+                    f"says episode {ep} has {row['length']} frames, but {path.name} holds {length} rows of it",
+                )
+            lo_idx, hi_idx = row["dataset_from_index"], row["dataset_to_index"]
+            if hi_idx - lo_idx != length:
+                raise DataError(
+                    table_path,
+                    "dataset_to_index",
+                    f"episode {ep}: rows {lo_idx}..{hi_idx} do not span its {length} frames",
+                )
+            frame_idx = sel.column("frame_index").to_numpy()
+            if not np.array_equal(frame_idx, np.arange(length)):
+                bad = int(np.argmax(frame_idx != np.arange(length)))
+                raise DataError(
+                    path,
+                    "frame_index",
+                    f"episode {ep}: frames must be numbered 0..{length - 1}; frame {bad} is numbered {frame_idx[bad]}",
+                )
+            global_idx = sel.column("index").to_numpy()
+            if not np.array_equal(np.diff(global_idx), np.ones(length - 1, np.int64)):
+                raise DataError(path, "index", f"episode {ep}: the global index must count up by one frame by frame")
+            if global_idx[0] != lo_idx:  # the data numbers its rows consistently: the table is what disagrees
+                raise DataError(
+                    table_path,
+                    "dataset_from_index",
+                    f"episode {ep}: the episodes table says rows {lo_idx}..{hi_idx - 1}, "
+                    f"{path.name} numbers them {global_idx[0]}..{global_idx[-1]}",
                 )
             ts = sel.column("timestamp").to_numpy().astype(np.float64)
             if np.any(np.diff(ts) <= 0):
                 bad = int(np.argmax(np.diff(ts) <= 0)) + 1
                 raise DataError(path, "timestamp", f"episode {ep}: timestamps not increasing at frame {bad}")
-            state = _matrix(sel, self.state_key, path, ep)
-            action = _matrix(sel, self.action_key, path, ep)
+            feats = self.info["features"]
+            state = _matrix(sel, self.state_key, path, ep, width=feats[self.state_key]["shape"][0])
+            action = _matrix(sel, self.action_key, path, ep, width=feats[self.action_key]["shape"][0])
             videos = {}
             for cam in self.cameras:
                 ck = camera_key(cam)
@@ -252,13 +292,16 @@ def read_tasks(path: Path) -> list[str]:
     return [texts[i] for i in np.argsort(idx)]
 
 
-def _matrix(table: pa.Table, key: str, path: Path, ep: int) -> np.ndarray:
+def _matrix(table: pa.Table, key: str, path: Path, ep: int, *, width: int) -> np.ndarray:
+    """A vector column of one episode as (T, width) float32; ``width`` is what info.json declares."""
     col = table.column(key).combine_chunks()
     if not (pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type)):
         raise DataError(path, key, f"episode {ep}: expected a list column of floats, got {col.type}")
     lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
     if len(lengths) and (lengths.min() != lengths.max()):
         raise DataError(path, key, f"episode {ep}: vectors of different lengths ({lengths.min()}..{lengths.max()})")
+    if len(lengths) and lengths[0] != width:
+        raise DataError(path, key, f"episode {ep}: vectors of {lengths[0]} values, but info.json says {width}")
     try:
         arr = col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(col), -1)
     except (ValueError, TypeError, pa.ArrowException) as e:
