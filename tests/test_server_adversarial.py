@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from chorus_client import PolicyClient, PolicyError, unpackb
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from chorus.errors import ChorusError
@@ -196,17 +196,23 @@ def test_connections_are_capped_and_idle_sessions_closed(policy) -> None:
         clients = [PolicyClient("127.0.0.1", port, robot="yam") for _ in range(3)]
         with pytest.raises(PolicyError, match="503"):
             PolicyClient("127.0.0.1", port, robot="yam", connect_timeout_s=2)
+        with pytest.raises(InvalidStatus) as refused:
+            connect(f"ws://127.0.0.1:{port}", open_timeout=10)
+        assert refused.value.response.status_code == 503
         time.sleep(1.5)  # all three idle past the timeout
-        with pytest.raises(PolicyError, match=r"idle for 0\.5 s"):
-            clients[0].request(good_query(policy))
-        for c in clients:
-            c.close()
         deadline = time.monotonic() + 10
         while server.sessions and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert server.sessions == 0
-        with PolicyClient("127.0.0.1", port, robot="yam") as c:  # room again
-            assert c.request(good_query(policy)).shape[1] == 7
+        assert server.sessions == 0  # closed by the server
+        # A robot that was quiet that long gets a new session on its next query, transparently.
+        assert clients[0].request(good_query(policy)).shape[1] == 7
+        for c in clients:
+            c.close()
+        with connect(f"ws://127.0.0.1:{port}", open_timeout=10) as ws:
+            unpackb(ws.recv(timeout=10))
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1001 and closed.value.rcvd.reason == "idle for 0.5 s"
     finally:
         server.stop()
     with pytest.raises(ChorusError, match="max-connections"):

@@ -36,8 +36,9 @@ class PolicyClient:
         self.uri = f"ws://{host}:{port}"
         self.robot = robot
         self.max_frame_bytes = max_frame_bytes
-        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
-        self._ws, self.metadata = self._connect(headers, connect_timeout_s)
+        self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._connect_timeout = connect_timeout_s
+        self._ws, self.metadata = self._connect(self._headers, connect_timeout_s)
 
     def _connect(self, headers: dict | None, timeout: float) -> tuple[ClientConnection, dict[str, Any]]:
         deadline = time.monotonic() + timeout
@@ -87,10 +88,19 @@ class PolicyClient:
         msg = dict(obs)
         if self.robot is not None:
             msg.setdefault("robot", self.robot)
+        frame = packb(msg)
         try:
-            self._ws.send(packb(msg))
+            self._ws.send(frame)
         except ConnectionClosed as e:
-            raise PolicyError(f"the server closed the connection ({e})") from None
+            if not _closed_idle(e):
+                raise PolicyError(f"the server closed the connection ({e})") from None
+            # The server closed this session while the robot was quiet (its idle timeout): a new one.
+            self._ws.close()
+            self._ws, self.metadata = self._connect(self._headers, self._connect_timeout)
+            try:
+                self._ws.send(frame)
+            except ConnectionClosed as e2:
+                raise PolicyError(f"the server closed the connection ({e2})") from None
         reply = self._recv(self._ws)
         if not isinstance(reply, dict) or "actions" not in reply:
             raise PolicyError("reply holds no actions")
@@ -108,3 +118,8 @@ class PolicyClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _closed_idle(e: ConnectionClosed) -> bool:
+    """The server ended the session with 1001 (going away) before this request was sent: its idle timeout."""
+    return e.rcvd is not None and e.rcvd.code == 1001
