@@ -190,3 +190,52 @@ def test_padding_rows_stay_finite_in_bfloat16() -> None:
     mask = torch.tensor([[[True, True, False], [True, True, False], [False, False, False]]])
     out = attend(q, k, v, mask)
     assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize(
+    ("finetune", "draws"), [("full", 1), ("full", 3), ("lora", 1), ("lora", 3), ("lora with dropout", 1)]
+)
+def test_activation_checkpointing_gives_the_same_loss_and_every_gradient(finetune: str, draws: int) -> None:
+    """Per-layer checkpointing (vision layers, joint layers) changes what is kept for backward, never the
+    numbers: the loss and every trainable parameter's gradient agree to fp32 tolerance, with LoRA adapters
+    (their dropout replayed exactly when a layer is recomputed) and with several noise draws per encoded
+    prefix (the cached-prefix path)."""
+    from chorus.models.lora import LoraSettings, apply_lora
+
+    from .conftest import randomize_
+
+    cfg = get_model_config("pi05_dummy")
+    model = randomize_(Pi05Model(cfg), seed=3)
+    if finetune.startswith("lora"):
+        model = apply_lora(model, LoraSettings(dropout=0.2 if "dropout" in finetune else 0.0))
+        finetune = "lora"
+    batch = _batch(cfg, b=4, seed=1)
+    g = torch.Generator().manual_seed(7)
+    noise = torch.randn(4 * draws, cfg.action_horizon, cfg.action_dim, generator=g)
+    time = torch.rand(4 * draws, generator=g) * 0.98 + 0.01
+    params = {n: p for n, p in model.named_parameters() if p.requires_grad}
+    results = []
+    base = model.get_base_model() if finetune == "lora" else model
+    for on in (False, True):
+        base.activation_checkpointing = on
+        saved: list[int] = []
+
+        def pack(t: torch.Tensor, saved: list[int] = saved) -> torch.Tensor:
+            saved.append(t.numel() * t.element_size())
+            return t
+
+        torch.manual_seed(11)  # the same dropout masks in both runs
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            loss = model.compute_loss(batch, noise=noise, time=time, noise_draws=draws).mean()
+        loss.backward()
+        # (parameters that reach no output, e.g. the VLM's last MLP in the joint pass, have no gradient)
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in params.items() if p.grad is not None},
+                        sum(saved)))  # fmt: skip
+        model.zero_grad(set_to_none=True)
+    (loss_a, grads_a, saved_a), (loss_b, grads_b, saved_b) = results
+    assert torch.allclose(loss_a, loss_b, rtol=1e-6, atol=1e-7)
+    assert grads_a.keys() == grads_b.keys() and len(grads_a) > 0
+    for n in grads_a:
+        assert torch.allclose(grads_a[n], grads_b[n], rtol=1e-4, atol=1e-6), n
+    assert any(g.abs().sum() > 0 for g in grads_a.values())
+    assert saved_b < 0.5 * saved_a  # what forward kept for backward (the checkpointed layers' inputs only)

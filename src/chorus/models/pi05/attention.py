@@ -19,9 +19,10 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
-from chorus.models.pi05.gemma import GemmaStream, apply_rope, gated_residual, rope_cos_sin
+from chorus.models.pi05.gemma import GemmaLayer, GemmaStream, apply_rope, gated_residual, rope_cos_sin
 
 KVCache = list[tuple[Tensor, Tensor]]  # per layer: k, v (B, K, T, hd) after RoPE
 
@@ -49,15 +50,20 @@ def _lin(layer: nn.Linear, x: Tensor) -> Tensor:
     return layer(x.to(layer.weight.dtype))
 
 
-def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor, masks: dict[torch.dtype, Tensor] | None = None) -> Tensor:
     """q (B, N, Tq, hd), k/v (B, K, Tk, hd), mask (B, Tq, Tk) bool -> (B, Tq, N·hd).
 
     The additive mask is made in the queries' dtype: float32's minimum would round to -inf in bf16.
+    ``masks`` keeps it per dtype across calls, so every layer of a forward pass shares one copy.
     """
     rep = q.shape[1] // k.shape[1]
     if rep > 1:
         k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-    add = additive_mask(mask, q.dtype)
+    add = None if masks is None else masks.get(q.dtype)
+    if add is None:
+        add = additive_mask(mask, q.dtype)
+        if masks is not None:
+            masks[q.dtype] = add
     out = F.scaled_dot_product_attention(q, k.to(q.dtype), v.to(q.dtype), attn_mask=add)
     return out.transpose(1, 2).flatten(2)
 
@@ -72,6 +78,9 @@ def run_streams(
     rope_theta: float,
     past: KVCache | None = None,
     keep_kv: bool = False,
+    checkpoint: bool = False,
+    checkpoint_last: bool = True,
+    preserve_rng: bool = True,
 ) -> tuple[list[Tensor | None], KVCache | None]:
     """Run the decoder layers over any subset of streams in one sequence.
 
@@ -79,38 +88,72 @@ def run_streams(
     order; ``positions`` (B, ΣT_i) and ``mask`` (B, ΣT_i, T_past + ΣT_i) bool cover them. ``past``: cached
     keys/values of earlier tokens (the prefix) that every query may attend to subject to ``mask``.
     Returns each present stream's final-normed output and, with ``keep_kv``, this call's own keys/values.
+    ``checkpoint``: activation checkpointing with the joint layer as the unit; only each layer's inputs
+    are kept for backward, and the layer is run again when its gradients are needed. ``checkpoint_last``
+    False keeps the last layer whole: when the loss follows it directly, its backward runs first, so a
+    recomputation would hold the same memory at once and cost a layer's forward for nothing.
+    ``preserve_rng``: replay the random state when recomputing (needed only with dropout active).
     """
     live = [i for i, x in enumerate(xs) if x is not None]
-    hs = {i: xs[i] for i in live}
-    lengths = [hs[i].shape[1] for i in live]
+    hs = [xs[i] for i in live]
+    lengths = [h.shape[1] for h in hs]
     head_dim = streams[live[0]].cfg.head_dim
     cos, sin = rope_cos_sin(positions, head_dim, rope_theta)
+    masks: dict[torch.dtype, Tensor] = {}  # the additive mask, made once by the first layer that needs it
     kv_out: KVCache = []
-    for layer_idx in range(streams[live[0]].cfg.depth):
-        layers = {i: streams[i].layers[layer_idx] for i in live}
-        qs, ks, vs, gates = [], [], [], {}
-        for i in live:
-            normed, gates[i] = layers[i].input_layernorm(hs[i], conds[i])
-            att = layers[i].self_attn
-            q, k, v = att.qkv(normed.to(att.q_proj.weight.dtype))
-            qs.append(q)
-            ks.append(k)
-            vs.append(v)
-        q = apply_rope(torch.cat(qs, dim=2), cos, sin)  # (B, N, T, hd)
-        k = apply_rope(torch.cat(ks, dim=2), cos, sin)  # (B, K, T, hd)
-        v = torch.cat(vs, dim=2)
+    depth = streams[live[0]].cfg.depth
+    for layer_idx in range(depth):
+        layers = [streams[i].layers[layer_idx] for i in live]
+        cs = [conds[i] for i in live]
+        pkv = None if past is None else past[layer_idx]
+        if checkpoint and torch.is_grad_enabled() and (checkpoint_last or layer_idx < depth - 1):
+            hs, kv = torch.utils.checkpoint.checkpoint(
+                joint_layer, layers, hs, cs, cos, sin, mask, pkv, lengths, masks, use_reentrant=False,
+                preserve_rng_state=preserve_rng,
+            )  # fmt: skip
+        else:
+            hs, kv = joint_layer(layers, hs, cs, cos, sin, mask, pkv, lengths, masks)
         if keep_kv:
-            kv_out.append((k, v))
-        if past is not None:
-            pk, pv = past[layer_idx]
-            k, v = torch.cat([pk.to(k.dtype), k], dim=2), torch.cat([pv.to(v.dtype), v], dim=2)
-        out = attend(q, k, v, mask)
-        for i, part in zip(live, out.split(lengths, dim=1), strict=True):
-            layer = layers[i]
-            h = gated_residual(hs[i], _lin(layer.self_attn.o_proj, part).to(hs[i].dtype), gates[i])
-            normed, gate = layer.post_attention_layernorm(h, conds[i])
-            hs[i] = gated_residual(h, layer.mlp(normed.to(layer.mlp.up_proj.weight.dtype)).to(h.dtype), gate)
+            kv_out.append(kv)
     outs: list[Tensor | None] = [None] * len(xs)
-    for i in live:
-        outs[i] = streams[i].norm(hs[i], conds[i])[0]
+    for i, h in zip(live, hs, strict=True):
+        outs[i] = streams[i].norm(h, conds[i])[0]
     return outs, (kv_out if keep_kv else None)
+
+
+def joint_layer(
+    layers: Sequence[GemmaLayer],
+    hs: Sequence[Tensor],
+    conds: Sequence[Tensor | None],
+    cos: Tensor,
+    sin: Tensor,
+    mask: Tensor,
+    past: tuple[Tensor, Tensor] | None,
+    lengths: Sequence[int],
+    masks: dict[torch.dtype, Tensor] | None = None,
+) -> tuple[list[Tensor], tuple[Tensor, Tensor]]:
+    """One decoder layer of every present stream with their attention joined: each stream's tokens
+    (B, T_i, D_i) -> the same shapes, and this layer's keys/values (B, K, ΣT_i, hd) after RoPE."""
+    qs, ks, vs, gates = [], [], [], []
+    for layer, h, cond in zip(layers, hs, conds, strict=True):
+        normed, gate = layer.input_layernorm(h, cond)
+        att = layer.self_attn
+        q, k, v = att.qkv(normed.to(att.q_proj.weight.dtype))
+        qs.append(q)
+        ks.append(k)
+        vs.append(v)
+        gates.append(gate)
+    q = apply_rope(torch.cat(qs, dim=2), cos, sin)  # (B, N, T, hd)
+    k = apply_rope(torch.cat(ks, dim=2), cos, sin)  # (B, K, T, hd)
+    v = torch.cat(vs, dim=2)
+    kv = (k, v)
+    if past is not None:
+        pk, pv = past
+        k, v = torch.cat([pk.to(k.dtype), k], dim=2), torch.cat([pv.to(v.dtype), v], dim=2)
+    out = attend(q, k, v, mask, masks)
+    new = []
+    for layer, x, cond, gate, part in zip(layers, hs, conds, gates, out.split(lengths, dim=1), strict=True):
+        h = gated_residual(x, _lin(layer.self_attn.o_proj, part).to(x.dtype), gate)
+        normed, gate2 = layer.post_attention_layernorm(h, cond)
+        new.append(gated_residual(h, layer.mlp(normed.to(layer.mlp.up_proj.weight.dtype)).to(h.dtype), gate2))
+    return new, kv

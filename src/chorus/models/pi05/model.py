@@ -95,7 +95,12 @@ class Pi05Model(nn.Module):
     """π0.5's network. ``compute_loss(batch) -> (B,)``; ``sample_actions(obs) -> (B, H, 32)``.
 
     Parameter names map onto openpi's PyTorch layout by prefix (see ``chorus.models.weights``).
+    ``activation_checkpointing``: in training (grad enabled), keep only each transformer layer's input
+    for backward and run the layer again when its gradients are due (vision layers, and the joint layer
+    of both streams); the same loss and gradients for far less memory (``chorus model memory``).
     """
+
+    activation_checkpointing: bool = False
 
     def __init__(self, config: Pi05Config) -> None:
         super().__init__()
@@ -120,6 +125,13 @@ class Pi05Model(nn.Module):
             elif isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=0.02)
 
+    def _random_layers(self) -> bool:
+        """Whether a layer draws random numbers in this pass (active dropout, e.g. LoRA's): only then must a
+        checkpointed layer's recomputation replay the random state."""
+        if not (self.activation_checkpointing and self.training):
+            return False
+        return any(isinstance(m, nn.Dropout) and m.p > 0 and m.training for m in self.modules())
+
     @property
     def streams(self) -> tuple[GemmaStream, GemmaStream]:
         return self.vlm, self.expert
@@ -127,7 +139,7 @@ class Pi05Model(nn.Module):
     # ------------------------------------------------------------------------------------------ embedding
     def embed_images(self, images: Tensor) -> Tensor:
         """(B, 3, S, S) -> (B, num_tokens, vlm width)."""
-        feats = self.vision(images)
+        feats = self.vision(images, checkpoint=self.activation_checkpointing, preserve_rng=self._random_layers())
         return self.vision_proj(feats.to(self.vision_proj.weight.dtype))
 
     def embed_prefix(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor]:
@@ -193,6 +205,9 @@ class Pi05Model(nn.Module):
             positions_from_pad(pad),
             mask,
             rope_theta=self.config.rope_theta,
+            checkpoint=self.activation_checkpointing,
+            checkpoint_last=False,  # the loss follows the last layer: its backward comes first
+            preserve_rng=self._random_layers(),
         )
         return outs[0], outs[1]
 
@@ -251,6 +266,8 @@ class Pi05Model(nn.Module):
             make_attention_mask(pad, ar),
             rope_theta=self.config.rope_theta,
             keep_kv=True,
+            checkpoint=self.activation_checkpointing,
+            preserve_rng=self._random_layers(),
         )
         assert kv is not None
         return PrefixCache(kv, pad)
@@ -273,6 +290,9 @@ class Pi05Model(nn.Module):
             mask,
             rope_theta=self.config.rope_theta,
             past=cache.kv,
+            checkpoint=self.activation_checkpointing,
+            checkpoint_last=False,
+            preserve_rng=self._random_layers(),
         )
         return self._velocity(outs[1])
 

@@ -7,7 +7,9 @@ checkpoint's ``vision_tower.vision_model.*`` loads by prefix.
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from chorus.models.config import VisionConfig
@@ -87,9 +89,14 @@ class SiglipVisionTower(nn.Module):
         self.encoder = SiglipEncoder(cfg)
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=LN_EPS)
 
-    def forward(self, images: Tensor) -> Tensor:
+    def forward(self, images: Tensor, *, checkpoint: bool = False, preserve_rng: bool = True) -> Tensor:
+        """``checkpoint``: keep only each layer's input for backward and run the layer again for it
+        (``preserve_rng``: replaying the random state, needed only with dropout active)."""
         x = self.embeddings(images)  # float32 (the patch embedding stays fp32 in bf16 models)
         x = x.to(self.post_layernorm.weight.dtype)
         for layer in self.encoder.layers:
-            x = layer(x)
+            if checkpoint and torch.is_grad_enabled():
+                x = torch.utils.checkpoint.checkpoint(layer, x, use_reentrant=False, preserve_rng_state=preserve_rng)
+            else:
+                x = layer(x)
         return self.post_layernorm(x)
