@@ -10,6 +10,7 @@ import tyro
 
 from chorus.console import console, table
 from chorus.errors import require_new_dir
+from chorus.models.memory import DEFAULT_HEADROOM, MemorySettings
 
 
 def _fmt(n: int) -> str:
@@ -139,8 +140,73 @@ class ModelRepatch:
         )
 
 
+@dataclass(frozen=True)
+class ModelMemory:
+    """How much memory one training step takes: parameters, gradients, optimizer state, activations per
+    layer, the peak, and the micro-batch x accumulation that fits a card (`--budget 24GB`)."""
+
+    config: tyro.conf.Positional[str]  # a name from `chorus model configs`
+    settings: Annotated[MemorySettings, tyro.conf.OmitArgPrefixes]  # --batch is the effective batch here
+    budget: str | None = None  # memory of one card, e.g. 24GB: which micro-batch x accumulation fits
+    world_size: int = 1  # processes (cards) sharing the effective batch
+    headroom: float = DEFAULT_HEADROOM  # fraction of the budget left for the CUDA context and fragmentation
+
+    def run(self) -> None:
+        import dataclasses
+
+        from chorus.models.config import get_model_config
+        from chorus.models.memory import GB, fit, layer_table, parse_bytes, plan_memory
+
+        cfg = get_model_config(self.config)
+        s = self.settings
+        budget = None if self.budget is None else parse_bytes(self.budget)
+        fitted = None
+        if budget is not None:
+            fitted = fit(cfg, s, effective_batch=s.batch, budget=budget, world_size=self.world_size,
+                         headroom=self.headroom)  # fmt: skip
+        micro = fitted[0] if fitted else s.batch // max(1, self.world_size) or 1
+        plan = fitted[2] if fitted else plan_memory(cfg, dataclasses.replace(s, batch=micro))
+
+        def gb(x: float) -> str:
+            return f"{x / GB:,.2f} GB"
+
+        mode = (f"{s.finetune}, {s.precision}{' autocast' if s.precision == 'bf16' else ''}, "
+                f"{'activation checkpointing' if s.checkpointing else 'no checkpointing'}, {s.cameras} camera(s), "
+                f"prompt {s.prompt_tokens or cfg.max_token_len} tokens, {s.noise_draws} noise draw(s)")  # fmt: skip
+        t = table(f"{self.config}: one training step of {micro} tuple(s) per process ({mode})", "", "size")
+        t.add_row("parameters", f"{plan.params:,} ({plan.trainable:,} trained)")
+        t.add_row("weights", gb(plan.weights) + (" (frozen ones in bf16)" if s.frozen_dtype == "bf16" else ""))
+        t.add_row("gradients (fp32)", gb(plan.grads))
+        t.add_row("optimizer state (AdamW, fp32)", gb(plan.optimizer))
+        if plan.weight_cache:
+            t.add_row("bf16 copies of trained weights", gb(plan.weight_cache))
+        t.add_row("activations (kept for backward)", gb(plan.activations))
+        t.add_row("optimizer step temporaries", gb(plan.peak_step))
+        t.add_row("peak", gb(plan.peak))
+        console.print(t)
+        layers = table("activations per layer and micro-batch", "layer", "count", "kept each", "as planned each")
+        for name, count, kept, planned in layer_table(plan):
+            layers.add_row(name, str(count), gb(kept), gb(planned))
+        layers.add_row("masks, RoPE tables", "1", gb(plan.shared), gb(plan.shared))
+        console.print(layers)
+        if budget is None:
+            return
+        if fitted is None:
+            console.print(
+                f"does not fit {self.budget} (less {self.headroom:.0%} headroom) even at one tuple per forward: "
+                f"peak {gb(plan.peak)}; try --finetune lora, --checkpointing or --frozen-dtype bf16"
+            )
+            return
+        micro, accum, plan = fitted
+        console.print(
+            f"fits {self.budget} (using {gb(budget * (1 - self.headroom))}): micro-batch {micro} x {accum} "
+            f"accumulation step(s) x {self.world_size} process(es) = batch {s.batch}; peak {gb(plan.peak)}"
+        )
+
+
 ModelCommand = (
     Annotated[ModelConfigs, tyro.conf.subcommand("configs")]
+    | Annotated[ModelMemory, tyro.conf.subcommand("memory")]
     | Annotated[ModelInspect, tyro.conf.subcommand("inspect")]
     | Annotated[ModelRandom, tyro.conf.subcommand("random")]
     | Annotated[ModelRepatch, tyro.conf.subcommand("repatch")]
@@ -149,7 +215,7 @@ ModelCommand = (
 
 @dataclass(frozen=True)
 class Model:
-    """The π0.5 backbone: configs, inspect, random, repatch."""
+    """The π0.5 backbone: configs, memory, inspect, random, repatch."""
 
     cmd: ModelCommand
 
