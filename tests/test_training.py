@@ -261,7 +261,7 @@ def test_world_of_two_sees_the_batch_of_one_accumulating_two(toy_team: Path) -> 
 
 def test_two_process_ddp_matches_one_process_accumulating(tmp_path: Path) -> None:
     """torchrun, two gloo processes with 2 tuples each == one process accumulating two micro-batches of 2,
-    for DDP and for FSDP with a resume in between."""
+    for DDP (with and without activation checkpointing) and for FSDP with a resume in between."""
     common = ["--runs-dir", str(tmp_path / "runs"), "--num-steps", "3", "--batch-size", "4", "--save-every", "3"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
@@ -282,6 +282,29 @@ def test_two_process_ddp_matches_one_process_accumulating(tmp_path: Path) -> Non
     assert worst < 1e-5, worst
     rows = (tmp_path / "runs/debug/ddp/metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in rows if "train/loss" in x] == [1, 2, 3]  # rank 0 alone logs
+    # Activation checkpointing under DDP (find_unused_parameters: the VLM's last layers reach no loss)
+    # trains the same weights as the plain accumulating run.
+    ckpt = subprocess.run(
+        [
+            *torchrun,
+            "-m",
+            "chorus.cli",
+            "train",
+            "debug",
+            "--exp-name",
+            "ddp-ckpt",
+            "--activation-checkpointing",
+            *common,
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert ckpt.returncode == 0, ckpt.stderr[-3000:]
+    d = trained_state(tmp_path / "runs/debug/ddp-ckpt", 3)
+    assert max(float((d[k] - b[k]).abs().max()) for k in d) < 1e-5
     # Sharded (FSDP2) full finetuning, interrupted after 2 steps and resumed: the same weights again.
     fsdp = [*torchrun, "-m", "chorus.cli", "train", "debug", "--exp-name", "fsdp", "--strategy", "fsdp", *common]
     first = subprocess.run([*fsdp, "--num-steps", "2"], check=False, capture_output=True, text=True, env=env)

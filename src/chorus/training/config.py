@@ -77,6 +77,13 @@ class TrainConfig:
     num_steps: int = 20_000
     noise_draws: int = 1  # flow-matching (noise, time) draws per tuple, reusing one prefix encoding
     precision: Precision = "auto"  # auto: bf16 autocast on GPUs that support it, float32 on a CPU
+    #: keep only each transformer layer's input for backward and recompute the layer (same gradients,
+    #: a fraction of the activation memory, ~1/3 more compute; `chorus model memory` shows what fits)
+    activation_checkpointing: bool = False
+    #: fit the micro-batch to a card: "auto" (the CUDA device's memory), an amount ("24GB"), or "" (use
+    #: grad_accum as given). The effective batch_size stays; grad_accum becomes what the memory plan fits
+    #: (`chorus model memory`), resolved at each start and printed with the run's plan.
+    gpu_memory: str = ""
     ema_decay: float | None = None  # keep an exponential moving average of the trained weights
     seed: int = 0
     device: str = "auto"  # auto: cuda when available, else cpu

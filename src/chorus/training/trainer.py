@@ -203,10 +203,53 @@ def train_to_completion(config: TrainConfig, *, show_progress: bool = True) -> P
     return train(base.replace(overwrite=True), show_progress=show_progress).run
 
 
+def fitted_accumulation(cfg: TrainConfig, info: DistInfo, root: Path) -> tuple[int, str | None]:
+    """``cfg.grad_accum``, or with ``gpu_memory`` set, the accumulation at which the largest micro-batch
+    fits the card by the memory plan (chorus.models.memory) -> (accumulation, a line saying so)."""
+    if not cfg.gpu_memory:
+        return cfg.grad_accum, None
+    from chorus.data.corpus import open_source
+    from chorus.models.config import get_model_config
+    from chorus.models.memory import GB, MemorySettings, fit, parse_bytes
+    from chorus.transforms import team_slots
+
+    device = info.device
+    if cfg.gpu_memory == "auto":
+        if device.type != "cuda":
+            return cfg.grad_accum, f"gpu_memory auto: no CUDA device, grad_accum {cfg.grad_accum} as given"
+        budget = float(torch.cuda.get_device_properties(device).total_memory)
+    else:
+        budget = parse_bytes(cfg.gpu_memory)
+    autocast = cfg.precision == "bfloat16" or (
+        cfg.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported()
+    )
+    cameras = len(team_slots([r.spec for r in open_source(root, check_videos=False).robots]))
+    settings = MemorySettings(
+        finetune=cfg.finetune,
+        precision="bf16" if autocast else "fp32",
+        checkpointing=cfg.activation_checkpointing,
+        cameras=cameras,
+        noise_draws=cfg.noise_draws,
+        lora=cfg.lora,
+    )
+    model_cfg = get_model_config(cfg.model)
+    fitted = fit(model_cfg, settings, effective_batch=cfg.batch_size, budget=budget, world_size=info.world_size)
+    if fitted is None:
+        raise ChorusError(
+            f"{cfg.model} does not fit {budget / GB:.1f} GB even at one tuple per forward (`chorus model memory "
+            f"{cfg.model} --batch {cfg.batch_size} --budget {budget / GB:.0f}GB` shows where it goes); try "
+            "--activation-checkpointing or --finetune lora"
+        )
+    micro, accum, plan = fitted
+    return accum, (
+        f"memory plan: {micro} tuple(s) per forward x {accum} accumulation step(s) fits {budget / GB:.1f} GB "
+        f"(planned peak {plan.peak / GB:.1f} GB)"
+    )
+
+
 def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainResult:
     t_start = time.perf_counter()
-    micro = micro_batch(cfg, info.world_size)
-    sl = Slice(info.rank, info.world_size, cfg.grad_accum, micro)
+    micro_batch(cfg, info.world_size)  # the batch must split before anything is written
     run = ck.run_dir(cfg)
     if info.is_main:
         ck.prepare_run_dir(cfg)
@@ -219,6 +262,13 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
         cfg = saved.replace(num_steps=cfg.num_steps, resume=True, overwrite=False)
     root = training_root(cfg, run, is_main=info.is_main)
     barrier(info)
+    asked = cfg  # what the run records; it runs with the accumulation that fits the card
+    accum, fit_note = fitted_accumulation(cfg, info, root)
+    cfg = cfg.replace(grad_accum=accum)
+    micro = micro_batch(cfg, info.world_size)
+    sl = Slice(info.rank, info.world_size, cfg.grad_accum, micro)
+    if fit_note and info.is_main:
+        console.print(fit_note)
 
     # -------------------------------------------------------------------------------- model and data
     device = info.device
@@ -229,6 +279,7 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
         src = ck.resolve_checkpoint(run)
     else:
         base, src = build_base(cfg, device)
+    base.activation_checkpointing = cfg.activation_checkpointing
     model_cfg = base.config
     data = build_data(cfg, root, model_cfg.action_horizon)
     warn_unused_robots(data)
@@ -264,8 +315,8 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
             raise ChorusError(f"{run}: already trained {start} steps; pass a larger --num-steps to continue")
     ema = EMA(model, cfg.ema_decay, ema_state) if cfg.ema_decay is not None else None
     meta = _policy_meta(data, cfg)
-    content = ck.CheckpointContent(cfg, model_cfg, data.stats, meta, tok_file, base_dir, git=ck.git_commit())
-    logger = MetricsLogger(run, config=cfg.to_json(), wandb=cfg.wandb, resume=cfg.resume) if info.is_main else None
+    content = ck.CheckpointContent(asked, model_cfg, data.stats, meta, tok_file, base_dir, git=ck.git_commit())
+    logger = MetricsLogger(run, config=asked.to_json(), wandb=cfg.wandb, resume=cfg.resume) if info.is_main else None
     if info.is_main:
         _print_plan(cfg, data, model, info, micro, start, run)
 
