@@ -11,7 +11,7 @@ the start, 1.8 m after a carry) becomes "where to go from here", which the robot
 A group may name one embodiment (``"yam/mobile:base"``): the others keep that group absolute.
 
 >>> import numpy as np
->>> from chorus.data.stats import ArrayStats, RobotStats
+>>> from chorus.normstats import ArrayStats, RobotStats
 >>> from chorus.embodiments import get_embodiment
 >>> spec = get_embodiment("kinova/arm")
 >>> x = np.random.default_rng(0).normal(size=(100, 8))
@@ -27,7 +27,7 @@ True
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -35,9 +35,7 @@ import torch.nn.functional as F
 
 from chorus.embodiments import MAX_DIM, EmbodimentSpec
 from chorus.errors import ChorusError
-
-if TYPE_CHECKING:  # chorus.data imports this module; the stats are only read here
-    from chorus.data.stats import ArrayStats, RobotStats
+from chorus.normstats import ArrayStats, RobotStats
 
 NormMode = Literal["quantile", "zscore"]
 #: Below this spread (half the q01..q99 range, or the std) a dimension counts as constant and is only

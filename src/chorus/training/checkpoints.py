@@ -32,56 +32,53 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
-from chorus.data.stats import NORM_STATS_NAME, RobotStats, load_stats, save_stats
-from chorus.embodiments import EmbodimentSpec
+from chorus.checkpoint import (  # reading lives below serving and training; re-exported for the trainer
+    CHECKPOINTS,
+    COMPLETE,
+    ROBOTS_FILE,
+    STATE,
+    TRAIN_CONFIG,
+    PolicyMeta,
+    RobotCard,
+    export_checkpoint,
+    is_checkpoint,
+    list_checkpoints,
+    load_json,
+    load_policy_model,
+    load_tensors,
+    load_weights,
+    read_meta,
+    resolve_checkpoint,
+)
+from chorus.data.stats import NORM_STATS_NAME, RobotStats, save_stats
 from chorus.errors import ChorusError
 from chorus.models.config import Pi05Config
 from chorus.training.config import TrainConfig
-from chorus.transforms import MIN_SCALE
 
-CHECKPOINTS = "checkpoints"
-COMPLETE = "COMPLETE"
-ROBOTS_FILE = "robots.json"
-TRAIN_CONFIG = "train_config.json"
-STATE = "training_state"
+__all__ = [
+    "CHECKPOINTS",
+    "COMPLETE",
+    "ROBOTS_FILE",
+    "STATE",
+    "TRAIN_CONFIG",
+    "PolicyMeta",
+    "RobotCard",
+    "export_checkpoint",
+    "is_checkpoint",
+    "list_checkpoints",
+    "load_policy_model",
+    "load_weights",
+    "read_meta",
+    "resolve_checkpoint",
+]
 
 
 # --------------------------------------------------------------------------------------------- locating
 def run_dir(config: TrainConfig) -> Path:
     return Path(config.runs_dir) / config.name / config.exp_name
-
-
-def list_checkpoints(run: str | Path) -> list[Path]:
-    """Complete checkpoints of a run, oldest first."""
-    root = Path(run) / CHECKPOINTS
-    if not root.is_dir():
-        return []
-    steps = [p for p in root.iterdir() if p.name.isdigit() and (p / COMPLETE).is_file()]
-    return sorted(steps, key=lambda p: int(p.name))
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint directory, or the newest complete checkpoint of a run directory."""
-    p = Path(path)
-    if (p / COMPLETE).is_file():
-        return p
-    if p.name == CHECKPOINTS:
-        p = p.parent
-    found = list_checkpoints(p)
-    if found:
-        return found[-1]
-    if (p / TRAIN_CONFIG).is_file():
-        raise ChorusError(f"{p}: checkpoint is incomplete (no {COMPLETE} marker; the save was interrupted)")
-    raise ChorusError(f"{p}: not a checkpoint or a run directory with checkpoints")
-
-
-def is_checkpoint(path: str | Path) -> bool:
-    p = Path(path)
-    return (p / COMPLETE).is_file() or bool(list_checkpoints(p if p.name != CHECKPOINTS else p.parent))
 
 
 def prepare_run_dir(config: TrainConfig) -> Path:
@@ -118,77 +115,6 @@ def git_commit() -> dict[str, Any]:
         return {"commit": sha, "dirty": dirty}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
-
-
-# ------------------------------------------------------------------------------------------ robot cards
-@dataclass(frozen=True)
-class RobotCard:
-    """What serving needs to know of one robot the policy was trained on."""
-
-    name: str
-    spec: EmbodimentSpec
-    role: str
-    identity: str  # embodiment token + role
-    task: str  # the team's task text ("" for a corpus: every query brings its own)
-
-    @property
-    def prompt(self) -> str:
-        from chorus.data.team import team_prompt
-
-        return team_prompt(self.identity, self.task)
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "spec": self.spec.to_json(),
-            "role": self.role,
-            "identity": self.identity,
-            "task": self.task,
-        }
-
-    @classmethod
-    def from_json(cls, obj: dict[str, Any]) -> RobotCard:
-        return cls(obj["name"], EmbodimentSpec.from_json(obj["spec"]), obj["role"], obj["identity"], obj["task"])
-
-
-@dataclass(frozen=True)
-class PolicyMeta:
-    """robots.json: the robots, and how their inputs were shaped in training."""
-
-    robots: tuple[RobotCard, ...]
-    slots: tuple[str, ...]
-    image_hw: tuple[int, int]
-    norm_mode: str
-    source: str  # "team" or "corpus"
-    team: str
-    delta_groups: tuple[str, ...] = ()  # action groups predicted relative to the state (stats are of deltas)
-    min_spread: float = MIN_SCALE  # checkpoints written before it was recorded were all trained with the default
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "format": "chorus.policy/v1",
-            "robots": [r.to_json() for r in self.robots],
-            "slots": list(self.slots),
-            "image_hw": list(self.image_hw),
-            "norm_mode": self.norm_mode,
-            "source": self.source,
-            "team": self.team,
-            "delta_groups": list(self.delta_groups),
-            "min_spread": self.min_spread,
-        }
-
-    @classmethod
-    def from_json(cls, obj: dict[str, Any]) -> PolicyMeta:
-        return cls(
-            tuple(RobotCard.from_json(r) for r in obj["robots"]),
-            tuple(obj["slots"]),
-            (int(obj["image_hw"][0]), int(obj["image_hw"][1])),
-            obj["norm_mode"],
-            obj["source"],
-            obj["team"],
-            tuple(obj.get("delta_groups", ())),
-            float(obj.get("min_spread", MIN_SCALE)),
-        )
 
 
 # --------------------------------------------------------------------------------------- tensor state
@@ -326,50 +252,13 @@ def save_checkpoint(
     return final
 
 
-def export_checkpoint(src: str | Path, out: str | Path) -> Path:
-    """Copy what serving needs (everything but ``training_state/``) into a new directory: a checkpoint
-    to share, commit or deploy, which ``load_policy_model`` and ``--init`` accept like the original."""
-    from chorus.errors import require_new_dir
-
-    ckpt, out = resolve_checkpoint(src), Path(out)
-    require_new_dir(out)
-    shutil.copytree(ckpt, out, ignore=shutil.ignore_patterns(STATE), dirs_exist_ok=True)
-    return out
-
-
 # ---------------------------------------------------------------------------------------------- loading
-def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise ChorusError(f"{path}: missing; the checkpoint is incomplete or corrupt")
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise ChorusError(f"{path}: corrupt ({e})") from None
-
-
-def _load_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ChorusError(f"{path}: missing; the checkpoint is incomplete or corrupt") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ChorusError(f"{path}: corrupt ({e})") from None
-
-
 def read_train_config(ckpt: Path) -> tuple[TrainConfig, Pi05Config]:
-    obj = _load_json(ckpt / TRAIN_CONFIG)
+    obj = load_json(ckpt / TRAIN_CONFIG)
     mc = obj.pop("model_config", None)
     if mc is None:
         raise ChorusError(f"{ckpt / TRAIN_CONFIG}: no model_config")
     return TrainConfig.from_json(obj), Pi05Config.from_dict(mc)
-
-
-def read_meta(ckpt: Path) -> tuple[PolicyMeta, dict[str, RobotStats]]:
-    try:
-        meta = PolicyMeta.from_json(_load_json(ckpt / ROBOTS_FILE))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ChorusError(f"{ckpt / ROBOTS_FILE}: malformed ({e})") from None
-    return meta, load_stats(ckpt / NORM_STATS_NAME)
 
 
 @dataclass
@@ -386,17 +275,17 @@ def load_training_state(ckpt: Path, finetune: str) -> TrainingState:
     from chorus.models.weights import load_pretrained
 
     if finetune == "lora":
-        weights = _load_tensors(ckpt / STATE / "trainable.safetensors")
+        weights = load_tensors(ckpt / STATE / "trainable.safetensors")
     else:
         loaded, _ = load_pretrained(ckpt / "model", strict=True)
         weights = {n: p.detach() for n, p in loaded.named_parameters()}
     opt = _unflatten_optimizer(
-        _load_tensors(ckpt / STATE / "optimizer.safetensors"), _load_json(ckpt / STATE / "optimizer.json")
+        load_tensors(ckpt / STATE / "optimizer.safetensors"), load_json(ckpt / STATE / "optimizer.json")
     )
-    _set_rng_state(_load_tensors(ckpt / STATE / "rng.safetensors"), _load_json(ckpt / STATE / "rng.json"))
-    ema = _load_tensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").is_file() else None
+    _set_rng_state(load_tensors(ckpt / STATE / "rng.safetensors"), load_json(ckpt / STATE / "rng.json"))
+    ema = load_tensors(ckpt / "ema.safetensors") if (ckpt / "ema.safetensors").is_file() else None
     return TrainingState(
-        weights, opt, _load_json(ckpt / STATE / "scheduler.json"), _load_json(ckpt / STATE / "state.json"), ema
+        weights, opt, load_json(ckpt / STATE / "scheduler.json"), load_json(ckpt / STATE / "state.json"), ema
     )
 
 
@@ -432,44 +321,3 @@ def restore(state: TrainingState, ckpt: Path, *, model: nn.Module, optimizer: to
         scheduler.load_state_dict(state.scheduler)
     except (ValueError, KeyError, RuntimeError) as e:
         raise ChorusError(f"{ckpt}: optimizer state does not fit ({e})") from None
-
-
-def load_policy_model(path: str | Path, *, device: str = "cpu", use_ema: bool = True) -> tuple[nn.Module, Path]:
-    """The trained model of a checkpoint (or a run's newest), ready to sample: adapters merged, EMA
-    weights in place when present. -> (Pi05Model in eval mode, checkpoint directory)."""
-    from chorus.models.lora import load_adapter, merge
-    from chorus.models.weights import load_pretrained
-
-    ckpt = resolve_checkpoint(path)
-    cfg, model_config = read_train_config(ckpt)
-    if cfg.finetune == "lora":
-        base, _ = load_pretrained(ckpt / "base", config=model_config, device=device)
-        try:
-            model = load_adapter(base, ckpt / "adapter")
-        except (ValueError, RuntimeError, OSError, SafetensorError) as e:
-            raise ChorusError(f"{ckpt / 'adapter'}: cannot load the adapter ({e})") from None
-    else:
-        model, _ = load_pretrained(ckpt / "model", config=model_config, device=device)
-    if use_ema and (ckpt / "ema.safetensors").is_file():
-        ema = _load_tensors(ckpt / "ema.safetensors")
-        params = dict(model.named_parameters())
-        unknown = [k for k in ema if k not in params]
-        if unknown:
-            raise ChorusError(f"{ckpt / 'ema.safetensors'}: names {unknown[:2]} are not the model's")
-        with torch.no_grad():
-            for k, v in ema.items():
-                params[k].copy_(v)
-    if cfg.finetune == "lora":
-        model = merge(model)
-    return model.eval(), ckpt
-
-
-def load_weights(path: str | Path, *, device: str = "cpu") -> tuple[nn.Module, Path]:
-    """A ``chorus train`` checkpoint's trained model (as ``load_policy_model``) or a weights directory in
-    any layout (as ``load_pretrained``) -> (Pi05Model in eval mode, the directory its files came from)."""
-    from chorus.models.weights import load_pretrained
-
-    if is_checkpoint(path):
-        return load_policy_model(path, device=device)
-    model, _ = load_pretrained(path, device=device)
-    return model.eval(), Path(path)

@@ -1,1 +1,0 @@
-"""The experiment harness: baselines, the paper\x27s four questions and Table 1 in simulation."""
