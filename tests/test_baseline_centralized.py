@@ -38,15 +38,18 @@ def test_the_team_becomes_one_robot_at_the_shared_rate(toy_team: Path, tmp_path:
 @pytest.mark.timeout(1200)
 def test_centralized_policy_runs_the_whole_team_from_one_client(tmp_path: Path) -> None:
     """Handover: Kinova 15 Hz, YAM 30 Hz. Upsampled to 30 Hz, one client gathers both robots' views."""
-    from chorus.experiments.harness import HarnessSettings, Protocol, ensure_models, evaluate_cell
-    from chorus.experiments.methods import Budget
-    from chorus.training.checkpoints import read_meta
+    from chorus.checkpoint import read_meta
+    from chorus.eval.harness import Cell, HarnessSettings, ensure_models, evaluate_cell
+    from chorus.eval.methods import Budget
+    from chorus.eval.protocol import Variant, get_experiment
+    from chorus.runtime.settings import EvalSettings
 
-    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", rollouts=1, budget=Budget(steps=2), demos=2)
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", budget=Budget(steps=2), demos=2)
     models = ensure_models(s, "handover", "centralized_up", 0)
     assert list(models["robots"]) == [TEAM_ROBOT]
     meta, _ = read_meta(Path(models["robots"][TEAM_ROBOT]) / "checkpoints" / "2")
     assert meta.robots[0].spec.control_hz == 30 and len(meta.slots) == 4  # both robots' top + wrist cameras
-    cell = evaluate_cell(s, "handover", "centralized_up", 0, Protocol("standard", 1), models)
+    cell = Cell("handover", "centralized_up", 0, Variant("standard"))
+    cell = evaluate_cell(s, EvalSettings(episodes=1), get_experiment("q3"), cell, models)
     r = cell["episodes"][0]["robots"]
     assert list(r) == [TEAM_ROBOT] and r[TEAM_ROBOT]["requests"] > 0 and r[TEAM_ROBOT]["errors"] == 0

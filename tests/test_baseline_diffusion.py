@@ -149,8 +149,8 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     from chorus.baselines.diffusion.policy import DiffusionRobots
     from chorus.baselines.diffusion.train import DiffusionTrainConfig, load_diffusion, train_diffusion
     from chorus.errors import ChorusError
+    from chorus.eval.methods import method_of_checkpoint
     from chorus.policy import ObservationError, Query
-    from chorus.runtime.evaluate import load_served_policy
     from chorus.serving.server import PolicyServer
 
     cfg = DiffusionTrainConfig(steps=3, batch_size=4, image_size=16, horizon=8, warmup_steps=1, log_every=1)
@@ -158,7 +158,9 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
     _, card, _, meta = load_diffusion(ckpt)
     assert card.name == "kinova" and meta["model"]["n_obs_steps"] == 2 and len(meta["losses"]) == 3
     assert len((ckpt / "metrics.jsonl").read_text().splitlines()) == 3
-    policy = load_served_policy(ckpt)
+    method = method_of_checkpoint(ckpt)
+    assert method.name == "diffusion"
+    policy = method.load(ckpt, noise_scale=1.0)
     assert isinstance(policy, DiffusionRobots)
     spec = card.spec
     rng = np.random.default_rng(0)
@@ -185,7 +187,7 @@ def test_trained_checkpoint_serves_through_the_chorus_server(team_with_stats, tm
         assert served.shape == (8, spec.action_dim) and all(b.shape == served.shape for b in batch)
     finally:
         server.stop()
-    still = load_served_policy(ckpt, noise_scale=0.0)  # DDIM from the origin: one chunk per observation
+    still = method.load(ckpt)  # the default, 0: DDIM from the origin, one chunk per observation
     assert still.metadata()["noise_scale"] == 0.0
     first, again = still.infer_batch([Query("kinova", obs)] * 2)
     assert np.allclose(first, again, atol=1e-5)  # (a batch of two: the same up to float rounding)

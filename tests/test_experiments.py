@@ -1,95 +1,172 @@
-"""The experiment harness: cells cached as they finish, reruns reuse them, reports in the paper's layout."""
+"""The evaluation layer: the protocol's statistics and goals on constructed outcomes, cells keyed by
+everything that determines them, the harness caching cells as they finish and reports regenerated
+from them, the methods served and deployed without the runner naming one."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
 
 from chorus.cli import main
-from chorus.experiments.harness import HarnessSettings, budget_tag, cell_path, run_experiment, video_path
-from chorus.experiments.methods import Budget
-from chorus.experiments.table1 import measure
+from chorus.eval import protocol
+from chorus.eval.harness import Cell, HarnessSettings, ensure_models, evaluate_cell, fill_cells, prune, read_cell
+from chorus.eval.methods import Budget, get_method
+from chorus.eval.protocol import Ahead, AtLeast, Outcome, Variant, digest, get_experiment
+from chorus.eval.report import write_index, write_report
+from chorus.eval.stats import mcnemar_p, paired_bootstrap, wilson
+from chorus.eval.table1 import measure
+from chorus.runtime.settings import EvalSettings
+
+TINY = EvalSettings(episodes=1)
 
 
+# ------------------------------------------------------------------------------------------ statistics
+def test_wilson_intervals_are_honest_at_the_edges() -> None:
+    assert wilson(0, 10)[0] == 0.0 and abs(wilson(0, 10)[1] - 0.2775) < 1e-3  # 0/10 is not "0 ± 0"
+    assert abs(wilson(10, 10)[0] - 0.7225) < 1e-3 and wilson(10, 10)[1] == pytest.approx(1.0)
+    lo, hi = wilson(15, 30)
+    assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
+    assert all(math.isnan(x) for x in wilson(0, 0))  # no rollouts, no interval
+
+
+def test_mcnemar_and_the_paired_bootstrap() -> None:
+    assert mcnemar_p(0, 0) == 1.0 and mcnemar_p(5, 5) == 1.0
+    assert mcnemar_p(10, 0) < 0.002 < mcnemar_p(7, 1) < 0.08  # exact binomial tails
+    assert mcnemar_p(3, 9) == mcnemar_p(9, 3)
+    a, b = [1.0] * 20 + [0.0] * 10, [1.0] * 10 + [0.0] * 20
+    d, lo, hi = paired_bootstrap(a, b)
+    assert d == pytest.approx(1 / 3) and lo < d < hi and lo > 0
+
+
+def _outcomes(table: dict[tuple[str, str, str], list[float]]):
+    """(task, method, variant) -> scores over seeds 0/1 and scenes 1000.., for constructed goals."""
+
+    def get(task: str, method: str, variant: str) -> list[Outcome]:
+        scores = table.get((task, method, variant), [])
+        half = len(scores) // 2
+        return [Outcome(i // half if half else 0, 1000 + i % max(half, 1), s) for i, s in enumerate(scores)]
+
+    return get
+
+
+def test_goals_on_constructed_outcomes() -> None:
+    label = str
+    strong, weak = [1.0] * 24 + [0.0] * 6, [1.0] * 6 + [0.5] * 6 + [0.0] * 18  # 80 % and 20 % full success
+    out = _outcomes({("t", "chorus", "standard"): strong, ("t", "diffusion", "standard"): weak})
+    g = AtLeast("chorus", "t", 0.7).evaluate(out, label)
+    assert g.met and g.measured == pytest.approx(0.8) and g.low < 0.8 < g.high and g.detail == "24/30"
+    assert not AtLeast("diffusion", "t", 0.7).evaluate(out, label).met  # half credit is not success
+    ahead = Ahead("chorus", "diffusion", ("t",), 0.40).evaluate(out, label)
+    assert ahead.met and ahead.measured == pytest.approx(0.6) and "McNemar p" in ahead.detail
+    assert not Ahead("diffusion", "chorus", ("t",), 0.0).evaluate(out, label).met
+    assert Ahead("chorus", "chorus", ("t",), 0.0, significant=False).evaluate(out, label).met  # ties pass "≥"
+    missing = AtLeast("chorus", "other", 0.7).evaluate(out, label)
+    assert missing.met is None and missing.to_json()["met"] is None  # not evaluated is not "failed"
+
+
+# ---------------------------------------------------------------------------------------------- keys
+def test_a_cell_is_keyed_by_everything_that_determines_it(tmp_path: Path, monkeypatch) -> None:
+    from chorus.sim.tasks.handover import Handover
+    from chorus.training import presets
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    cell = Cell("handover", "chorus", 0, Variant("standard"))
+    base = cell.path(s, EvalSettings())
+    assert base.parent == tmp_path / "r/cache/handover/chorus" and base.stem == digest(cell.key(s, EvalSettings()))
+    changed = {
+        "budget": cell.path(dataclasses.replace(s, budget=Budget(steps=3)), EvalSettings()),
+        "demos": cell.path(dataclasses.replace(s, demos=3), EvalSettings()),
+        "seed": Cell("handover", "chorus", 1, Variant("standard")).path(s, EvalSettings()),
+        "settings": cell.path(s, EvalSettings(episodes=10)),
+        "latency": cell.path(s, EvalSettings(latency=dataclasses.replace(EvalSettings().latency, jitter_ms=5.0))),
+        "ablation": Cell("handover", "chorus", 0, Variant("standard"), protocol.ABLATIONS[0]).path(s, EvalSettings()),
+    }
+    monkeypatch.setattr(Handover, "revision", Handover.revision + 1)
+    changed["revision"] = cell.path(s, EvalSettings())
+    monkeypatch.undo()
+    monkeypatch.setattr(protocol, "EVAL_VERSION", protocol.EVAL_VERSION + 1)
+    changed["eval version"] = cell.path(s, EvalSettings())
+    monkeypatch.undo()
+    cfg, text = presets._PRESETS["handover"]
+    floored = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=0.01))
+    monkeypatch.setitem(presets._PRESETS, "handover", (floored, text))
+    changed["normalisation floor"] = cell.path(s, EvalSettings())
+    monkeypatch.undo()
+    for what, p in changed.items():
+        assert p != base, what
+    assert len(set(changed.values())) == len(changed)
+    assert cell.path(s, EvalSettings()) == base  # and nothing else moves it
+    ablated = Cell("handover", "chorus", 0, Variant("standard"), protocol.ABLATIONS[0])
+    assert ablated.path(s, EvalSettings()) == cell.path(s, EvalSettings(noise_scale=1.0))  # the same evaluation
+
+
+# ------------------------------------------------------------------------------------------- harness
 @pytest.mark.timeout(1200)
-def test_q2_trains_once_caches_cells_and_reports(tmp_path: Path, capsys, monkeypatch) -> None:
-    from chorus.experiments import harness
-
-    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, rollouts=1, budget=Budget(steps=2), demos=2)
-    report = run_experiment("q2", s)
+def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
+    exp = get_experiment("q2")
+    assert fill_cells(exp, s, TINY) == 4  # 2 methods x 2 sides x 1 seed
     for method in ("chorus", "wo_ws"):
-        for side in ("left", "right"):
-            cell = json.loads(cell_path(s, "handover", method, 0, f"perturb_{side}").read_text())
-            assert len(cell["scores"]) == 1 and cell["protocol"]["scripted"] == ["yam"]
+        for variant, side in zip(exp.variants, ("left", "right"), strict=True):
+            cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
+            assert cell is not None and len(cell["scores"]) == 1
+            assert cell["key"]["settings"]["scripted"] == ["yam"] and cell["key"]["settings"]["perturb"] == side
             ep = cell["episodes"][0]
             assert set(ep["robots"]) == {"kinova"}  # only the Kinova runs the policy; the YAM is scripted
             assert ep["robots"]["kinova"]["requests"] > 0 and ep["robots"]["kinova"]["errors"] == 0
 
     def models(method: str) -> dict[str, str]:
-        tag = budget_tag(s, "handover", method)  # steps2-demos2-rev<R>
-        return json.loads((s.work / f"models/handover/{method}/{tag}/seed0/models.json").read_text())["robots"]
+        return ensure_models(s, "handover", method, 0)["robots"]  # cached: not trained again
 
     per_robot, shared = models("wo_ws"), models("chorus")
     assert per_robot["yam"] != per_robot["kinova"]  # one policy per robot without weight sharing
     assert shared["yam"] == shared["kinova"]
+    report = write_report(exp, s, TINY)
     text = report.read_text()
+    assert text.index("## Goals") < text.index("## Setup")  # the goals come first
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
+    assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
+    summary = json.loads((report.parent / "summary.json").read_text())
+    assert [set(g) for g in summary] == [{"goal", "measured", "low", "high", "met"}] * 2
     assert (report.parent / "q2.png").is_file()
-    video = video_path(s, "handover", "chorus", "perturb_left")
-    assert video.is_file() and "steps2-demos2" in video.name and f"../videos/{video.name})" in text
+    videos = sorted((s.reports / "videos").glob("*.mp4"))
+    assert [v.name for v in videos] == ["q2_handover_chorus_seed0_perturb_left.mp4"]  # canonical only
+    assert f"../videos/{videos[0].name})" in text
+    index = write_index(s, TINY).read_text()
+    assert "[Q2](q2/report.md)" in index and "goals met" in index and "Wilson" in index
     # A rerun finds every cell cached: nothing is trained or evaluated again.
     stamp = {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")}
     capsys.readouterr()
-    stray = s.reports / "videos" / "handover_chorus_standard.mp4"  # another model's, e.g. an older budget
-    stray.write_bytes(b"")
-    run_experiment("q2", s)
-    assert "cached: handover / chorus / seed 0" in capsys.readouterr().out
-    assert stray.name not in report.read_text() and video.name in report.read_text()
+    assert fill_cells(exp, s, TINY) == 0
+    assert "cached: handover / chorus / seed 0 / perturb_left" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")} == stamp
-    # Another budget is another cell: never answered from this one's cache.
-    more = HarnessSettings(s.reports, s.work, seeds=1, rollouts=1, budget=Budget(steps=3), demos=2)
-    cell = ("handover", "chorus", 0, "perturb_left")
-    assert cell_path(more, *cell) != cell_path(s, *cell)
-    # A new way of evaluating re-evaluates the cached models (new cells and videos), it does not retrain.
-    trained = {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")}
-    monkeypatch.setattr(harness, "EVAL_VERSION", harness.EVAL_VERSION + 1)
-    new = cell_path(s, *cell)
-    assert f"-eval{harness.EVAL_VERSION}" in new.as_posix() and not new.exists()
-    run_experiment("q2", s)
-    assert new.is_file() and json.loads(new.read_text())["scores"]
-    assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
-    assert f"-eval{harness.EVAL_VERSION}_perturb_left.mp4" in report.read_text()
-    # A gripper dead band and a sampling noise scale are evaluations of their own: new cells, the same
-    # models, every episode run with the band and every server sampling with the scale.
-    from chorus.runtime import evaluate as runtime_evaluate
+    # Another evaluation (standard sampling) is new cells on the same models: every server samples with it.
+    from chorus.serving import server as serving_server
 
-    seen: list[float] = []
     scales: list[float] = []
-    real, real_serve = runtime_evaluate.evaluate, runtime_evaluate.serve_checkpoints
 
-    def spy(task, connect, settings, **kw):
-        seen.append(settings.gripper_open_below)
-        return real(task, connect, settings, **kw)
+    init = serving_server.PolicyServer.__init__
 
-    def spy_serve(checkpoints, **kw):
-        scales.append(kw.get("noise_scale", 1.0))
-        return real_serve(checkpoints, **kw)
+    def spy(self, policy, **kw):
+        scales.append(policy.noise_scale)
+        init(self, policy, **kw)
 
-    monkeypatch.setattr(runtime_evaluate, "evaluate", spy)
-    monkeypatch.setattr(runtime_evaluate, "serve_checkpoints", spy_serve)
-    banded = dataclasses.replace(s, gripper_open_below=0.5, noise_scale=0.0, methods=("chorus",))
-    assert cell_path(banded, *cell).as_posix() == new.as_posix().replace(
-        f"-eval{harness.EVAL_VERSION}/", f"-eval{harness.EVAL_VERSION}-open0.5-noise0/"
-    )
-    run_experiment("q2", banded)
-    assert seen and set(seen) == {0.5} and cell_path(banded, *cell).is_file()
-    assert scales and set(scales) == {0.0}
+    monkeypatch.setattr(serving_server.PolicyServer, "__init__", spy)
+    trained = {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")}
+    noisy = dataclasses.replace(TINY, noise_scale=1.0)
+    only_chorus = dataclasses.replace(s, methods=("chorus",))
+    assert fill_cells(exp, only_chorus, noisy) == 2
+    assert scales and set(scales) == {1.0}
     assert {p: p.stat().st_mtime_ns for p in (s.work / "models").rglob("models.json")} == trained
-    text = report.read_text()
-    assert "--gripper-open-below 0.5 --noise-scale 0" in text and "fully open" in text and "scaled by 0" in text
+    # The superseded cells are pruned (for the settings asked), the ones in use kept.
+    before = set((s.reports / "cache").rglob("*.json"))
+    gone = prune(s, TINY)
+    assert len(gone) == 2 and all("chorus" in p.parts for p in gone)
+    assert set((s.reports / "cache").rglob("*.json")) == before - set(gone)
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:
@@ -103,68 +180,28 @@ def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -
     assert abs(c3["decentralized_max"] - c2["decentralized_max"]) < 0.05 * c2["decentralized_max"]  # ~C for any N
 
 
-def test_cli_refuses_unknown_experiments(capsys) -> None:
+def test_cli_refuses_unknown_experiments_and_bad_filters(capsys, tmp_path: Path) -> None:
     assert main(["experiment", "q5"]) == 2
     assert "unknown experiment 'q5'" in capsys.readouterr().err
-    # the filter reaches the harness, which names the choices
-    assert main(["experiment", "q3", "--methods", "centralized", "--reports", "/nonexistent/r"]) == 2
+    assert main(["experiment", "q3", "--methods", "centralized", "--reports", str(tmp_path / "r")]) == 2
     assert "q3 has no method ['centralized']" in capsys.readouterr().err
+    assert main(["experiment", "q1", "--tasks", "three_robot_transport", "--reports", str(tmp_path / "r")]) == 2
+    assert "q1 has no task" in capsys.readouterr().err
+    assert main(["experiment", "q1", "--eval.episodes", "0"]) == 2
+    assert "--episodes must be at least 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["experiment"])
 
 
 @pytest.mark.timeout(1200)
-def test_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path: Path) -> None:
-    from chorus.experiments.harness import Protocol, ensure_models, evaluate_cell
-
-    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", rollouts=1, budget=Budget(diffusion_steps=2), demos=2)
+def test_the_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path: Path) -> None:
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", budget=Budget(diffusion_steps=2), demos=2)
     models = ensure_models(s, "basket_lift", "diffusion", 0)
     assert set(models["robots"]) == {"arx", "kinova"} and models["robots"]["arx"] != models["robots"]["kinova"]
-    assert "steps2-demos2" in cell_path(s, "basket_lift", "diffusion", 0, "standard").as_posix()
-    cell = evaluate_cell(s, "basket_lift", "diffusion", 0, Protocol("standard", 1), models)
+    cell = evaluate_cell(
+        s, TINY, get_experiment("q1"), Cell("basket_lift", "diffusion", 0, Variant("standard")), models
+    )
     for name, r in cell["episodes"][0]["robots"].items():
         assert r["requests"] > 0 and r["errors"] == 0, (name, r)  # each robot sent its 2-frame history
-
-
-def test_task_and_method_filters_are_checked(tmp_path: Path) -> None:
-    from chorus.errors import ChorusError
-
-    s = HarnessSettings(tmp_path / "r", tmp_path / "w", tasks=("basket_lift",), methods=("centralized",))
-    with pytest.raises(ChorusError, match=r"q3 has no method \['centralized'\].*centralized_down"):
-        run_experiment("q3", s)
-    s = HarnessSettings(tmp_path / "r", tmp_path / "w", tasks=("three_robot_transport",))
-    with pytest.raises(ChorusError, match="q1 has no task"):
-        run_experiment("q1", s)
-
-
-def test_a_changed_demonstrator_never_reuses_cached_demos_models_or_cells(tmp_path: Path, monkeypatch) -> None:
-    from chorus.experiments.harness import demos_tag
-    from chorus.sim.tasks.handover import Handover
-    from chorus.sim.tasks.three_robot_transport import ThreeRobotTransport
-
-    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
-    assert demos_tag(s, "three_robot_transport") == "demos2-rev3"  # cameras moved, then the start and grasps
-    monkeypatch.setattr(ThreeRobotTransport, "revision", 1)
-    assert demos_tag(s, "three_robot_transport") == "demos2"  # revision 1: the tags cells were first cached under
-    before = cell_path(s, "handover", "chorus", 0, "standard")
-    assert demos_tag(s, "handover") == "demos2-rev9"  # its task changed eight times
-    monkeypatch.setattr(Handover, "revision", 10)
-    after = cell_path(s, "handover", "chorus", 0, "standard")
-    assert before != after and "steps1200-demos2-rev10" in after.as_posix()
-    assert demos_tag(s, "basket_lift") == "demos2-rev4"
-
-
-def test_another_normalisation_floor_is_another_model_and_cell(tmp_path: Path, monkeypatch) -> None:
-    import dataclasses
-
-    from chorus.training import presets
-
-    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
-    before = budget_tag(s, "handover", "chorus")
-    assert "floor" not in before  # the presets are at π0.5's default
-    cfg, text = presets._PRESETS["handover"]
-    floored = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=0.01))
-    monkeypatch.setitem(presets._PRESETS, "handover", (floored, text))
-    assert budget_tag(s, "handover", "chorus") == before + "-floor0.01"
-    assert budget_tag(s, "handover", "diffusion").endswith("-floor0.01")  # diffusion trains with it too
-    assert "floor" not in budget_tag(s, "basket_lift", "chorus")
+    assert get_method("diffusion").deployment.name == "decentralized"
+    assert get_method("centralized_down").deployment.name == "centralized"

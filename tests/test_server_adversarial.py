@@ -20,10 +20,10 @@ from chorus_client import PolicyClient, PolicyError, unpackb
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
+from chorus.commands.serve import resolve_api_key
 from chorus.errors import ChorusError
 from chorus.policy import Policy
 from chorus.serving import hostile
-from chorus.serving.commands import resolve_api_key
 from chorus.serving.server import MAX_ERROR_CHARS, PolicyServer
 from chorus.training.presets import get_preset
 from chorus.training.trainer import train

@@ -19,6 +19,7 @@ from websockets.sync.client import connect
 
 from chorus.cli import main
 from chorus.policy import ObservationError, Policy, Query
+from chorus.runtime.settings import EvalSettings
 from chorus.serving.server import PolicyServer
 from chorus.training.presets import get_preset
 from chorus.training.trainer import train
@@ -254,8 +255,9 @@ def test_noise_scale_multiplies_the_starting_noise_and_zero_is_deterministic(che
 
     from chorus.errors import ChorusError
 
-    standard, still = Policy.load(checkpoint), Policy.load(checkpoint, noise_scale=0.0)
+    standard, still = Policy.load(checkpoint, noise_scale=1.0), Policy.load(checkpoint, noise_scale=0.0)
     half = Policy.load(checkpoint, noise_scale=0.5)
+    assert Policy.load(checkpoint).noise_scale == 0.0  # the library's default: deterministic, as evaluated
     obs = good_obs(standard, "kinova", 3)
     draws = []
     for seed in (1, 2):
@@ -281,7 +283,7 @@ def test_noise_scale_multiplies_the_starting_noise_and_zero_is_deterministic(che
 def test_rollout_refuses_a_bad_noise_scale_before_loading(checkpoint: Path, capsys) -> None:
     assert main(["rollout", str(checkpoint), "basket_lift", "--noise-scale", "-1"]) == 2
     assert "noise scale must be a finite number >= 0" in capsys.readouterr().err
-    args = ["rollout", str(checkpoint), "basket_lift", "--server", "127.0.0.1:9", "--noise-scale", "0"]
+    args = ["rollout", str(checkpoint), "basket_lift", "--server", "127.0.0.1:9", "--noise-scale", "1"]
     assert main(args) == 2
     assert "pass it to `chorus serve`" in capsys.readouterr().err
 
@@ -405,7 +407,7 @@ def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys, checkpoint_sim
     """The checkpoint played through the server and the client package, every robot with its own
     client, clock and injected latency."""
     out, video = tmp_path / "res.json", tmp_path / "r.mp4"
-    code = main(["rollout", str(checkpoint_sim), "basket_lift", "--episodes", "1", "--latency-ms", "kinova=250",
+    code = main(["rollout", str(checkpoint_sim), "basket_lift", "--episodes", "1", "--network-ms", "kinova", "250",
                  "--out", str(out), "--video", str(video)])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     res = json.loads(out.read_text())
@@ -427,7 +429,8 @@ def test_realtime_rollout_keeps_wall_clock_pace(tmp_path: Path, checkpoint_sim: 
     port = srv.start_in_thread()
     try:
         t = time.perf_counter()
-        rep = run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), seed=5, realtime=True)
+        rep = run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r),
+                          EvalSettings(realtime=True), seed=5)  # fmt: skip
         wall = time.perf_counter() - t
     finally:
         srv.stop()
@@ -451,8 +454,8 @@ def test_rollout_gripper_dead_band_reaches_the_robots(checkpoint_sim: Path, monk
         def sink(team, _views, _t) -> None:
             seen.extend(float(team.world.targets[r][3]) for r in ("arx", "kinova"))
 
-        run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), seed=5, frame_sink=sink,
-                    gripper_open_below=open_below)  # fmt: skip
+        run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r),
+                    EvalSettings(gripper_open_below=open_below), seed=5, frame_sink=sink)  # fmt: skip
         return np.array(seen)
 
     try:
@@ -464,33 +467,24 @@ def test_rollout_gripper_dead_band_reaches_the_robots(checkpoint_sim: Path, monk
     assert not between(banded).any() and len(banded) == len(free)
 
 
-def test_diagnose_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: Path, monkeypatch, capsys) -> None:
-    """scripts/diagnose_grasps.py, the tool behind docs/experiments.md's grasp numbers: one line per robot
-    with its grasps out of the episodes, the score line, and a trace whose every row has each robot's hand
-    offset, gripper command and base travel."""
-    import runpy
-    import sys
-
+def test_eval_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: Path, monkeypatch, capsys) -> None:
+    """`chorus eval grasps`: one line per robot with its grasp event (the task's own) out of the episodes,
+    the success line, and a trace whose every row has each robot's hand offset, gripper command and base
+    travel; a bad setting is a one-line error."""
     from chorus.sim.tasks.basket_lift import BasketLift
 
     monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
-    script = Path(__file__).parents[1] / "scripts" / "diagnose_grasps.py"
-    argv = [str(script), str(checkpoint_sim), "--task", "basket_lift", "--episodes", "1", "--seed", "7", "--trace"]
-    monkeypatch.setattr(sys, "argv", argv)
-    with pytest.raises(SystemExit) as done:
-        runpy.run_path(str(script), run_name="__main__")
-    out = capsys.readouterr().out
-    assert done.value.code == 0, out
-    lines = out.splitlines()
-    assert lines[0].startswith("t (s)") and "[base dx dy]" in lines[0]
-    rows = [ln for ln in lines if ln[:5].strip().replace(".", "").isdigit()]
+    args = ["eval", "grasps", str(checkpoint_sim), "basket_lift", "--episodes", "1", "--seed", "7", "--trace"]
+    assert main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("t (s)"))
+    assert "[base dx dy]" in lines[head]
+    rows = [ln for ln in lines[head + 1 :] if ln[:5].strip().replace(".", "").isdigit()]
     assert len(rows) == 4  # 0, 0.5, 1.0, 1.5 s (the last tick is before 2 s)
     assert all(ln.count("[") == 2 for ln in rows)  # a base column per robot
     assert rows[0].count("[  +0   +0]") == 2  # no robot has moved at the first tick
-    assert any(ln.startswith("arx: arx_grasped ") and "/1;" in ln for ln in lines)
-    assert any(ln.startswith("kinova: kinova_grasped ") for ln in lines)
-    assert any(ln.startswith("score ") and "over 1" in ln for ln in lines)
-    monkeypatch.setattr(sys, "argv", [str(script), str(checkpoint_sim), "--gripper-open-below", "1.5"])
-    with pytest.raises(SystemExit) as bad:
-        runpy.run_path(str(script), run_name="__main__")
-    assert bad.value.code == 2 and "fraction in [0, 1)" in capsys.readouterr().err
+    assert any(ln.startswith(f"arx: {BasketLift.grasp_events['arx']} ") and "/1;" in ln for ln in lines)
+    assert any(ln.startswith(f"kinova: {BasketLift.grasp_events['kinova']} ") for ln in lines)
+    assert any(ln.startswith("success ") and "/1;" in ln for ln in lines)
+    assert main(["eval", "grasps", str(checkpoint_sim), "basket_lift", "--gripper-open-below", "1.5"]) == 2
+    assert "fraction in [0, 1)" in capsys.readouterr().err

@@ -17,10 +17,10 @@ import torch
 from safetensors.torch import load_file
 
 from chorus.cli import main
+from chorus.commands.train import parse
 from chorus.data.synthetic import write_synthetic_team
 from chorus.errors import ChorusError
 from chorus.training import checkpoints as ck
-from chorus.training.commands import parse
 from chorus.training.config import OptimConfig, TrainConfig
 from chorus.training.data import Slice, StepBatchSampler
 from chorus.training.presets import get_preset, list_presets, register_preset

@@ -17,12 +17,13 @@ import json
 import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from chorus.console import console, progress, table
 from chorus.errors import ChorusError
+from chorus.runtime.settings import EvalSettings
 
 MARKER = ".chorus-demo"
 
@@ -32,17 +33,14 @@ class DemoSettings:
     out: Path = Path("outputs/demo")
     episodes: int = 100  # scripted demonstrations
     steps: int = 1200  # LoRA finetuning steps
-    rollouts: int = 30  # evaluation episodes (30: a 95% interval of about +-0.12 on the mean score)
     workers: int = 2  # simulation processes while collecting
     base: Path = Path("assets/pi05_tiny_base")
     task: str = "basket_lift"
-    seed: int = 0  # demonstrations use seeds seed.., evaluation eval_seed..
-    eval_seed: int = 1000
+    seed: int = 0  # demonstrations use seeds seed..
     pretrain_episodes_per_task: int = 40  # only when the base has to be pretrained
-    execution_s: float | None = None  # seconds of each chunk executed; default: the task's
-    #: the served policy's sampling noise scale: 0 = each observation's deterministic chunk, which scored
-    #: 1.00 on the demo checkpoint's 30 scenes where π0.5's standard sampling (1) scored 0.80 (docs/demo.md)
-    noise_scale: float = 0.0
+    #: the evaluation: the library's defaults, as the reports measure (30 unseen scenes, a third with
+    #: distractors, deterministic sampling, the gripper dead band)
+    eval: EvalSettings = field(default_factory=EvalSettings)
 
 
 def _prepare(out: Path) -> None:
@@ -105,21 +103,19 @@ def ensure_base(settings: DemoSettings) -> Path:
 
 
 def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
-    from chorus.runtime.evaluate import EvalSettings, evaluate, serve_checkpoints
+    from chorus.eval.methods import load_policy
+    from chorus.eval.stats import wilson
+    from chorus.runtime.evaluate import evaluate, serve_checkpoints
     from chorus.runtime.rollout import mean_ci, write_results
     from chorus.sim.tasks import get_task
     from chorus.training.presets import shortened_finetune
     from chorus.training.trainer import train
 
     get_task(settings.task)
-    for name in ("episodes", "steps", "rollouts", "workers"):
+    for name in ("episodes", "steps", "workers"):
         if getattr(settings, name) < 1:
             raise ChorusError(f"--{name} must be at least 1")
-    if settings.execution_s is not None and settings.execution_s <= 0:
-        raise ChorusError(f"--execution-s must be > 0 seconds, got {settings.execution_s}")
-    from chorus.policy import check_noise_scale
-
-    check_noise_scale(settings.noise_scale)
+    ev = settings.eval
     out = settings.out
     _prepare(out)
     timings: dict[str, float] = {}
@@ -137,29 +133,30 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
         console.print(f"   {result.steps} steps, final loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
     with (
         _stage("serving + decentralized rollouts", timings),
-        serve_checkpoints(result.run, noise_scale=settings.noise_scale) as connect,
+        serve_checkpoints(result.run, lambda p: load_policy(p, noise_scale=ev.noise_scale)) as connect,
         progress() as bar,
     ):
-        job = bar.add_task(f"rollouts {settings.task}", total=settings.rollouts)
-        reports = evaluate(
-            settings.task,
-            connect,
-            EvalSettings(episodes=settings.rollouts, seed=settings.eval_seed, execution_s=settings.execution_s),
-            video=out / "rollout.mp4",
-            on_episode=lambda _: bar.advance(job),
-        )
+        job = bar.add_task(f"rollouts {settings.task}", total=ev.episodes)
+        reports = evaluate(settings.task, connect, ev, video=out / "rollout.mp4", on_episode=lambda _: bar.advance(job))
     total = time.perf_counter() - t0
     mean, ci = mean_ci([r.score for r in reports])
+    successes = sum(1 for r in reports if r.score >= 1.0)
+    lo, hi = wilson(successes, len(reports))
     t = table(f"decentralized CHORUS on {settings.task}", "seed", "score", "outcome")
     for r in reports:
         t.add_row(str(r.seed), f"{r.score:.1f}", " ".join(f"{k}={int(v)}" for k, v in r.outcome.items()))
     console.print(t)
-    console.print(f"mean score {mean:.2f} ± {ci:.2f} (95%) over {len(reports)} episodes; {total / 60:.1f} min in all")
+    console.print(
+        f"success {successes}/{len(reports)} ({successes / len(reports):.2f}, Wilson 95 % [{lo:.2f}, {hi:.2f}]); "
+        f"mean half-credit score {mean:.2f} ± {ci:.2f}; {total / 60:.1f} min in all"
+    )
     meta = {"task": settings.task, "checkpoint": str(result.checkpoint), "settings": _jsonable(settings)}
     write_results(out / "results.json", {**meta, "timings_s": timings, "total_s": total}, reports)
     if (result.run / "loss_curve.png").exists():
         shutil.copy(result.run / "loss_curve.png", out / "loss_curve.png")
     summary = {
+        "success": successes / len(reports),
+        "success_interval": [lo, hi],
         "mean_score": mean,
         "ci95": ci,
         "scores": [r.score for r in reports],
@@ -181,16 +178,19 @@ def _jsonable(settings: DemoSettings) -> dict[str, Any]:
 def _execution_s(s: DemoSettings) -> float:
     from chorus.sim.tasks import get_task
 
-    return s.execution_s if s.execution_s is not None else get_task(s.task).execution_s
+    return s.eval.execution_s if s.eval.execution_s is not None else get_task(s.task).execution_s
 
 
 def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) -> None:
+    ev = s.eval
+    lo, hi = summary["success_interval"]
     lines = [
         f"# CHORUS demo: {s.task}",
         "",
-        f"Decentralized CHORUS scores **{summary['mean_score']:.2f} ± {summary['ci95']:.2f}** (mean, 95% interval) "
-        f"over {len(reports)} rollouts on unseen scenes (seeds {s.eval_seed}–{s.eval_seed + len(reports) - 1}), "
-        f"half credit as in the paper. Every robot ran its own client at its own rate and saw only its own cameras.",
+        f"Decentralized CHORUS succeeds in **{summary['success']:.2f}** of {len(reports)} rollouts on unseen "
+        f"scenes (Wilson 95 % interval [{lo:.2f}, {hi:.2f}]; {ev.distractor_episodes} with distractors); its "
+        f"mean half-credit score is {summary['mean_score']:.2f} ± {summary['ci95']:.2f}. Every robot ran its own "
+        "client at its own rate and saw only its own cameras.",
         "",
         "| stage | minutes |",
         "|---|---|",
@@ -201,20 +201,19 @@ def write_report(path: Path, s: DemoSettings, summary: dict[str, Any], reports) 
         f"(seeds {s.seed}..)",
         f"- finetuning: LoRA on `{s.base}`, {s.steps} steps, final training loss {summary['final_loss']:.4f}; "
         "validation loss per robot " + ", ".join(f"{k} {v:.4f}" for k, v in summary["val"].items()),
-        f"- execution: the first {_execution_s(s):g} s of every chunk, then the next chunk "
-        + ("(the task's default)" if s.execution_s is None else "(`--execution-s`)"),
-        f"- sampling: starting noise scaled by {s.noise_scale:g} "
-        + ("(deterministic chunks, the demo's default; " if s.noise_scale == 0 else "(")
-        + "1 is π0.5's standard sampling: `--noise-scale`)",
-        "- command: `make demo` (`chorus demo "
-        f"--episodes {s.episodes} --steps {s.steps} --rollouts {s.rollouts} --workers {s.workers}"
-        + ("" if s.execution_s is None else f" --execution-s {s.execution_s:g}")
-        + ("" if s.noise_scale == DemoSettings.noise_scale else f" --noise-scale {s.noise_scale:g}")
-        + "`)",
+        f"- evaluation: the library's defaults (`EvalSettings`): scenes from seed {ev.seed} (clean) and "
+        f"{ev.distractor_seed} (distractors); the first {_execution_s(s):g} s of every chunk executed; sampling "
+        f"noise scale {ev.noise_scale:g} (0: deterministic chunks; 1 is π0.5's sampling: `--eval.noise-scale`); "
+        f"gripper dead band {ev.gripper_open_below:g} (`--eval.gripper-open-below`)",
+        f"- command: `make demo` (`chorus demo --episodes {s.episodes} --steps {s.steps} --workers {s.workers}`)",
         "",
-        "| seed | score | outcome |",
-        "|---|---|---|",
-        *[f"| {r.seed} | {r.score:.1f} | {' '.join(f'{k}={int(v)}' for k, v in r.outcome.items())} |" for r in reports],
+        "| seed | distractors | score | outcome |",
+        "|---|---|---|---|",
+        *[
+            f"| {r.seed} | {'yes' if r.distractors else ''} | {r.score:.1f} | "
+            f"{' '.join(f'{k}={int(v)}' for k, v in r.outcome.items())} |"
+            for r in reports
+        ],
         "",
         "Video of the first rollout: `rollout.mp4` (overview | each robot's own top and wrist views). "
         "Training loss: `loss_curve.png`. Raw results: `results.json`.",

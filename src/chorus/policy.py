@@ -20,11 +20,11 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from chorus.checkpoint import RobotCard, load_policy_model, read_meta
 from chorus.data.team import team_prompt
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.models.inputs import inputs_for_checkpoint
-from chorus.training.checkpoints import RobotCard, load_policy_model, read_meta
 from chorus.transforms import RobotPipeline
 
 
@@ -38,6 +38,10 @@ def shown(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
+
+#: The sampling noise scale the CLI, the evaluations and the server default to: 0 returns each observation's
+#: deterministic chunk (π0.5's standard sampling is 1). Chosen on the evidence in docs/experiments.md.
+DEFAULT_NOISE_SCALE = 0.0
 
 #: What a query may hold: the robot's name, its own cameras and state, and optionally a task instruction,
 #: as ``prompt`` (openpi's clients) or ``task``. Any other key is an error.
@@ -124,8 +128,8 @@ def robot_metadata(card: RobotCard, horizon: int, n_obs_steps: int = 1) -> dict[
 
 
 class Policy:
-    """``noise_scale`` multiplies the flow's starting noise: 1 samples as π0.5 does, 0 returns each
-    observation's deterministic chunk (docs/serving.md has what each measured)."""
+    """``noise_scale`` multiplies the flow's starting noise: 1 samples as π0.5 does, 0 (the default,
+    :data:`DEFAULT_NOISE_SCALE`) returns each observation's deterministic chunk (docs/serving.md)."""
 
     def __init__(
         self,
@@ -134,7 +138,7 @@ class Policy:
         *,
         device: str = "cpu",
         num_steps: int | None = None,
-        noise_scale: float = 1.0,
+        noise_scale: float = DEFAULT_NOISE_SCALE,
     ) -> None:
         self.model, self.checkpoint, self.device = model.to(device), ckpt, device
         self.meta, self.stats = read_meta(ckpt)
@@ -163,7 +167,7 @@ class Policy:
         device: str = "cpu",
         use_ema: bool = True,
         num_steps: int | None = None,
-        noise_scale: float = 1.0,
+        noise_scale: float = DEFAULT_NOISE_SCALE,
     ) -> Policy:
         check_noise_scale(noise_scale)  # before the weights load
         model, ckpt = load_policy_model(path, device=device, use_ema=use_ema)

@@ -125,9 +125,9 @@ class ModelRepatch:
     patch_size: int = 16  # a multiple of the current patch size that divides the image side
 
     def run(self) -> None:
+        from chorus.checkpoint import load_weights
         from chorus.models.surgery import repatch_vision
         from chorus.models.weights import save_pretrained
-        from chorus.training.checkpoints import load_weights
 
         require_new_dir(self.out)
         model, _ = load_weights(self.src)

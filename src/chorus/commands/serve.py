@@ -11,6 +11,7 @@ import tyro
 
 from chorus.console import console, err_console
 from chorus.errors import ChorusError
+from chorus.policy import DEFAULT_NOISE_SCALE
 
 API_KEY_ENV = "CHORUS_API_KEY"
 
@@ -60,19 +61,21 @@ class Serve:
     max_connections: int = 64  # open sessions at most; more get HTTP 503
     idle_timeout_s: float = 120.0  # close a session that sends nothing for this long
     device: str = "cpu"
-    #: multiply the sampler's starting noise by this (1: π0.5's sampling; 0: deterministic chunks, which
-    #: scored best on basket_lift, docs/serving.md)
-    noise_scale: float = 1.0
+    #: multiply the sampler's starting noise by this (0, the default: each observation's deterministic
+    #: chunk, as the reports evaluate; 1: π0.5's sampling; docs/serving.md)
+    noise_scale: float = DEFAULT_NOISE_SCALE
 
     def run(self) -> None:
         import logging
 
-        from chorus.runtime.evaluate import load_served_policy
+        from chorus.eval.methods import method_of_checkpoint
         from chorus.serving.server import PolicyServer
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         api_key = resolve_api_key(self.api_key, self.api_key_file, os.environ.get(API_KEY_ENV))
-        policy = load_served_policy(self.checkpoint, device=self.device, noise_scale=self.noise_scale)
+        policy = method_of_checkpoint(self.checkpoint).load(
+            self.checkpoint, device=self.device, noise_scale=self.noise_scale
+        )
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms,
                               max_connections=self.max_connections, idle_timeout_s=self.idle_timeout_s)  # fmt: skip

@@ -1,68 +1,35 @@
-"""Evaluate decentralized team policies in simulation: serve checkpoints, give every robot its own client,
-run episodes, write a video of the first.
+"""Evaluate team policies in simulation: serve them, connect every controller, run the settings' scenes,
+write a video of the first.
 
-One entry point for `chorus rollout`, the demo and the experiment harness. A team is deployed from
-one checkpoint for every robot (CHORUS) or one checkpoint per robot (a policy per robot, no weight
-sharing); each distinct checkpoint gets its own server, and each robot connects to the one holding its
-policy.
+One entry point for `chorus rollout`, the demo and the experiment harness. A team is served from one
+policy for every robot (CHORUS) or one per robot (a policy per robot, no weight sharing): each distinct
+checkpoint gets its own server, and each controller connects to the one holding its policy. How a
+checkpoint becomes a served policy is the method's business (``load``); this module only serves it.
 """
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from chorus_client import PolicyClient
 
-from chorus.runtime.rollout import EpisodeReport, LatencyModel, run_rollout
+from chorus.runtime.deployment import DECENTRALIZED, Deployment
+from chorus.runtime.rollout import EpisodeReport, run_rollout
+from chorus.runtime.settings import EvalSettings
+from chorus.serving.protocol import ServedPolicy
 
 Connect = Callable[[str], PolicyClient]
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    episodes: int = 10
-    seed: int = 1000  # first episode seed (demonstrations use 0.., so these scenes are unseen)
-    latency: LatencyModel = field(default_factory=LatencyModel)
-    realtime: bool = False
-    distractors: bool = False
-    execution_s: float | None = None
-    perturb: str | None = None
-    blend_s: float = 0.0  # cross-fade of chunk boundaries (ChunkExecutor's blend), seconds
-    gripper_open_below: float = 0.0  # gripper commands below this fraction of the range sent fully open; 0 = off
-    scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (perturbation protocol)
-    centralized: bool = False  # one policy for the whole team, fed every robot's observation (a baseline)
-
-
-def load_served_policy(
-    path: str | Path, *, device: str = "cpu", noise_scale: float = 1.0
-):  # -> Policy | DiffusionRobots
-    """A CHORUS checkpoint (or run) as a :class:`chorus.policy.Policy`, a diffusion-policy checkpoint as
-    :class:`chorus.baselines.diffusion.policy.DiffusionRobots`: both serve through the same server.
-    ``noise_scale`` multiplies either sampler's starting noise (1: standard; 0: deterministic)."""
-    from chorus.baselines.diffusion.train import is_diffusion_checkpoint
-
-    if is_diffusion_checkpoint(path):
-        from chorus.baselines.diffusion.policy import DiffusionRobots
-
-        return DiffusionRobots.load(path, device=device, noise_scale=noise_scale)
-    from chorus.policy import Policy
-
-    return Policy.load(path, device=device, noise_scale=noise_scale)
+Loader = Callable[[str], ServedPolicy]  # a checkpoint's path -> the policy to serve
 
 
 @contextlib.contextmanager
 def serve_checkpoints(
-    checkpoints: str | Path | Mapping[str, str | Path],
-    *,
-    device: str = "cpu",
-    api_key: str | None = None,
-    noise_scale: float = 1.0,
+    checkpoints: str | Path | Mapping[str, str | Path], load: Loader, *, api_key: str | None = None
 ) -> Iterator[Connect]:
-    """Serve one checkpoint for the whole team, or ``{robot: checkpoint}``; yields ``connect(robot)``.
-    Servers listen on 127.0.0.1 (free ports) and stop on exit; every policy samples with ``noise_scale``."""
+    """Serve one checkpoint for the whole team, or ``{robot: checkpoint}``, each loaded with ``load``;
+    yields ``connect(name)``. Servers listen on 127.0.0.1 (free ports) and stop on exit."""
     from chorus.serving.server import PolicyServer
 
     per_robot = dict(checkpoints) if isinstance(checkpoints, Mapping) else None
@@ -70,14 +37,12 @@ def serve_checkpoints(
     servers: dict[str, tuple[PolicyServer, int]] = {}
     try:
         for path in paths:
-            server = PolicyServer(
-                load_served_policy(path, device=device, noise_scale=noise_scale), port=0, api_key=api_key
-            )
+            server = PolicyServer(load(path), port=0, api_key=api_key)
             servers[path] = (server, server.start_in_thread())
 
-        def connect(robot: str) -> PolicyClient:
-            path = str(per_robot[robot]) if per_robot and robot in per_robot else paths[0]
-            return PolicyClient("127.0.0.1", servers[path][1], robot=robot, api_key=api_key)
+        def connect(name: str) -> PolicyClient:
+            path = str(per_robot[name]) if per_robot and name in per_robot else paths[0]
+            return PolicyClient("127.0.0.1", servers[path][1], robot=name, api_key=api_key)
 
         yield connect
     finally:
@@ -88,32 +53,21 @@ def serve_checkpoints(
 def evaluate(
     task: str,
     connect: Connect,
-    settings: EvalSettings = EvalSettings(),
+    settings: EvalSettings,
     *,
+    deployment: Deployment = DECENTRALIZED,
     video: Path | None = None,
     caption: str = "decentralized",
     on_episode: Callable[[EpisodeReport], None] | None = None,
 ) -> list[EpisodeReport]:
-    """Run ``settings.episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), decentralized unless
-    ``settings.centralized``."""
+    """Run every scene of ``settings`` (clean ones first, then those with distractors), the first with a
+    video when ``video`` is given."""
     reports = []
-    for i in range(settings.episodes):
+    for i, (seed, distractors) in enumerate(settings.scenes()):
         sink, close = video_sink(video, task, caption) if (video is not None and i == 0) else (None, None)
         try:
             rep = run_rollout(
-                task,
-                connect,
-                seed=settings.seed + i,
-                latency=settings.latency,
-                realtime=settings.realtime,
-                distractors=settings.distractors,
-                execution_s=settings.execution_s,
-                blend_s=settings.blend_s,
-                gripper_open_below=settings.gripper_open_below,
-                perturb=settings.perturb,
-                scripted=settings.scripted,
-                centralized=settings.centralized,
-                frame_sink=sink,
+                task, connect, settings, seed=seed, distractors=distractors, deployment=deployment, frame_sink=sink
             )
         finally:
             if close is not None:

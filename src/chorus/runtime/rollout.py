@@ -1,18 +1,16 @@
-"""Decentralized rollouts in simulation: every robot is its own client, executor and clock.
+"""Rollouts in simulation: every controller its own client, executor and clock.
 
-Each robot reads only its own observation from the simulated team, queries the policy server through
-its own ``PolicyClient`` (the robot-side package), and runs its chunks at its own rate with its own
-``ChunkExecutor``. Nothing passes between robots.
+Under the decentralized deployment each robot reads only its own observation from the simulated
+team, queries the policy server through its own ``PolicyClient`` (the robot-side package), and runs its
+chunks at its own rate with its own ``ChunkExecutor``. Nothing passes between robots. Other deployments
+(the centralized baseline's) bring their own controllers (``chorus.runtime.deployment``); this loop
+runs them alike.
 
 Simulated time (the default): the simulation waits while the server computes, and a reply becomes
 usable ``inference_ms + network latency (+ jitter)`` of *simulated* time after its query, so a result
 does not depend on how fast this machine is. Queries issued at the same simulated instant travel
-concurrently, so the server batches them. ``realtime=True`` runs against the wall clock instead: the
+concurrently, so the server batches them. ``realtime`` runs against the wall clock instead: the
 simulation keeps pace with real time and every latency is what it really is.
-
-The centralized baseline runs through the same loop with one controller for the whole team: at the
-policy's shared rate it gathers every robot's observation into one query, and each robot executes its
-slice of the latest joint command at its own ticks (held between the policy's ticks).
 """
 
 from __future__ import annotations
@@ -20,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,22 +28,12 @@ from chorus_client.executor import ThreadRequester
 from chorus_client.history import ObservationHistory
 
 from chorus.errors import ChorusError
+from chorus.runtime.deployment import DECENTRALIZED, Deployment
+from chorus.runtime.settings import EvalSettings, LatencyModel
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import SimTeam, tick_schedule
 
-
-@dataclass(frozen=True)
-class LatencyModel:
-    """Per-query latency in simulated time: the server's modelled inference time plus each robot's
-    network round trip, with optional uniform jitter (seeded per episode)."""
-
-    inference_ms: float = 50.0
-    network_ms: dict[str, float] = field(default_factory=dict)  # robot -> extra round-trip ms
-    jitter_ms: float = 0.0
-
-    def sample(self, robot: str, rng: np.random.Generator) -> float:
-        j = rng.uniform(-self.jitter_ms, self.jitter_ms) if self.jitter_ms > 0 else 0.0
-        return max(0.0, self.inference_ms + self.network_ms.get(robot, 0.0) + j)
+__all__ = ["EpisodeReport", "LatencyModel", "run_rollout"]
 
 
 class SimRequester(ThreadRequester):
@@ -84,22 +72,14 @@ class EpisodeReport:
     seed: int
     score: float
     outcome: dict[str, Any]
-    robots: dict[str, dict[str, Any]]  # per robot: requests, chunks, held ticks, latency, server ms
+    robots: dict[str, dict[str, Any]]  # per controller: requests, chunks, held ticks, latency, server ms
     wall_s: float
-
-
-def _robot_obs(handle) -> dict[str, Any]:
-    o = handle.observe()
-    return {"images": o["images"], "state": np.asarray(o["state"], np.float32)}
-
-
-#: The client name a centralized policy serves: one controller for the whole team.
-TEAM = "team"
+    distractors: bool = False
 
 
 @dataclass
 class _Controller:
-    """Who queries the policy: one robot (decentralized), or the whole team (centralized)."""
+    """One querying controller of the team (a robot, or the whole team under a centralized deployment)."""
 
     executor: ChunkExecutor
     requester: ThreadRequester
@@ -118,142 +98,102 @@ class _Controller:
             self.last = cmd
 
 
-def _gather(handles: dict[str, Any]) -> dict[str, Any]:
-    """The centralized observation: every robot's cameras (``<robot>_<camera>``) and concatenated states."""
-    images, states = {}, []
-    for name, h in handles.items():
-        o = h.observe()
-        images |= {f"{name}_{cam}": img for cam, img in o["images"].items()}
-        states.append(np.asarray(o["state"], np.float32))
-    return {"images": images, "state": np.concatenate(states)}
-
-
-def _gripper_dims(spec: dict[str, Any]) -> list[int]:
+def gripper_dims(spec: dict[str, Any]) -> list[int]:
     """The action dims that are grippers, from a server's metadata (older servers: by their names)."""
     if "gripper_dims" in spec:
         return [int(i) for i in spec["gripper_dims"]]
     return [i for i, a in enumerate(spec["action_names"]) if a.split(".")[-1] == "gripper"]
 
 
-def _team_slices(spec: dict[str, Any], names: list[str]) -> dict[str, np.ndarray]:
-    """Which part of the joint action each robot executes (dims named ``<robot>.<dim>``)."""
-    out = {n: np.array([i for i, a in enumerate(spec["action_names"]) if a.startswith(f"{n}.")]) for n in names}
-    missing = [n for n, idx in out.items() if len(idx) == 0]
-    if missing:
-        raise ChorusError(f"the centralized policy has no actions for robot(s) {missing} of this task")
-    return out
-
-
 def run_rollout(
     task_name: str,
     connect: Callable[[str], PolicyClient],
+    settings: EvalSettings,
     *,
     seed: int,
-    latency: LatencyModel = LatencyModel(),
-    realtime: bool = False,
     distractors: bool = False,
+    deployment: Deployment = DECENTRALIZED,
     image_hw: tuple[int, int] | None = None,
-    execution_s: float | None = None,
-    blend_s: float = 0.0,
-    gripper_open_below: float = 0.0,
-    perturb: str | None = None,
-    scripted: tuple[str, ...] = (),
-    centralized: bool = False,
     frame_sink: Callable[[SimTeam, dict[str, dict[str, np.ndarray]], float], None] | None = None,
 ) -> EpisodeReport:
-    """One decentralized episode. ``connect(robot)`` gives that robot its own client. Cameras render at
-    the size the policy was trained with (from the server's metadata) unless ``image_hw`` is given.
-
-    ``scripted`` robots are driven by the task's scripted operator instead of a policy (the teammate
-    perturbation protocol: a scripted YAM moves the book, the policy under test drives the Kinova);
-    ``perturb`` selects the task's perturbation. ``centralized``: the centralized baseline instead — one
-    client (``connect("team")``) gathers every robot's observation at the policy's shared rate and each
-    robot executes its part of the joint action at its own ticks. ``gripper_open_below``: each executor's
-    gripper dead band (``ChunkExecutor``'s ``open_below``; 0 = off)."""
+    """One episode at scene ``seed``. ``connect(name)`` gives a controller its own client; ``deployment``
+    says which controllers there are (default: one per robot). Cameras render at the size the policy was
+    trained with (from the server's metadata) unless ``image_hw`` is given. ``settings.scripted`` robots
+    are driven by the task's scripted operator instead of a policy (the teammate perturbation protocol:
+    a scripted YAM moves the book, the policy under test drives the Kinova)."""
     t_wall = time.perf_counter()
+    s = settings
     clients: dict[str, PolicyClient] = {}
     team: SimTeam | None = None
     try:
         names = [p.name for p in get_task(task_name).robots()]
-        unknown = sorted(set(scripted) - set(names))
+        unknown = sorted(set(s.scripted) - set(names))
         if unknown:
             raise ChorusError(f"scripted robots {unknown} are not in task '{task_name}' (robots: {names})")
-        if centralized and scripted:
-            raise ChorusError("a centralized policy drives the whole team; scripted teammates need decentralized runs")
-        for name in [TEAM] if centralized else names:
-            if name not in scripted:
-                clients[name] = connect(name)
-        if not clients:
+        driven = [n for n in names if n not in s.scripted]
+        if not driven:
             raise ChorusError("every robot is scripted: nothing to evaluate")
+        for cname in deployment.clients(driven):
+            clients[cname] = connect(cname)
         if image_hw is None:
             cams = next(iter(clients.values())).spec["cameras"]
             image_hw = tuple(next(iter(cams.values())))  # type: ignore[assignment]
-        task = get_task(task_name, TaskConfig(image_hw, distractors=distractors, perturb=perturb))
+        task = get_task(task_name, TaskConfig(image_hw, distractors=distractors, perturb=s.perturb))
         team = SimTeam(task, seed=seed)
-        operators = task.operators(team.world, team.rng) if scripted else {}
+        operators = task.operators(team.world, team.rng) if s.scripted else {}
         controllers: dict[str, _Controller] = {}
         for cname, client in clients.items():
             spec = client.spec
-            hz = float(spec["control_hz"])
-            if centralized:
-                slices = _team_slices(spec, names)
-                initial = np.concatenate([team.world.current_action(n) for n in names])
-                observe: Callable[[], dict[str, Any]] = lambda: _gather(team.handles)  # noqa: E731
-            else:
-                if abs(hz - team.handles[cname].control_hz) > 1e-6:
-                    raise ChorusError(
-                        f"robot '{cname}' runs at {team.handles[cname].control_hz:g} Hz here, "
-                        f"the policy was trained at {hz:g} Hz"
-                    )
-                slices = {cname: np.arange(int(spec["action_dim"]))}
-                initial = team.world.current_action(cname)
-                observe = lambda h=team.handles[cname]: _robot_obs(h)  # noqa: E731
+            plan = deployment.plan(cname, spec, team, driven)
             req = (
                 ThreadRequester(client.request)
-                if realtime
-                else SimRequester(client, cname, hz, latency, np.random.default_rng([seed, len(controllers)]))
+                if s.realtime
+                else SimRequester(client, cname, plan.hz, s.latency, np.random.default_rng([seed, len(controllers)]))
             )
             n_obs = int(spec.get("n_obs_steps", 1))
+            lat = s.latency
             controllers[cname] = _Controller(
                 ChunkExecutor(
                     req,
-                    hz=hz,
-                    execute=execution_chunk(hz, execution_s or task.execution_s),
+                    hz=plan.hz,
+                    execute=execution_chunk(plan.hz, s.execution_s or task.execution_s),
                     low=spec["action_low"],
                     high=spec["action_high"],
-                    expected_latency_s=(latency.inference_ms + latency.network_ms.get(cname, 0.0)) / 1e3,
-                    initial=initial,
-                    blend=round(blend_s * hz),
-                    grippers=_gripper_dims(spec),
-                    open_below=gripper_open_below,
+                    expected_latency_s=(lat.inference_ms + lat.network_ms.get(cname, 0.0)) / 1e3,
+                    initial=plan.initial,
+                    blend=round(s.blend_s * plan.hz),
+                    grippers=gripper_dims(spec),
+                    open_below=s.gripper_open_below,
                 ),
                 req,
-                observe,
-                slices,
+                plan.observe,
+                plan.slices,
                 ObservationHistory(n_obs) if n_obs > 1 else None,
             )
         driver = {robot: c for c in controllers.values() for robot in c.slices}
+        missing = sorted(set(driven) - set(driver))
+        if missing:
+            raise ChorusError(f"the deployment drives no controller for robot(s) {missing}")
         rates = {n: h.control_hz for n, h in team.handles.items()}
-        if centralized:
-            rates[TEAM] = float(clients[TEAM].spec["control_hz"])
+        rates |= {cname: c.executor.hz for cname, c in controllers.items() if cname not in rates}
         views = {n: h.observe()["images"] for n, h in team.handles.items()}
         t0 = time.perf_counter()
         for t, ticking in tick_schedule(rates, task.horizon_s):
-            if realtime:
+            if s.realtime:
                 time.sleep(max(0.0, t - (time.perf_counter() - t0)))
             team.advance_to(t)
             for cname in ticking:
                 if cname in controllers:
                     controllers[cname].tick()
             for name in ticking:
-                if name == TEAM and centralized:
-                    continue
+                if name not in team.handles:
+                    continue  # a team controller's tick: its robots act at their own ticks
                 h = team.handles[name]
-                if name in scripted:
+                if name in s.scripted:
                     h.act(operators[name].action(t))  # type: ignore[attr-defined]
                 elif driver[name].last is not None:
                     h.act(driver[name].last[driver[name].slices[name]])
-            if not realtime:
+            if not s.realtime:
                 for c in controllers.values():  # the simulation waits for the server (simulated time)
                     if isinstance(c.requester, SimRequester):
                         c.requester.join()
@@ -277,7 +217,8 @@ def run_rollout(
                 "errors": len(req.errors),
                 "first_error": req.errors[0] if req.errors else None,
             }
-        return EpisodeReport(seed, team.score(), dict(task.outcome), robots, time.perf_counter() - t_wall)
+        outcome = dict(task.outcome)
+        return EpisodeReport(seed, team.score(), outcome, robots, time.perf_counter() - t_wall, distractors)
     finally:
         for c in clients.values():
             c.close()

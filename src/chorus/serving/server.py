@@ -32,8 +32,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
 from chorus.errors import ChorusError
-from chorus.policy import ObservationError, Policy, Query, shown
+from chorus.policy import ObservationError, Query, shown
 from chorus.serving.batcher import MicroBatcher
+from chorus.serving.protocol import ServedPolicy
 
 log = logging.getLogger("chorus.serving")
 DEFAULT_MAX_FRAME = 16 << 20  # bytes
@@ -96,7 +97,7 @@ def bad_request(error: BaseException) -> str:
 class PolicyServer:
     def __init__(
         self,
-        policy: Policy,
+        policy: ServedPolicy,
         *,
         host: str = "127.0.0.1",
         port: int = 8000,

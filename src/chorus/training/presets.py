@@ -7,7 +7,7 @@ Register your own without touching the library, in a module of yours::
                                            data=DataConfig(path="data/my_team")), "my two arms")
 
 and run it with ``CHORUS_PLUGINS=my_module chorus train my_team --exp-name first`` (or call
-``chorus.training.commands.main([...])`` from your own script).
+``chorus.commands.train.main([...])`` from your own script).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ the slowest robot's rate, or the fastest's) and records it as a one-robot team n
 and action are all robots' vectors concatenated (dims named ``<robot>.<dim>``), its cameras all robots'
 cameras (``<robot>_<camera>``), its prompt names every robot. Everything downstream (norm stats, delta
 actions, the trainer, checkpoints, the server) then works on it unchanged; only deployment differs: the
-runtime gathers every robot's observation for each query (``chorus.baselines.centralized.runtime``).
+runtime gathers every robot's observation for each query (``chorus.baselines.centralized.deploy``).
 """
 
 from __future__ import annotations

@@ -17,8 +17,10 @@ import torch
 from chorus.baselines.diffusion.data import images_to_tensor
 from chorus.baselines.diffusion.model import DiffusionPolicy
 from chorus.baselines.diffusion.train import load_diffusion
+from chorus.checkpoint import RobotCard
 from chorus.errors import ChorusError
 from chorus.policy import (
+    DEFAULT_NOISE_SCALE,
     MAX_INSTRUCTION_CHARS,
     ObservationError,
     Query,
@@ -28,14 +30,15 @@ from chorus.policy import (
     robot_metadata,
     shown,
 )
-from chorus.training.checkpoints import RobotCard
 from chorus.transforms import MIN_SCALE, Normalizer, resize_image
 
 
 class DiffusionRobots:
     """One or more robots' diffusion policies (one network each), served together."""
 
-    def __init__(self, paths: Sequence[str | Path], *, device: str = "cpu", noise_scale: float = 1.0) -> None:
+    def __init__(
+        self, paths: Sequence[str | Path], *, device: str = "cpu", noise_scale: float = DEFAULT_NOISE_SCALE
+    ) -> None:
         self.device = device
         self.noise_scale = check_noise_scale(noise_scale)  # multiplies DDIM's starting noise (0: deterministic)
         self.models: dict[str, DiffusionPolicy] = {}
@@ -56,7 +59,9 @@ class DiffusionRobots:
             )
 
     @classmethod
-    def load(cls, path: str | Path, *, device: str = "cpu", noise_scale: float = 1.0) -> DiffusionRobots:
+    def load(
+        cls, path: str | Path, *, device: str = "cpu", noise_scale: float = DEFAULT_NOISE_SCALE
+    ) -> DiffusionRobots:
         return cls([path], device=device, noise_scale=noise_scale)
 
     def metadata(self) -> dict[str, Any]:

@@ -23,10 +23,10 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from chorus.baselines.diffusion.data import robot_datasets
 from chorus.baselines.diffusion.model import DiffusionConfig, DiffusionPolicy
+from chorus.checkpoint import COMPLETE, RobotCard
 from chorus.console import console, progress
 from chorus.data.stats import ArrayStats, RobotStats
 from chorus.errors import ChorusError
-from chorus.training.checkpoints import COMPLETE, RobotCard
 from chorus.training.schedule import warmup_cosine
 from chorus.transforms import MIN_SCALE
 

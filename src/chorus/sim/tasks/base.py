@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -139,6 +140,13 @@ class Task(ABC):
     @abstractmethod
     def score(self) -> float:
         """1, 0.5 or 0 from ``self.outcome`` (the paper's half credit)."""
+
+    #: Per robot, the outcome event that says it got hold of its object (what `chorus eval grasps` counts).
+    grasp_events: ClassVar[dict[str, str]] = {}
+
+    def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        """Where ``robot``'s hand should be when it grasps (world frame, m): its handle, its grasp point."""
+        raise ChorusError(f"task '{self.name}' declares no grasp target for '{robot}'")
 
     def workspace_geoms(self, world: SimWorld) -> set[int]:
         """Geoms of the task objects a robot's views must keep in sight."""

@@ -9,6 +9,7 @@ one robot secured its end (or both did and the basket missed the mat); 0 otherwi
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -75,6 +76,11 @@ class BasketLift(Task):
     # ------------------------------------------------------------------------------------------- state
     def handle_geom(self, world: SimWorld, robot: str) -> int:
         return world.geom_id("handle_neg" if robot == "arx" else "handle_pos")
+
+    grasp_events: ClassVar[dict[str, str]] = {"arx": "arx_grasped", "kinova": "kinova_grasped"}
+
+    def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        return self.handle_pos(world, robot)
 
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
         return world.data.geom_xpos[self.handle_geom(world, robot)].copy()

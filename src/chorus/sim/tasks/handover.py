@@ -10,6 +10,7 @@ Kinova reached it but failed to grasp; 0 otherwise.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -114,6 +115,11 @@ class Handover(Task):
     def book_speed(self, world: SimWorld) -> float:
         b = world.body_id("book")
         return float(np.linalg.norm(world.data.cvel[b][3:]))
+
+    grasp_events: ClassVar[dict[str, str]] = {"yam": "yam_held", "kinova": "kinova_holds"}
+
+    def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        return self.grasp_point(world, robot)
 
     def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
         """On the book's top edge, beside the teammate's hand."""

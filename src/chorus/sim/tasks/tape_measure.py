@@ -10,6 +10,7 @@ Kinova began to reach for it; 0 otherwise.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -99,6 +100,11 @@ class TapeMeasure(Task):
 
     def tab_pos(self, world: SimWorld) -> np.ndarray:
         return world.data.geom_xpos[world.geom_id("tape_tab")].copy()
+
+    grasp_events: ClassVar[dict[str, str]] = {"yam": "yam_grasped", "kinova": "pulled"}
+
+    def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        return self.grasp_point(world, robot)
 
     def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
         """Where a robot's grasp goes: the YAM's 3 cm under the case's top, the Kinova's on the tab."""

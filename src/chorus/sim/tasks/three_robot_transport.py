@@ -18,6 +18,7 @@ door frame, YAM-door) at any time; 0 otherwise.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -154,6 +155,12 @@ class ThreeRobotTransport(Task):
 
     def handle_geom(self, world: SimWorld, robot: str) -> int:
         return world.geom_id(f"handle_{robot}")
+
+    grasp_events: ClassVar[dict[str, str]] = {"kinova": "door_opened", "yam1": "yam1_grasped", "yam2": "yam2_grasped"}
+
+    def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        """The YAMs' basket handles; the Kinova's door handle (its "grasp" is the door opened)."""
+        return self.door_handle_pos(world) if robot == "kinova" else self.handle_pos(world, robot)
 
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
         return world.data.geom_xpos[self.handle_geom(world, robot)].copy()

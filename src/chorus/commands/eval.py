@@ -1,0 +1,78 @@
+"""`chorus eval grasps | probe`: what a trained policy does with its hands, and what its plans depend on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from chorus.console import console
+from chorus.runtime.settings import EvalSettings
+
+
+@dataclass(frozen=True)
+class EvalGrasps:
+    """Roll a policy out (the library's evaluation settings unless flags change them) and log, per robot,
+    how often it got hold of its object and where its hand was against its grasp target when it first
+    closed. The events and targets are the task's own (`Task.grasp_events`, `Task.grasp_target`)."""
+
+    checkpoint: tyro.conf.Positional[str]  # a checkpoint/run directory, or a harness models.json
+    task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
+    settings: Annotated[EvalSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=EvalSettings)
+    trace: bool = False  # also print the first episode every 0.5 s
+
+    def run(self) -> None:
+        from chorus.eval.probes import grasps
+        from chorus.sim.tasks import get_task
+
+        get_task(self.task)  # a typo fails before anything loads
+        for line in grasps(self.checkpoint, self.task, self.settings, trace=self.trace).lines():
+            console.print(line, markup=False, highlight=False)
+
+
+@dataclass(frozen=True)
+class EvalProbe:
+    """What one robot's first plan depends on: over scenes' t = 0 observations, where its first chunk's
+    last end-effector target lies, and how far it moves with every camera blanked and with the state
+    blanked (set to the middle of its training range)."""
+
+    checkpoint: tyro.conf.Positional[Path]  # a CHORUS checkpoint or run directory
+    task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
+    robot: tyro.conf.Positional[str]  # one of the task's robots
+    scenes: int = 6  # scenes from --seed
+    seed: int = 1000
+    draws: int = 8  # noise draws per observation (the same draws for every scene and blanking)
+    noise_scale: float = 1.0  # the sampler's noise scale (1: π0.5's sampling, so draws differ)
+    device: str = "cpu"
+
+    def run(self) -> None:
+        from chorus.errors import ChorusError
+        from chorus.eval.probes import probe
+        from chorus.policy import Policy, check_noise_scale
+        from chorus.sim.tasks import get_task
+
+        get_task(self.task)
+        check_noise_scale(self.noise_scale)
+        if self.scenes < 1 or self.draws < 1:
+            raise ChorusError(f"--scenes and --draws must be >= 1 (got {self.scenes}, {self.draws})")
+        policy = Policy.load(self.checkpoint, device=self.device, noise_scale=self.noise_scale)
+        report = probe(policy, self.task, self.robot, scenes=self.scenes, seed=self.seed, draws=self.draws)
+        for line in report.lines():
+            console.print(line, markup=False, highlight=False)
+
+
+EvalCommand = (
+    Annotated[EvalGrasps, tyro.conf.subcommand("grasps")] | Annotated[EvalProbe, tyro.conf.subcommand("probe")]
+)
+
+
+@dataclass(frozen=True)
+class Eval:
+    """Probes of trained policies: grasps, probe."""
+
+    cmd: EvalCommand
+
+    def run(self) -> None:
+        self.cmd.run()

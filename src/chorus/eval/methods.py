@@ -1,0 +1,172 @@
+"""The methods the paper compares, each as three things: how it trains, how a trained checkpoint is
+served, and how the team is deployed against it.
+
+- ``chorus``: one LoRA policy on the pretrained tiny base, trained on every robot's tuples, one copy per
+  robot at deployment (decentralized, shared weights).
+- ``wo_ws`` (CHORUS w/o weight sharing, ``chorus.baselines.per_robot``): the same initialisation and
+  recipe, one LoRA policy per robot trained only on that robot's tuples; decentralized.
+- ``centralized_down`` / ``centralized_up`` (``chorus.baselines.centralized``): one LoRA policy on the
+  same base for the whole team, fed every robot's cameras and state, predicting the joint action at the
+  slowest (downsample) or fastest (upsample) robot's rate; one controller gathers all observations.
+- ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
+  robot's own cameras, state history (2 frames) and actions; decentralized.
+
+A trained method is ``{robot: checkpoint}`` (the same checkpoint for every robot under weight sharing,
+``team`` for the centralized one). The evaluation runner serves it with the method's ``load`` and runs
+its ``deployment``; it never names a method.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from chorus.errors import ChorusError, did_you_mean
+from chorus.runtime.deployment import DECENTRALIZED, Deployment
+from chorus.serving.protocol import ServedPolicy
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much each trained model gets (the CPU-sized defaults; the paper's recipe is the pi05 presets)."""
+
+    steps: int = 1200  # LoRA finetuning steps per policy
+    base: str = "assets/pi05_tiny_base"
+    diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
+
+
+Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
+Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
+
+
+def load_policy(path: str | Path, *, device: str = "cpu", noise_scale: float | None = None) -> ServedPolicy:
+    from chorus.policy import DEFAULT_NOISE_SCALE, Policy
+
+    return Policy.load(path, device=device, noise_scale=DEFAULT_NOISE_SCALE if noise_scale is None else noise_scale)
+
+
+def load_diffusion_policy(path: str | Path, *, device: str = "cpu", noise_scale: float | None = None) -> ServedPolicy:
+    from chorus.baselines.diffusion.policy import DiffusionRobots
+    from chorus.policy import DEFAULT_NOISE_SCALE
+
+    return DiffusionRobots.load(
+        path, device=device, noise_scale=DEFAULT_NOISE_SCALE if noise_scale is None else noise_scale
+    )
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    label: str  # as in the paper's figures
+    train: Trainer
+    load: Loader = load_policy
+    deployment: Deployment = DECENTRALIZED
+    steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
+
+    def settings(self, budget: Budget) -> dict:
+        """What of the budget determines this method's models (part of their cache key)."""
+        return {"steps": self.steps(budget), "base": budget.base if self.name != "diffusion" else None}
+
+
+def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.data.team import TeamDataset
+    from chorus.training.presets import shortened_finetune
+    from chorus.training.trainer import train_to_completion
+
+    cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps, init=budget.base,
+                             seed=seed)  # fmt: skip
+    run = train_to_completion(cfg)
+    return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
+
+
+def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.baselines.per_robot import train_per_robot
+
+    return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed)
+
+
+def _train_centralized(rate: str) -> Trainer:
+    def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+        from chorus.baselines.centralized import TEAM_ROBOT, train_centralized
+
+        run = train_centralized(task, data, out, rate=rate, steps=budget.steps, init=budget.base, seed=seed)  # type: ignore[arg-type]
+        return {TEAM_ROBOT: str(run)}
+
+    return trainer
+
+
+def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, chunk_horizon, finished_with, train_diffusion
+    from chorus.data.team import TeamDataset
+    from chorus.sim.tasks import get_task
+    from chorus.training.presets import get_preset
+
+    execution_s = get_task(task).execution_s
+    floor = get_preset(task).data.min_spread  # the same normalisation floor as the task's VLA policies
+    out_ckpts = {}
+    for r in TeamDataset(data, check_videos=False).robots:
+        cfg = DiffusionTrainConfig(
+            steps=budget.diffusion_steps,
+            horizon=chunk_horizon(r.spec.control_hz, execution_s),
+            seed=seed,
+            min_spread=floor,
+        )
+        done = finished_with(out / r.name, data, cfg)  # a robot trained before an interruption is not retrained
+        out_ckpts[r.name] = str(out / r.name if done else train_diffusion(data, r.name, out / r.name, cfg))
+    return out_ckpts
+
+
+def _centralized_deployment() -> Deployment:
+    from chorus.baselines.centralized.deploy import CENTRALIZED
+
+    return CENTRALIZED
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("chorus", "CHORUS", train_chorus),
+        Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+        Method(
+            "centralized_down",
+            "VLA Centralized (downsample)",
+            _train_centralized("downsample"),
+            deployment=_centralized_deployment(),
+        ),
+        Method(
+            "centralized_up",
+            "VLA Centralized (upsample)",
+            _train_centralized("upsample"),
+            deployment=_centralized_deployment(),
+        ),
+        Method(
+            "diffusion",
+            "Diffusion Policy",
+            train_diffusion_baseline,
+            load=load_diffusion_policy,
+            steps=lambda b: b.diffusion_steps,
+        ),
+    )
+}
+
+
+def get_method(name: str) -> Method:
+    if name not in METHODS:
+        raise ChorusError(f"unknown method '{name}'{did_you_mean(name, METHODS)}; methods: {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def method_of_checkpoint(path: str | Path) -> Method:
+    """The method a checkpoint was trained by, read from it: a diffusion policy, a centralized policy
+    (one robot named ``team``), or a CHORUS-style team policy (CHORUS, or one robot's w/o WS policy)."""
+    from chorus.baselines.centralized import TEAM_ROBOT
+    from chorus.baselines.diffusion.train import is_diffusion_checkpoint
+    from chorus.checkpoint import read_meta, resolve_checkpoint
+
+    if is_diffusion_checkpoint(path):
+        return METHODS["diffusion"]
+    meta, _ = read_meta(resolve_checkpoint(path))
+    if [r.name for r in meta.robots] == [TEAM_ROBOT]:
+        return METHODS["centralized_down"]  # (downsample and upsample deploy alike)
+    return METHODS["chorus"]

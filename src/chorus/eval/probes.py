@@ -1,0 +1,216 @@
+"""Probes of trained policies, behind `chorus eval grasps` and `chorus eval probe`. What they know of a
+task comes from the task itself (``Task.grasp_events``, ``Task.grasp_target``).
+
+- ``grasps``: rollouts logged per control tick: per robot, how often it got hold of its object and where
+  its hand was relative to its grasp target on the tick it first closed, and (``trace``) the first
+  episode every 0.5 s: each hand's offset, gripper command and base travel.
+- ``probe``: what a robot's first plan depends on. From scenes' t = 0 observations of one robot, where its
+  first chunk's last end-effector target lies, per scene (over noise draws), and how far it moves when
+  every camera is blanked and when the state is blanked (set to the middle of its training range). A
+  policy that reads its cameras moves its plan with the scene and with blanked cameras; one that reads
+  time and position off its state moves with a blanked state instead.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from chorus.errors import ChorusError
+from chorus.runtime.settings import EvalSettings
+
+CLOSED = 0.75  # a gripper command above this (0 open .. 1 closed) counts as "closing"
+
+
+def checkpoints_of(arg: str | Path, robots: list[str]) -> str | dict[str, str]:
+    """A checkpoint directory as it is, or a harness ``models.json``'s ``{robot: checkpoint}``."""
+    path = Path(arg)
+    if path.suffix != ".json":
+        return str(arg)
+    try:
+        named = json.loads(path.read_text())["robots"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ChorusError(f"{arg} is not a harness models.json with a 'robots' map ({e})") from None
+    missing = [r for r in robots if r not in named and "team" not in named]
+    if missing:
+        raise ChorusError(f"{arg} names no checkpoint for {', '.join(missing)} (it has {', '.join(named)})")
+    return {r: str(c) for r, c in named.items()}
+
+
+@dataclass
+class RobotGrasps:
+    event: str
+    grasped: int = 0
+    closes: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, hand - target m) of first closes
+
+
+@dataclass
+class GraspReport:
+    episodes: int
+    robots: dict[str, RobotGrasps]
+    scores: list[float]
+    trace: list[str]
+
+    def lines(self) -> list[str]:
+        out = []
+        for name, r in self.robots.items():
+            offs = np.array([o for _, o in r.closes]) * 1000 if r.closes else np.full((1, 3), np.nan)
+            t = np.median([t for t, _ in r.closes]) if r.closes else float("nan")
+            out.append(
+                f"{name}: {r.event} {r.grasped}/{self.episodes}; first close at {t:.1f} s (median), hand - target "
+                f"|x| {np.median(np.abs(offs[:, 0])):.0f}, |y| {np.median(np.abs(offs[:, 1])):.0f}, "
+                f"z {np.median(offs[:, 2]):+.0f} mm (median over {len(r.closes)} closes)"
+            )
+        full = sum(1 for s in self.scores if s >= 1.0)
+        out.append(f"success {full}/{self.episodes}; mean half-credit score {np.mean(self.scores):.2f}")
+        return out + self.trace
+
+
+def grasps(checkpoint: str | Path, task_name: str, settings: EvalSettings, *, trace: bool = False) -> GraspReport:
+    """Roll ``checkpoint`` out on ``settings``' scenes and log every robot's hand against its grasp target."""
+    from chorus.eval.methods import method_of_checkpoint
+    from chorus.runtime.evaluate import serve_checkpoints
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks import get_task
+
+    task0 = get_task(task_name)
+    if not task0.grasp_events:
+        raise ChorusError(f"task '{task_name}' declares no grasp events")
+    robots = [r for r in task0.grasp_events if r not in settings.scripted]
+    ckpts = checkpoints_of(checkpoint, robots)
+    method = method_of_checkpoint(next(iter(ckpts.values())) if isinstance(ckpts, dict) else ckpts)
+    report = GraspReport(settings.episodes, {r: RobotGrasps(task0.grasp_events[r]) for r in robots}, [], [])
+
+    def load(path: str):
+        return method.load(path, noise_scale=settings.noise_scale)
+
+    with serve_checkpoints(ckpts, load) as connect:
+        for i, (seed, distractors) in enumerate(settings.scenes()):
+            log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray]]] = {r: [] for r in robots}
+
+            def sink(team, _views, t, log=log) -> None:
+                w, task = team.world, team.task
+                for r in robots:
+                    ee, _ = w.controllers[r].ee_world(w.data)
+                    grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
+                    base = w.data.xpos[w.controllers[r].base_body][:2].copy()
+                    log[r].append((t, ee - task.grasp_target(w, r), grip, base))
+
+            torch.manual_seed(seed)  # the same policy noise for every checkpoint on this scene
+            rep = run_rollout(task_name, connect, settings, seed=seed, distractors=distractors,
+                              deployment=method.deployment, frame_sink=sink)  # fmt: skip
+            report.scores.append(rep.score)
+            if trace and i == 0:
+                report.trace = trace_lines(log)
+            for r in robots:
+                g = report.robots[r]
+                g.grasped += bool(rep.outcome.get(g.event))
+                close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
+                if close is not None:
+                    g.closes.append(close)
+    return report
+
+
+def trace_lines(log: dict[str, list]) -> list[str]:
+    """Every 0.5 s of an episode: each robot's hand - target (mm), gripper command (fraction of its range)
+    and how far its base has moved from its start (mm, world x y)."""
+    out = ["t (s)  " + "  ".join(f"{r}: dx dy dz (mm) grip [base dx dy]" for r in log)]
+    end = max(row[0] for row in next(iter(log.values())))
+    for m in np.arange(0.0, end + 1e-9, 0.5):
+        cols = []
+        for rows in log.values():
+            _, off, grip, base = min(rows, key=lambda row, m=m: abs(row[0] - m))
+            moved = (base - rows[0][3]) * 1000
+            cols.append(
+                " ".join(f"{v:+5.0f}" for v in off * 1000) + f" {grip:4.2f} [{moved[0]:+4.0f} {moved[1]:+4.0f}]"
+            )
+        out.append(f"{m:5.1f}  " + "   ".join(cols))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ probe
+@dataclass
+class ProbeReport:
+    scenes: list[int]
+    ends: np.ndarray  # (scenes, draws, 2): the chunk's last ee (x, y) target, m
+    blank_cameras: np.ndarray  # (scenes,) how far the mean end moves with every camera blanked, m
+    blank_state: np.ndarray  # (scenes,) ... with the state set to the middle of its training range, m
+
+    @property
+    def across(self) -> np.ndarray:
+        """Spread of the per-scene mean ends across scenes (x, y), m."""
+        return self.ends.mean(1).std(0)
+
+    @property
+    def within(self) -> np.ndarray:
+        """Mean spread over noise draws within a scene (x, y), m."""
+        return self.ends.std(1).mean(0)
+
+    def lines(self) -> list[str]:
+        out = []
+        for i, seed in enumerate(self.scenes):
+            e = self.ends[i]
+            out.append(
+                f"scene {seed}: chunk end x, y = {np.round(e.mean(0), 3)} m (std over draws "
+                f"{np.round(e.std(0), 3)}); blank cameras move it {self.blank_cameras[i] * 100:.1f} cm, "
+                f"blank state {self.blank_state[i] * 100:.1f} cm"
+            )
+        out.append(
+            f"across scenes: std of the means {np.round(self.across, 3)} m; within a scene "
+            f"{np.round(self.within, 3)} m; blank cameras move it {self.blank_cameras.mean() * 100:.1f} cm, "
+            "a blank state "
+            f"{self.blank_state.mean() * 100:.1f} cm on average"
+        )
+        return out
+
+
+def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int = 1000, draws: int = 8) -> ProbeReport:
+    """``policy``: a loaded :class:`chorus.policy.Policy`. See the module's docstring."""
+    from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.team import SimTeam
+
+    if robot not in policy.robots:
+        raise ChorusError(f"the policy knows no robot '{robot}' (robots: {sorted(policy.robots)})")
+    spec = policy.robots[robot].spec
+    names = list(spec.action_names)
+    if "ee_x" not in names or "ee_y" not in names:
+        raise ChorusError(f"robot '{robot}' has no ee_x/ee_y action dims to probe (its dims: {names})")
+    xy = [names.index("ee_x"), names.index("ee_y")]
+    stats = policy.stats[robot].state
+    middle = ((stats.q01 + stats.q99) / 2).astype(np.float32)  # normalised to ~0: no time, no position
+    cam = spec.cameras[0]
+    seeds = list(range(seed, seed + scenes))
+    ends, blank_cam, blank_state = [], [], []
+    for s in seeds:
+        team = SimTeam(get_task(task_name, TaskConfig((cam.height, cam.width))), seed=s)
+        try:
+            if robot not in team.handles:
+                raise ChorusError(f"task '{task_name}' has no robot '{robot}' (robots: {sorted(team.handles)})")
+            obs = team.handles[robot].observe()
+        finally:
+            team.close()
+        query = {"images": obs["images"], "state": np.asarray(obs["state"], np.float32)}
+        dark = {**query, "images": {k: np.zeros_like(v) for k, v in query["images"].items()}}
+        still = {**query, "state": middle}
+        e = _chunk_ends(policy.infer, robot, query, draws, xy)
+        ends.append(e)
+        for blanked, out in ((dark, blank_cam), (still, blank_state)):
+            moved = e.mean(0) - _chunk_ends(policy.infer, robot, blanked, draws, xy).mean(0)
+            out.append(float(np.linalg.norm(moved)))
+    return ProbeReport(seeds, np.stack(ends), np.array(blank_cam), np.array(blank_state))
+
+
+def _chunk_ends(infer: Callable, robot: str, query: dict, draws: int, xy: list[int]) -> np.ndarray:
+    """(draws, 2): the last action's (x, y) of ``draws`` chunks, torch seeded 0..draws-1 (every scene and
+    every blanking meets the same noise)."""
+    out = []
+    for k in range(draws):
+        torch.manual_seed(k)
+        out.append(np.asarray(infer(robot, query))[-1, xy])  # (H, D) -> (2,)
+    return np.stack(out)

@@ -1,0 +1,289 @@
+"""The evaluation protocol, fixed in code: what every experiment trains and evaluates, on which scenes,
+with how many seeds, what counts, and the goals each report states up front.
+
+- Scenes are paired: every method of a cell's task is evaluated on the same scenes (seeds 1000.. clean,
+  2000.. with distractors, a third of the episodes), 30 per cell by default (``EvalSettings``).
+- Every (task, method) is trained with ``SEEDS`` (2) training seeds; a claim that one method beats
+  another rests on both.
+- Success is the task's full success (score 1); the paper's half-credit score is reported beside it.
+  Rates carry Wilson 95 % intervals; a difference between methods is paired over (seed, scene): its
+  interval is a paired bootstrap and its test an exact McNemar test on full success.
+- A cell is keyed by a hash of everything that determines it (task and its demonstrator revision,
+  demonstrations, method and its budget, training seed, evaluation settings, the evaluation code's
+  version), so nothing is ever reused across a change; the key is stored in the cell.
+- The canonical evaluation is ``EvalSettings()`` as it is: the library's defaults. An ablation of a
+  setting is evaluated on the same models and scenes and reported as a labelled section of the same
+  report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from chorus.errors import ChorusError, did_you_mean
+from chorus.runtime.settings import EvalSettings, settings_key
+
+SEEDS = 2  # training seeds per (task, method)
+#: Goes up whenever how a trained model is evaluated changes (serving, execution, scoring).
+EVAL_VERSION = 4
+#: Goes up whenever how a model is trained changes in a way its cache key cannot see.
+TRAIN_VERSION = 1
+#: Demonstrations per task (the paper collected 25-45; the three-robot count is the paper's, with the
+#: Kinova's stream cut short in 16 of the 34, as its door-opening data was partly lost).
+DEMOS = {"basket_lift": 60, "handover": 60, "tape_measure": 60, "three_robot_transport": 34}
+SHORT_STREAMS = {"three_robot_transport": {"kinova": 16 / 34}}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way a question evaluates its models: the canonical settings with these changes."""
+
+    name: str
+    changes: tuple[tuple[str, Any], ...] = ()  # (EvalSettings field, value) pairs
+
+    def settings(self, base: EvalSettings) -> EvalSettings:
+        return dataclasses.replace(base, **dict(self.changes))
+
+
+STANDARD = (Variant("standard"),)
+#: Q2: the scripted YAM shifts the book left or right; the Kinova runs the policy (no distractors).
+PERTURBATION = tuple(
+    Variant(f"perturb_{side}", (("perturb", side), ("scripted", ("yam",)), ("distractor_share", 0.0)))
+    for side in ("left", "right")
+)
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """A setting changed on the same models and scenes: a labelled section of the report."""
+
+    name: str
+    label: str
+    changes: tuple[tuple[str, Any], ...]  # (EvalSettings field, value) pairs
+    methods: tuple[str, ...] = ("chorus",)
+
+
+ABLATIONS = (
+    Ablation("noise1", "standard sampling (noise scale 1) instead of deterministic", (("noise_scale", 1.0),)),
+    Ablation("no_band", "no gripper dead band", (("gripper_open_below", 0.0),)),
+)
+
+
+# ------------------------------------------------------------------------------------------- outcomes
+@dataclass(frozen=True)
+class Outcome:
+    """One rollout, keyed for pairing: training seed and scene."""
+
+    seed: int
+    scene: int
+    score: float
+
+    @property
+    def success(self) -> bool:
+        return self.score >= 1.0
+
+
+Outcomes = Callable[[str, str, str], list[Outcome]]  # (task, method, variant) -> every rollout of its cells
+
+
+@dataclass(frozen=True)
+class GoalResult:
+    goal: str
+    measured: float
+    low: float
+    high: float
+    met: bool | None  # None: no cells yet
+    detail: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"goal": self.goal, "measured": self.measured, "low": self.low, "high": self.high, "met": self.met}
+
+
+def _rate(outs: list[Outcome]) -> tuple[float, float, float]:
+    from chorus.eval.stats import wilson
+
+    k, n = sum(o.success for o in outs), len(outs)
+    lo, hi = wilson(k, n)
+    return (k / n if n else float("nan")), lo, hi
+
+
+@dataclass(frozen=True)
+class AtLeast:
+    """A method's success rate on a task (or its variants, pooled) is at least ``threshold``."""
+
+    method: str
+    task: str
+    threshold: float
+    variants: tuple[str, ...] = ("standard",)
+    text: str = ""
+
+    def evaluate(self, outcomes: Outcomes, label: Callable[[str], str]) -> GoalResult:
+        outs = [o for v in self.variants for o in outcomes(self.task, self.method, v)]
+        rate, lo, hi = _rate(outs)
+        text = self.text or f"{label(self.method)} succeeds on {self.task} in ≥ {self.threshold:.0%} of rollouts"
+        met = None if not outs else rate >= self.threshold
+        return GoalResult(text, rate, lo, hi, met, f"{sum(o.success for o in outs)}/{len(outs)}")
+
+
+@dataclass(frozen=True)
+class Ahead:
+    """Method ``a``'s success rate minus ``b``'s, paired over (seed, scene) and averaged over ``tasks``,
+    is at least ``margin``; with ``significant``, McNemar's p < 0.05 on the paired outcomes too."""
+
+    a: str
+    b: str
+    tasks: tuple[str, ...]
+    margin: float
+    variants: tuple[str, ...] = ("standard",)
+    text: str = ""
+    significant: bool = True
+
+    def evaluate(self, outcomes: Outcomes, label: Callable[[str], str]) -> GoalResult:
+        from chorus.eval.stats import mcnemar_p, paired_bootstrap
+
+        diffs, xa, xb, b_only, c_only = [], [], [], 0, 0
+        for task in self.tasks:
+            pa = {(o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.a, v)}
+            pb = {(o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.b, v)}
+            common = sorted(set(pa) & set(pb))
+            if not common:
+                continue
+            sa = [float(pa[k].success) for k in common]
+            sb = [float(pb[k].success) for k in common]
+            diffs.append(sum(sa) / len(sa) - sum(sb) / len(sb))
+            xa += sa  # pooled pairs (every task has as many: the same seeds and scenes)
+            xb += sb
+            b_only += sum(1 for u, w in zip(sa, sb, strict=True) if u and not w)
+            c_only += sum(1 for u, w in zip(sa, sb, strict=True) if w and not u)
+        scope = self.tasks[0] if len(self.tasks) == 1 else f"mean over {', '.join(self.tasks)}"
+        text = self.text or (
+            f"{label(self.a)} ahead of {label(self.b)} by ≥ {self.margin:.0%} ({scope})"
+            if self.margin > 0
+            else f"{label(self.a)} at least as good as {label(self.b)} ({scope})"
+        )
+        text += " (McNemar p < 0.05)" if self.significant else ""
+        if not diffs:
+            return GoalResult(text, float("nan"), float("nan"), float("nan"), None)
+        mean = sum(diffs) / len(diffs)
+        _, lo, hi = paired_bootstrap(xa, xb)
+        p = mcnemar_p(b_only, c_only)
+        met = mean >= self.margin and (not self.significant or p < 0.05)
+        return GoalResult(text, mean, lo, hi, met, f"paired over {len(xa)} rollouts, McNemar p = {p:.3g}")
+
+
+Goal = AtLeast | Ahead
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    question: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    variants: tuple[Variant, ...] = STANDARD
+    only: dict[str, tuple[str, ...]] = field(default_factory=dict)  # method -> the tasks it runs on (default all)
+    goals: tuple[Goal, ...] = ()
+    ablations: tuple[Ablation, ...] = ()
+
+    def runs(self, task: str, method: str) -> bool:
+        return task in self.only.get(method, self.tasks)
+
+
+Q1_TASKS = ("basket_lift", "tape_measure", "handover")
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment(
+            "q1",
+            "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
+            Q1_TASKS,
+            ("chorus", "wo_ws", "diffusion"),
+            goals=(
+                *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
+                Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
+            ),
+            ablations=ABLATIONS,
+        ),
+        Experiment(
+            "q2",
+            "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
+            ("handover",),
+            ("chorus", "wo_ws"),
+            PERTURBATION,
+            goals=(
+                AtLeast(
+                    "chorus",
+                    "handover",
+                    0.7,
+                    ("perturb_left", "perturb_right"),
+                    "CHORUS recovers the perturbed handover in ≥ 70 % of trials (the paper's 14/20 and more)",
+                ),
+                Ahead(
+                    "chorus",
+                    "wo_ws",
+                    ("handover",),
+                    0.0,
+                    ("perturb_left", "perturb_right"),
+                    "CHORUS recovers more often than CHORUS (w/o WS)",
+                ),
+            ),
+        ),
+        Experiment(
+            "q3",
+            "How does CHORUS compare with a centralized VLA conditioned on the whole team?",
+            Q1_TASKS,
+            ("chorus", "centralized_down", "centralized_up"),
+            only={"centralized_up": ("handover",)},  # the paper compares both rate reconciliations there (App. C)
+            goals=(Ahead("chorus", "centralized_down", ("handover",), 0.0, significant=False),),
+        ),
+        Experiment(
+            "q4",
+            "Does the same recipe scale to a three-robot team?",
+            ("three_robot_transport",),
+            ("chorus",),
+            goals=(AtLeast("chorus", "three_robot_transport", 0.6),),
+        ),
+    )
+}
+ALL = (*EXPERIMENTS, "table1")
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise ChorusError(f"unknown experiment '{name}'{did_you_mean(name, ALL)}; experiments: {', '.join(ALL)}")
+    return EXPERIMENTS[name]
+
+
+# ----------------------------------------------------------------------------------------------- keys
+def digest(obj: Any) -> str:
+    """A short stable hash of a JSON-able object (sorted keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def model_key(task: str, method: str, seed: int, *, demos: int, method_settings: dict[str, Any]) -> dict[str, Any]:
+    """Everything that determines a trained model."""
+    from chorus.sim.tasks import get_task
+    from chorus.training.presets import get_preset
+
+    preset = get_preset(task).data
+    return {
+        "task": task,
+        "revision": get_task(task).revision,
+        "demos": demos,
+        "method": method,
+        "method_settings": method_settings,
+        "min_spread": preset.min_spread,
+        "delta_groups": list(preset.delta_groups),
+        "seed": seed,
+        "train_version": TRAIN_VERSION,
+    }
+
+
+def cell_key(model: dict[str, Any], settings: EvalSettings) -> dict[str, Any]:
+    """Everything that determines an evaluated cell: its models and how they were evaluated."""
+    return {"model": model, "settings": settings_key(settings), "eval_version": EVAL_VERSION}

@@ -1,0 +1,103 @@
+"""How trained policies are evaluated in simulation: one frozen settings object, from the command line
+(`chorus rollout`, `chorus experiment`, `chorus demo` hand it to tyro as it is) to every executor.
+
+Its defaults are the evaluation the reports measure, so that a user gets what the reports say:
+deterministic sampling (``noise_scale`` 0: each observation's deterministic chunk) and the gripper dead
+band (``gripper_open_below`` 0.5), chosen on the evidence in docs/experiments.md ("The canonical
+evaluation") before the protocol's cells ran; standard sampling and no band are ablations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from chorus.errors import ChorusError
+from chorus.policy import DEFAULT_NOISE_SCALE, check_noise_scale
+
+#: Gripper commands below this fraction of the gripper's range go out fully open (ChunkExecutor's
+#: ``open_below``): a policy's "open" is rarely exactly open, and a robot reading its own part-closed
+#: gripper back took that for a grasp under way (docs/experiments.md).
+DEFAULT_GRIPPER_BAND = 0.5
+EVAL_SEED = 1000  # clean evaluation scenes: seeds 1000.. (demonstrations use 0..)
+DISTRACTOR_SEED = 2000  # scenes with distractors: seeds 2000..
+
+
+@dataclass(frozen=True)
+class LatencyModel:
+    """Per-query latency in simulated time: the server's modelled inference time plus each robot's
+    network round trip, with optional uniform jitter (seeded per episode)."""
+
+    inference_ms: float = 50.0
+    network_ms: dict[str, float] = field(default_factory=dict)  # robot -> extra round trip, ms
+    jitter_ms: float = 0.0  # uniform +- on every query
+
+    def sample(self, robot: str, rng: np.random.Generator) -> float:
+        j = rng.uniform(-self.jitter_ms, self.jitter_ms) if self.jitter_ms > 0 else 0.0
+        return max(0.0, self.inference_ms + self.network_ms.get(robot, 0.0) + j)
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """Episodes and scenes, latency, chunk execution, sampling: everything an evaluation depends on
+    besides the policy and the task. Scenes are paired: episode i of every method is the same scene."""
+
+    episodes: int = 30  # per evaluation (a cell of the experiments)
+    seed: int = EVAL_SEED  # first clean scene; clean scenes are seed, seed + 1, ...
+    #: of the episodes, this share has distractors (evaluation clutter absent from the demonstrations,
+    #: the paper's third), at scenes distractor_seed, distractor_seed + 1, ...
+    distractor_share: float = 1 / 3
+    distractor_seed: int = DISTRACTOR_SEED
+    latency: LatencyModel = field(default_factory=LatencyModel)
+    realtime: bool = False  # against the wall clock (latencies are then the real ones)
+    execution_s: float | None = None  # seconds of each chunk executed; default: the task's (paper App. B)
+    blend_s: float = 0.0  # cross-fade each new chunk into the old one's plan over this many seconds
+    gripper_open_below: float = DEFAULT_GRIPPER_BAND  # the gripper dead band (0: off)
+    noise_scale: float = DEFAULT_NOISE_SCALE  # the sampler's starting noise (1: π0.5's sampling; 0: deterministic)
+    perturb: str | None = None  # the task's teammate perturbation (handover: left, right, both)
+    scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (the perturbation protocol)
+
+    def __post_init__(self) -> None:
+        check_eval_settings(self)
+
+    @property
+    def distractor_episodes(self) -> int:
+        return round(self.episodes * self.distractor_share)
+
+    def scenes(self) -> list[tuple[int, bool]]:
+        """(seed, with distractors) of every episode, clean scenes first."""
+        n_dis = self.distractor_episodes
+        clean = [(self.seed + i, False) for i in range(self.episodes - n_dis)]
+        return clean + [(self.distractor_seed + i, True) for i in range(n_dis)]
+
+
+def check_eval_settings(s: EvalSettings) -> None:
+    """One-line errors for settings that cannot be run."""
+    if s.episodes < 1:
+        raise ChorusError(f"--episodes must be at least 1, got {s.episodes}")
+    if not 0.0 <= s.distractor_share <= 1.0:
+        raise ChorusError(f"--distractor-share is a fraction in [0, 1], got {s.distractor_share}")
+    if not 0.0 <= s.gripper_open_below < 1.0:
+        raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {s.gripper_open_below}")
+    if s.blend_s < 0:
+        raise ChorusError(f"--blend-s must be >= 0 seconds, got {s.blend_s}")
+    if s.execution_s is not None and not s.execution_s > 0:
+        raise ChorusError(f"--execution-s must be > 0 seconds, got {s.execution_s}")
+    lat = s.latency
+    if not (lat.inference_ms >= 0 and lat.jitter_ms >= 0 and all(v >= 0 for v in lat.network_ms.values())):
+        raise ChorusError("latencies must be >= 0 ms")
+    if not all(math.isfinite(v) for v in (lat.inference_ms, lat.jitter_ms, *lat.network_ms.values())):
+        raise ChorusError("latencies must be finite")
+    check_noise_scale(s.noise_scale)
+
+
+def settings_key(s: EvalSettings) -> dict:
+    """The settings as plain JSON values (what a cached evaluation is keyed by)."""
+    import dataclasses
+
+    d = dataclasses.asdict(s)
+    d["scripted"] = list(s.scripted)
+    d["latency"]["network_ms"] = dict(sorted(s.latency.network_ms.items()))
+    return d
