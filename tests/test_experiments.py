@@ -64,6 +64,13 @@ def test_goals_on_constructed_outcomes() -> None:
     assert ahead.met and ahead.measured == pytest.approx(0.6) and "McNemar p" in ahead.detail
     assert not Ahead("diffusion", "chorus", ("t",), 0.0).evaluate(out, label).met
     assert Ahead("chorus", "chorus", ("t",), 0.0, significant=False).evaluate(out, label).met  # ties pass "≥"
+    zeros = _outcomes({("t", "a", "standard"): [0.0] * 10, ("t", "b", "standard"): [0.0] * 10})
+    assert not Ahead("a", "b", ("t",), 0.0, significant=False).evaluate(zeros, label).met  # 0 vs 0 is no evidence
+    # variants that share scene seeds are paired within each variant, not merged
+    two = _outcomes({("t", "a", "left"): [1.0] * 10, ("t", "a", "right"): [0.0] * 10,
+                     ("t", "b", "left"): [0.0] * 10, ("t", "b", "right"): [0.0] * 10})  # fmt: skip
+    both = Ahead("a", "b", ("t",), 0.0, ("left", "right"), significant=False).evaluate(two, label)
+    assert both.measured == pytest.approx(0.5) and "paired over 20 rollouts" in both.detail
     missing = AtLeast("chorus", "other", 0.7).evaluate(out, label)
     assert missing.met is None and missing.to_json()["met"] is None  # not evaluated is not "failed"
 

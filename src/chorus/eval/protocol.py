@@ -132,8 +132,9 @@ class AtLeast:
 
 @dataclass(frozen=True)
 class Ahead:
-    """Method ``a``'s success rate minus ``b``'s, paired over (seed, scene) and averaged over ``tasks``,
-    is at least ``margin``; with ``significant``, McNemar's p < 0.05 on the paired outcomes too."""
+    """Method ``a``'s success rate minus ``b``'s, paired over (variant, seed, scene) and averaged over
+    ``tasks``, is at least ``margin``, and ``a`` succeeded at least once; with ``significant``, McNemar's
+    p < 0.05 on the paired outcomes too."""
 
     a: str
     b: str
@@ -148,8 +149,9 @@ class Ahead:
 
         diffs, xa, xb, b_only, c_only = [], [], [], 0, 0
         for task in self.tasks:
-            pa = {(o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.a, v)}
-            pb = {(o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.b, v)}
+            # paired over (variant, training seed, scene): variants may share scene seeds
+            pa = {(v, o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.a, v)}
+            pb = {(v, o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.b, v)}
             common = sorted(set(pa) & set(pb))
             if not common:
                 continue
@@ -172,7 +174,8 @@ class Ahead:
         mean = sum(diffs) / len(diffs)
         _, lo, hi = paired_bootstrap(xa, xb)
         p = mcnemar_p(b_only, c_only)
-        met = mean >= self.margin and (not self.significant or p < 0.05)
+        # a tie at zero successes is no evidence that a is at least as good: it must succeed somewhere
+        met = mean >= self.margin and sum(xa) > 0 and (not self.significant or p < 0.05)
         return GoalResult(text, mean, lo, hi, met, f"paired over {len(xa)} rollouts, McNemar p = {p:.3g}")
 
 

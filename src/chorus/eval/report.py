@@ -195,7 +195,7 @@ def _perturbation_table(exp: Experiment, res: Results) -> list[str]:
 
 
 def _differences(exp: Experiment, res: Results) -> list[str]:
-    """Every method against CHORUS on each task: paired over (seed, scene)."""
+    """Every method against CHORUS on each task: paired over (variant, seed, scene)."""
     lines = [
         "Paired differences in success (CHORUS minus the method, same seeds and scenes):",
         "",
@@ -207,8 +207,8 @@ def _differences(exp: Experiment, res: Results) -> list[str]:
         for m in exp.methods:
             if m == "chorus" or not exp.runs(task, m):
                 continue
-            pa = {(o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, "chorus", v.name)}
-            pb = {(o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, m, v.name)}
+            pa = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, "chorus", v.name)}
+            pb = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, m, v.name)}
             common = sorted(set(pa) & set(pb))
             if not common:
                 continue
