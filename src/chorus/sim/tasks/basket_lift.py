@@ -19,7 +19,7 @@ from chorus.sim.world import RobotPlacement, SimWorld
 
 BASKET_HALF = (0.12, 0.09, 0.045)  # bottom half extents x, y; wall half height
 #: Handle bar centre beyond the wall and half length, m: room for a gripper opened wide around the bar
-#: (it grips like a laundry basket's handle; revision 3, see _BasketScript).
+#: (it grips like a laundry basket's handle; see _BasketScript).
 HANDLE_OUT = 0.085
 HANDLE_HALF_LENGTH = 0.08
 HANDLE_Z = 0.08  # handle bar centre above the basket bottom, m
@@ -33,10 +33,9 @@ class BasketLift(Task):
     task_text = "lift the basket together and place it on the mat"
     horizon_s = 22.0
     #: The whole 50-action chunk at 10 Hz (the paper's App. B executes 30): here a chunk planned mid-descent
-    #: closes early, and revision 4 scores ~0.8 executing 5 s against ~0.6 at 3 s (docs/demo.md).
+    #: closes early (docs/demo.md).
     execution_s = 5.0
-    #: 2: rough first reach, then align above the handle; 3: wider handles, gripper wide open; 4: the hand
-    #: rests at the bottom before closing
+    #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
     revision = 4
 
     def robots(self) -> list[RobotPlacement]:

@@ -19,11 +19,11 @@ from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
-#: Where the YAM presents the book's top edge: 14 cm toward the Kinova from where the book stands (revision 3;
-#: at 8 cm it was about where a policy's reach ended, and the policy went there first).
+#: Where the YAM presents the book's top edge: 14 cm toward the Kinova from where the book stands (at 8 cm it
+#: was about where a policy's reach ended, and the policy went there first).
 HANDOVER_POINT = np.array([0.0, 0.03, TABLE_Z + 0.25])
 PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left" = its own left, -x)
-#: Revision 9: unperturbed, the YAM presents the book up to this far sideways of HANDOVER_POINT (uniform per
+#: Unperturbed, the YAM presents the book up to this far sideways of HANDOVER_POINT (uniform per
 #: episode). At one fixed point the Kinova's demonstrations always went to the same place, so no policy
 #: could learn to follow the book, and Q2's shifted book was never recovered (0/20, either method).
 PRESENT_SPREAD = 0.12
@@ -43,17 +43,9 @@ class Handover(Task):
     #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
-    #: 2: the YAM reaches roughly, aligns above the book and rests before closing; 3: it descends slowly and
-    #: presents the book farther from its reach (see _YamScript); 4: demonstrations end a second after success;
-    #: 5: the YAM's head camera sits beside its arm (on the mast behind the shoulder, the arm hid the book);
-    #: 6: the book stands within ±3 cm of the middle; 7: the Kinova's grasp as basket_lift's (a rough reach
-    #: then align, the gripper wide open, a rest before closing; see _KinovaScript); 8: the Kinova starts
-    #: 73 ± 1 cm from the table (before: 68 or 78) and within ±1.5 cm sideways (before: ±5), see
-    #: configure_episode; 9: the YAM presents the book up to 12 cm sideways of the handover point (PRESENT_SPREAD;
-    #: at the point itself under perturbation).
+    #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
     revision = 9
-    #: Before revision 4 the YAM stood still holding for 70-75 % of each 24 s recording.
-    record_tail_s = 1.0
+    record_tail_s = 1.0  # recordings end a second after success (the YAM would stand holding for most of them)
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -65,9 +57,8 @@ class Handover(Task):
         return {"yam": "you give the book", "kinova": "you take the book"}
 
     def scene(self, rng: np.random.Generator) -> str:
-        # The book stands within ±3 cm of the desk's middle (revision 6; before, at one of three places 10 cm
-        # apart, which the tiny CPU policy could not tell apart: docs/experiments.md); the Kinova drives its
-        # base up to the table from where configure_episode put it.
+        # The book stands within ±3 cm of the desk's middle; the Kinova drives its base up to the table from
+        # where configure_episode put it.
         self.book_start = (float(rng.uniform(-0.03, 0.03)), -0.11)
         hx, hy, hz = BOOK_HALF
         extra = ""
@@ -93,11 +84,7 @@ class Handover(Task):
         return getattr(self, "_kinova_start", (0.0, 0.72))
 
     def configure_episode(self, rng: np.random.Generator) -> None:
-        # Revision 8: one start distance (±1 cm) and ±1.5 cm sideways. With two distances 10 cm apart and
-        # ±5 cm sideways, how far to drive and where the book is relative to the base could only be read
-        # from the cameras, which the tiny policy does not localise from (docs/experiments.md): its drive
-        # ended between the two (its base odometry target wandering 2-7 cm per episode) and its reach
-        # fell 5-9 cm short of the book.
+        # One start distance (±1 cm) and ±1.5 cm sideways (docs/sim.md, revision 8).
         self._kinova_start = (float(rng.uniform(-0.015, 0.015)), float(rng.uniform(0.72, 0.74)))
         spread = 0.0 if self.config.perturb else PRESENT_SPREAD
         self._present_dx = float(rng.uniform(-spread, spread))
@@ -168,10 +155,9 @@ class _YamScript(GraspScript):
     """approach roughly above the book -> align -> descend -> settle -> close -> lift -> present at the
     handover point -> wait for the Kinova's grasp -> open -> retreat.
 
-    Revision 2: the rough reach, alignment and rest of basket_lift's demonstrator, which a policy's own 1-3 cm
-    reach needs to have seen corrected. Revision 3: a slow descent (a 1.7 s chunk planned above the book ends
-    near the bottom, so the close is planned from there) and a handover point away from the reach (as
-    tape_measure's revision 3)."""
+    The rough reach, alignment and rest of basket_lift's demonstrator (a policy's own 1-3 cm reach needs to
+    have seen corrected), a slow descent (a 1.7 s chunk planned above the book ends near the bottom, so the
+    close is planned from there) and a handover point away from the reach."""
 
     OPEN_TO = 0.0  # wide open: the book is 3.4 cm thick, the YAM opens to 7 cm
     REACH_ERROR = 0.03
@@ -230,11 +216,9 @@ class _KinovaScript:
     """drive up to the table -> wait until the YAM presents the book -> approach roughly above the book's free
     side -> align -> descend -> settle -> close -> hold; once the YAM let go, take the book back toward itself.
 
-    Revision 7: basket_lift's grasp recipe, which its Kinova policy learned (grasped 10/10 there) — a first
-    reach off by up to 3 cm and the alignment that corrects it, the gripper wide open (9 cm for a 3.4 cm
-    book; at 0.3 closed, 6.3 cm, a policy's 1-3 cm reach error put a finger on the book's edge) and a rest
-    at the bottom before closing. Before, the Kinova policy reached the book in 7 of 20 perturbed trials
-    and held it in none (docs/experiments.md)."""
+    basket_lift's grasp recipe: a first reach off by up to 3 cm and the alignment that corrects it, the
+    gripper wide open (9 cm for a 3.4 cm book; at 6.3 cm a policy's 1-3 cm reach error put a finger on the
+    book's edge) and a rest at the bottom before closing."""
 
     REACH_ERROR = 0.03
     OPEN_TO = 0.0

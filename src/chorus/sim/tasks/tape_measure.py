@@ -21,11 +21,10 @@ from chorus.sim.world import RobotPlacement, SimWorld
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
 TAB_HALF = (0.018, 0.008, 0.012)
 PULL_SUCCESS = 0.10  # m of blade out of the case
-HOLD_UP = 0.25  # the YAM lifts the case this far straight up and holds it there, m (revision 5; it was 0.16)
+HOLD_UP = 0.25  # the YAM lifts the case this far straight up and holds it there, m
 REACH_TOL = 0.08
-#: Where the case lies (x, y ranges on the desk), revision 7: within what the YAM's grasp tolerates, as
-#: basket_lift's basket (±3 cm). The tiny CPU policy does not localise an object from its 64 px views
-#: (docs/experiments.md, the YAM tasks); with the case anywhere in ±12 cm (revisions 1-6) its reach was chance.
+#: Where the case lies (x, y ranges on the desk): within what the YAM's grasp tolerates, as basket_lift's
+#: basket (±3 cm).
 START_X = (-0.03, 0.03)
 START_Y = (-0.12, -0.10)
 #: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
@@ -40,17 +39,10 @@ class TapeMeasure(Task):
     #: The whole 50-action chunk at the YAM's 30 Hz (half of it at the Kinova's 15 Hz): on basket_lift,
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
-    #: 2: the YAM reaches roughly, aligns above the case and rests before closing; 3: it descends slowly and
-    #: holds the case straight above where it lay (see _YamScript); 4: demonstrations end a second after success;
-    #: 5: the case is held higher, well clear of the approach heights; 6: the YAM's head camera sits beside its
-    #: arm (on the mast behind the shoulder, the arm at rest hid the case); 7: the case lies within ±3 cm
-    #: (START_X, START_Y; it was ±12 cm). Tried and undone: half the descents hesitating part way
-    #: (``GraspScript.HESITATE = 0.5``, measured as "revision 8" in docs/experiments.md; the policy then
-    #: closed at the approach height instead). With ``HESITATE = 0`` nothing extra is drawn: revision 7's data.
-    #: The next change is revision 9: results cached under ``-rev8`` are that trial's.
+    #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator
+    #: revisions". Its next is 9 (8 was tried and undone).
     revision = 7
-    #: Before revision 4 the YAM stood still holding for 70-75 % of each 20 s recording.
-    record_tail_s = 1.0
+    record_tail_s = 1.0  # recordings end a second after success (the YAM would stand holding for most of them)
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -147,20 +139,16 @@ class _YamScript(GraspScript):
     """approach roughly above the case -> align -> descend slowly -> settle -> close -> lift straight up -> hold
     until the Kinova is done pulling.
 
-    Revision 2: the rough reach, alignment and rest of basket_lift's demonstrator, which a policy's own 1-3 cm
-    reach needs to have seen corrected. Revision 3: a policy closed 14-18 cm above the case and went for the
-    fixed hold point (then 22 cm over the table centre, just above where the reach ends): the case is now
-    held straight above where it lay, and the descent is slow enough that a 50-action chunk (1.7 s at 30 Hz)
-    planned above the case ends near the bottom, so the close is planned from there. Revision 5: the policy
-    read the phase from the hand's height: on the demonstrations' states it descended, but from 2 cm higher
-    (still within the approach heights, 2 cm under the hold) it closed and held. The hold is now 25 cm up,
-    at least 11 cm over any approach."""
+    The rough reach, alignment and rest of basket_lift's demonstrator; the case is held straight above where
+    it lay, and the descent is slow enough that a 50-action chunk (1.7 s at 30 Hz) planned above the case
+    ends near the bottom, so the close is planned from there; the hold is 25 cm up, at least 11 cm over any
+    approach (a policy reads the phase from the hand's height)."""
 
     OPEN_TO = 0.0
     REACH_ERROR = 0.03
     DWELL = 0.6
     DESCEND_SPEED = 0.08
-    #: Above the grasp before the descent, m: at least 11 cm under the hold height (revision 5).
+    #: Above the grasp before the descent, m: at least 11 cm under the hold height.
     APPROACH_Z = (0.08, 0.12)
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:

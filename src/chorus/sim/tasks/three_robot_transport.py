@@ -45,7 +45,7 @@ KINOVA_CLEAR_X = 0.55  # the doorway is clear once the Kinova's base is past thi
 BASKET_HALF = (0.14, 0.10, 0.07)  # bottom half extents x, y; wall half height
 BASKET_HANDLE_OUT = 0.06
 BASKET_HANDLE_Z = 0.12
-BASKET_Y = -0.40  # basket centre at start (varies by ±2 cm); -0.25 before revision 3
+BASKET_Y = -0.40  # basket centre at start (varies by ±2 cm)
 YAM_GAP = 0.42  # each YAM's base centre from the basket centre, along y
 LIFT = 0.22  # m the YAMs raise the basket
 CARRY = 1.90  # m the team drives through the doorway
@@ -72,11 +72,7 @@ class ThreeRobotTransport(Task):
     name = "three_robot_transport"
     task_text = "open the door and carry the basket into the other room"
     horizon_s = 36.0
-    #: 2: the YAMs' head cameras sit beside their arms (on the mast behind the shoulder, the arm hid the basket).
-    #: 3: the team starts 15 cm further back (YAM-1's chassis was 9 cm from the Kinova's, and every policy
-    #: rollout collided there in the first 4 s), the carry is 10 cm longer to end where it did, and all three
-    #: grasps use basket_lift's recipe (a rough first reach, align, gripper wide open, a 0.6 s rest before
-    #: closing): with exact reaches and a half-open gripper the policies closed 5-14 cm above the handles.
+    #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
     revision = 3
     overview = ((-2.3, 0.55, 2.3), (0.0, 0.65, 0.25))  # from the side: the wall edge-on, both rooms in view
 
@@ -289,7 +285,7 @@ class _CarryScript(GraspScript):
     carry a basket between them (each feels the other through it)."""
 
     ORDER = CARRY_PHASES
-    REACH_ERROR = 0.03  # basket_lift's grasp (revision 3)
+    REACH_ERROR = 0.03  # basket_lift's grasp
     OPEN_TO = 0.0
     DWELL = 0.6
 
