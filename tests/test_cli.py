@@ -36,6 +36,35 @@ def test_help_lists_every_group(capsys):
         assert word in out
 
 
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["data", "info"], ["data", "validate"], ["data", "team-create"], ["embodiments", "show"],
+        ["model", "memory"], ["model", "inspect"], ["sim", "collect"], ["sim", "perturb"], ["serve"],
+        ["rollout"], ["experiment"], ["eval", "grasps"], ["eval", "probe"], ["demo"],
+    ],
+)  # fmt: skip
+def test_every_command_parses_its_flags(command, capsys):
+    """Each command's flags build (tyro refuses clashing names only when a command is parsed)."""
+    with pytest.raises(SystemExit) as e:
+        main([*command, "--help"])
+    assert e.value.code == 0, capsys.readouterr().err
+    assert "usage: chorus " + " ".join(command) in capsys.readouterr().out
+
+
+def test_demo_and_experiment_take_the_evaluation_under_eval(capsys):
+    """`chorus demo --episodes` is its demonstrations, `--eval.episodes` the rollouts: no clash."""
+    import tyro
+
+    from chorus.commands.demo import Demo
+    from chorus.commands.experiment import ExperimentCommand
+
+    d = tyro.cli(Demo, args=["--episodes", "7", "--eval.episodes", "3", "--eval.noise-scale", "1"])
+    assert (d.settings.episodes, d.settings.eval.episodes, d.settings.eval.noise_scale) == (7, 3, 1.0)
+    x = tyro.cli(ExperimentCommand, args=["q1", "--steps", "5", "--eval.episodes", "4", "--tasks", "handover"])
+    assert (x.harness.budget.steps, x.eval.episodes, x.harness.tasks) == (5, 4, ("handover",))
+
+
 def test_console_script_is_installed():
     exe = Path(sys.executable).parent / "chorus"
     r = subprocess.run([str(exe), "embodiments", "list"], capture_output=True, text=True, check=False)

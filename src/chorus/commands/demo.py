@@ -15,7 +15,7 @@ class Demo:
     """The main job: scripted basket_lift demonstrations -> LoRA finetune of the pretrained tiny base ->
     policy server -> decentralized rollouts through the client package -> results table, video, report."""
 
-    settings: Annotated[DemoSettings, tyro.conf.OmitArgPrefixes]
+    settings: Annotated[DemoSettings, tyro.conf.arg(name="")]  # --episodes ...; --eval.episodes ... for the evaluation
 
     def run(self) -> None:
         from chorus.demo import run_demo
