@@ -171,7 +171,8 @@ def test_executor_gripper_dead_band_opens_small_commands_only() -> None:
                            initial=np.zeros(2), **kw)  # fmt: skip
         return np.stack([ex.tick({}) for _ in range(7)])[1:]  # ticks 1..6 run the chunk asked at tick 0
 
-    np.testing.assert_allclose(run(), plan[1:7])  # off by default: the plan as it is
+    np.testing.assert_allclose(run(), plan[1:7])  # no gripper dims named: the plan as it is
+    np.testing.assert_allclose(run(grippers=[1], open_below=0.0), plan[1:7])  # the band turned off
     cut = run(grippers=[1], open_below=0.5)  # below half the range (1.0) -> fully open (low = 0)
     np.testing.assert_allclose(cut[:, 1], [0.0, 1.5, 0.0, 0.0, 1.5, 0.0])
     np.testing.assert_allclose(cut[:, 0], 0.1)  # other dims untouched, however small

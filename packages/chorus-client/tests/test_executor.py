@@ -93,6 +93,17 @@ def test_commands_are_clipped_and_the_gripper_dead_band_opens_small_closes() -> 
         ChunkExecutor(Delayed(0, ramp), hz=10, execute=5, low=[0], high=[1], grippers=[3])
 
 
+def test_the_dead_band_is_on_by_default_for_named_grippers_only() -> None:
+    from chorus_client.executor import DEFAULT_OPEN_BELOW
+
+    chunk = np.full((20, 2), 0.3, np.float32)
+    banded = ChunkExecutor(Delayed(0, lambda q: chunk), hz=10, execute=20, low=[0, 0], high=[1, 1], grippers=[1])
+    free = ChunkExecutor(Delayed(0, lambda q: chunk), hz=10, execute=20, low=[0, 0], high=[1, 1])
+    banded.tick({}), free.tick({})
+    assert DEFAULT_OPEN_BELOW == 0.5
+    assert banded.tick({}).tolist() == pytest.approx([0.3, 0.0]) and free.tick({}).tolist() == pytest.approx([0.3, 0.3])
+
+
 def test_blend_cross_fades_from_the_old_plan_to_the_new() -> None:
     old = lambda q: np.zeros((30, 1), np.float32)  # noqa: E731
     req = Delayed(0, old)

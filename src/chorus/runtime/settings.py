@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from chorus_client.executor import DEFAULT_OPEN_BELOW
 
 from chorus.errors import ChorusError
 from chorus.policy import DEFAULT_NOISE_SCALE, check_noise_scale
@@ -20,7 +21,7 @@ from chorus.policy import DEFAULT_NOISE_SCALE, check_noise_scale
 #: Gripper commands below this fraction of the gripper's range go out fully open (ChunkExecutor's
 #: ``open_below``): a policy's "open" is rarely exactly open, and a robot reading its own part-closed
 #: gripper back took that for a grasp under way (docs/experiments.md).
-DEFAULT_GRIPPER_BAND = 0.5
+DEFAULT_GRIPPER_BAND = DEFAULT_OPEN_BELOW  # 0.5, the robot-side executor's default too
 EVAL_SEED = 1000  # clean evaluation scenes: seeds 1000.. (demonstrations use 0..)
 DISTRACTOR_SEED = 2000  # scenes with distractors: seeds 2000..
 

@@ -10,9 +10,12 @@ request (or the chunk ends), then holds its last command; a chunk with non-finit
 shape is refused. Every command is clipped to the embodiment's limits.
 
 ``open_below`` > 0 is a gripper dead band: a command on one of the ``grippers`` dims below that fraction of
-its [low, high] range is sent as ``low`` (fully open). A policy's open gripper is rarely exactly open; a few
-percent of closing moves the fingers, the robot's state reports it, and a policy that reads its own
-gripper state can take that for the start of a grasp and close early (docs/experiments.md, the YAM).
+its [low, high] range is sent as ``low`` (fully open). It is on (0.5, ``DEFAULT_OPEN_BELOW``) by default,
+as every CHORUS evaluation runs it; it acts only on the dims named in ``grippers`` (the server's metadata
+names them per robot: ``gripper_dims``), and ``open_below=0`` turns it off. A policy's open gripper is
+rarely exactly open; a few percent of closing moves the fingers, the robot's state reports it, and a
+policy that reads its own gripper state can take that for the start of a grasp and close early
+(docs/experiments_log.md, the YAM).
 
 ``blend`` > 0 cross-fades chunk boundaries (like ACT's temporal ensembling, over a fixed window): for the
 first ``blend`` ticks of a new chunk the command is ``w·new + (1 - w)·old`` with ``w`` rising linearly
@@ -31,6 +34,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+
+#: The gripper dead band CHORUS's evaluations run (``chorus.runtime.settings.DEFAULT_GRIPPER_BAND``).
+DEFAULT_OPEN_BELOW = 0.5
 
 
 def execution_chunk(hz: float, seconds: float = 4.0 / 3.0) -> int:
@@ -107,7 +113,7 @@ class ChunkExecutor:
         initial: np.ndarray | None = None,
         blend: int = 0,
         grippers: list[int] | tuple[int, ...] | np.ndarray = (),
-        open_below: float = 0.0,
+        open_below: float = DEFAULT_OPEN_BELOW,
     ) -> None:
         self.requester: Requester = requester if hasattr(requester, "poll") else ThreadRequester(requester)  # type: ignore[arg-type]
         self.hz, self.execute = float(hz), int(execute)
