@@ -240,12 +240,68 @@ class SimCollectPretrain:
         console.print("kept/tried scripted episodes; one LeRobot v3 dataset per embodiment")
 
 
+@dataclass(frozen=True)
+class SimCues:
+    """Cue audit: what each waiting robot's own cameras show of the event it waits for, at the policy's
+    image and patch size (`chorus.sim.cues`): pixels and patches of the cue's bodies that change over the
+    last second before the event, the robot's own motion excluded. Writes a picture per cue."""
+
+    task: tyro.conf.Positional[str]
+    episodes: int = 3  # scripted episodes from --seed
+    seed: int = 0
+    config: str = "pi05_tiny"  # the model whose image size and patch size the views are cut to
+    lead_s: float = 1.0  # compare with the cue's bodies this long before the event
+    out: Path = Path("outputs/cues")  # pictures (<task>_<robot>_<event>.png) and cues.json
+
+    def run(self) -> None:
+        import json
+
+        from chorus.models.config import get_model_config
+        from chorus.sim.cues import MIN_PATCHES, audit, picture, summarize
+        from chorus.sim.tasks import get_task
+
+        get_task(self.task)
+        if self.episodes < 1 or not self.lead_s > 0:
+            raise ChorusError("--episodes must be at least 1 and --lead-s > 0")
+        v = get_model_config(self.config).vision
+        with progress() as bar:
+            job = bar.add_task(f"cues of {self.task}", total=None)
+            results = audit(self.task, episodes=self.episodes, seed=self.seed, image_size=v.image_size,
+                            patch=v.patch_size, lead_s=self.lead_s)  # fmt: skip
+            bar.update(job, total=1, completed=1)
+        rows = summarize(results)
+        t = table(
+            f"{self.task}: cues at {v.image_size} px, {v.patch_size} px patches (pass: >= {MIN_PATCHES} patches)",
+            "cue", "camera", "changed px (median, min-max)", "changed patches", "passed",
+        )  # fmt: skip
+        for row in rows:
+            first = True
+            for cam, d in row["cameras"].items() or {"-": None}.items():
+                px = "-" if d is None else f"{d['pixels']['median']:.0f} ({d['pixels']['min']}-{d['pixels']['max']})"
+                pa = "-" if d is None else f"{d['patches']['median']:.0f} ({d['patches']['min']}-{d['patches']['max']})"
+                passed = f"{row['passed']}/{row['episodes']}" if first else ""
+                t.add_row(row["cue"] if first else "", cam, px, pa, passed)
+                first = False
+        console.print(t)
+        self.out.mkdir(parents=True, exist_ok=True)
+        for r in results:
+            if r.seed == self.seed and r.t is not None:
+                picture(r, self.out / f"{self.task}_{r.cue.robot}_{r.cue.event}.png")
+        never = [row["cue"] for row in rows if row["happened"] < row["episodes"]]
+        if never:
+            console.print(f"note: in some episodes the event never happened: {', '.join(never)}")
+        path = self.out / f"{self.task}_cues.json"
+        path.write_text(json.dumps({"task": self.task, "config": self.config, "cues": rows}, indent=2) + "\n")
+        console.print(f"wrote {path} and a picture per cue in {self.out}")
+
+
 SimCommand = (
     Annotated[SimTasks, tyro.conf.subcommand("tasks")]
     | Annotated[SimCollect, tyro.conf.subcommand("collect")]
     | Annotated[SimPlay, tyro.conf.subcommand("play")]
     | Annotated[SimPerturb, tyro.conf.subcommand("perturb")]
     | Annotated[SimCollectPretrain, tyro.conf.subcommand("collect-pretrain")]
+    | Annotated[SimCues, tyro.conf.subcommand("cues")]
 )
 
 

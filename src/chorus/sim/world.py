@@ -202,20 +202,26 @@ class SimWorld:
             self._renderers[key] = mujoco.Renderer(self.model, h, w)
         return self._renderers[key]
 
-    def _render_on_gl_thread(self, camera: str, h: int, w: int, segmentation: bool) -> np.ndarray:
+    def _render_on_gl_thread(
+        self, camera: str, h: int, w: int, segmentation: bool, data: mujoco.MjData | None = None
+    ) -> np.ndarray:
         r = self.renderer(h, w)
         if segmentation:
             r.enable_segmentation_rendering()
         try:
-            r.update_scene(self.data, camera=camera)
+            r.update_scene(self.data if data is None else data, camera=camera)
             return r.render().copy()
         finally:
             if segmentation:
                 r.disable_segmentation_rendering()
 
-    def render(self, camera: str, h: int, w: int, *, segmentation: bool = False) -> np.ndarray:
+    def render(
+        self, camera: str, h: int, w: int, *, segmentation: bool = False, data: mujoco.MjData | None = None
+    ) -> np.ndarray:
+        """One camera's view (``segmentation``: (H, W, 2) object ids and types). ``data``: render another
+        state of this model (a copy with some bodies moved) instead of the live one."""
         with self.lock:
-            return self._gl.submit(self._render_on_gl_thread, camera, h, w, segmentation).result()
+            return self._gl.submit(self._render_on_gl_thread, camera, h, w, segmentation, data).result()
 
     def close(self) -> None:
         def free() -> None:

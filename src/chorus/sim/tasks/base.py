@@ -12,6 +12,7 @@ import numpy as np
 
 from chorus.embodiments import Camera, EmbodimentSpec, get_embodiment
 from chorus.errors import ChorusError, did_you_mean
+from chorus.sim.cues import Cue
 from chorus.sim.world import OVERVIEW_POS, OVERVIEW_TARGET, RobotPlacement, SimWorld
 
 TABLE_Z = 0.45  # table top height, m
@@ -147,6 +148,13 @@ class Task(ABC):
     def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
         """Where ``robot``'s hand should be when it grasps (world frame, m): its handle, its grasp point."""
         raise ChorusError(f"task '{self.name}' declares no grasp target for '{robot}'")
+
+    #: What each waiting robot waits for and what shows it (`chorus sim cues` audits them).
+    cues: ClassVar[tuple[Cue, ...]] = ()
+
+    def cue_event(self, world: SimWorld, event: str) -> bool:
+        """Whether a cue's event holds now (a predicate on the world, never on a script's phase)."""
+        raise ChorusError(f"task '{self.name}' has no cue event '{event}'")
 
     def workspace_geoms(self, world: SimWorld) -> set[int]:
         """Geoms of the task objects a robot's views must keep in sight."""

@@ -13,6 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from chorus.sim.cues import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
 from chorus.sim.teleop import CARRY_PHASES, GraspScript, Operator, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
@@ -80,6 +81,17 @@ class BasketLift(Task):
 
     def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
         return self.handle_pos(world, robot)
+
+    cues: ClassVar[tuple[Cue, ...]] = (
+        Cue("arx", "kinova_holds", ("kinova", "basket"), "the Kinova has hold of its handle: lift together"),
+        Cue("kinova", "arx_holds", ("arx", "basket"), "the ARX has hold of its handle: lift together"),
+    )
+
+    def cue_event(self, world: SimWorld, event: str) -> bool:
+        if event in ("kinova_holds", "arx_holds"):
+            r = event.removesuffix("_holds")
+            return world.grasping(r, {self.handle_geom(world, r)})
+        return super().cue_event(world, event)
 
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
         return world.data.geom_xpos[self.handle_geom(world, robot)].copy()

@@ -14,6 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from chorus.sim.cues import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
 from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
@@ -107,6 +108,21 @@ class Handover(Task):
 
     def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
         return self.grasp_point(world, robot)
+
+    cues: ClassVar[tuple[Cue, ...]] = (
+        Cue("kinova", "book_presented", ("yam", "book"), "the YAM holds the book out at the handover point"),
+        Cue("yam", "kinova_holds", ("kinova", "book"), "the Kinova has hold of the book: let go"),
+    )
+
+    def cue_event(self, world: SimWorld, event: str) -> bool:
+        book = {world.geom_id("book")}
+        if event == "book_presented":
+            ee, _ = world.controllers["yam"].ee_world(world.data)
+            goal = HANDOVER_POINT + np.array([self.present_dx - GRASP_DX, 0.0, 0.0])
+            return world.grasping("yam", book) and float(np.linalg.norm(ee - goal)) < 0.02
+        if event == "kinova_holds":
+            return world.grasping("kinova", book)
+        return super().cue_event(world, event)
 
     def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
         """On the book's top edge, beside the teammate's hand."""

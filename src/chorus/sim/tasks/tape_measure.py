@@ -14,6 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from chorus.sim.cues import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
 from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
@@ -97,6 +98,16 @@ class TapeMeasure(Task):
 
     def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
         return self.grasp_point(world, robot)
+
+    cues: ClassVar[tuple[Cue, ...]] = (
+        Cue("kinova", "case_held_up", ("yam", "tape"), "the YAM holds the case up: take the tab and pull"),
+    )
+
+    def cue_event(self, world: SimWorld, event: str) -> bool:
+        if event == "case_held_up":
+            up = float(self.case_pos(world)[2]) - (TABLE_Z + CASE_HALF[2])
+            return world.grasping("yam", {world.geom_id("tape_case")}) and up > HOLD_UP - 0.02
+        return super().cue_event(world, event)
 
     def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
         """Where a robot's grasp goes: the YAM's 3 cm under the case's top, the Kinova's on the tab."""

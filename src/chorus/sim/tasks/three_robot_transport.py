@@ -22,6 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from chorus.sim.cues import Cue
 from chorus.sim.tasks.base import Task, basket_xml, register_task
 from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, GraspScript, Operator, grasp_from_above, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
@@ -160,6 +161,24 @@ class ThreeRobotTransport(Task):
 
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
         return world.data.geom_xpos[self.handle_geom(world, robot)].copy()
+
+    cues: ClassVar[tuple[Cue, ...]] = (
+        Cue("yam1", "yam2_holds", ("yam2", "basket"), "YAM-2 has hold of its handle: lift together"),
+        Cue("yam2", "yam1_holds", ("yam1", "basket"), "YAM-1 has hold of its handle: lift together"),
+        Cue("yam2", "doorway_clear", ("kinova", "door"), "the door is open and the Kinova stepped aside: carry"),
+        Cue("yam1", "carry_started", ("yam2", "basket"), "YAM-2 drives off with the basket: back through"),
+    )
+
+    def cue_event(self, world: SimWorld, event: str) -> bool:
+        if event in ("yam1_holds", "yam2_holds"):
+            r = event.removesuffix("_holds")
+            return world.grasping(r, {self.handle_geom(world, r)})
+        if event == "doorway_clear":
+            aside = float(self.base_xy(world, "kinova")[0]) > KINOVA_ASIDE - 0.02
+            return self.door_angle(world) >= DOOR_OPENED and aside
+        if event == "carry_started":
+            return float(np.linalg.norm(world.controllers["yam2"].base_pose(world.data)[:2])) > 0.02
+        return super().cue_event(world, event)
 
     def door_handle_pos(self, world: SimWorld) -> np.ndarray:
         return world.data.geom_xpos[world.geom_id("door_handle")].copy()
