@@ -12,7 +12,7 @@ import numpy as np
 
 from chorus.embodiments import Camera, EmbodimentSpec, get_embodiment
 from chorus.errors import ChorusError, did_you_mean
-from chorus.sim.cues import Cue
+from chorus.sim.cue import Cue
 from chorus.sim.world import OVERVIEW_POS, OVERVIEW_TARGET, RobotPlacement, SimWorld
 
 TABLE_Z = 0.45  # table top height, m

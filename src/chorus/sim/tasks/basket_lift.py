@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from chorus.sim.cues import Cue
+from chorus.sim.cue import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, basket_xml, register_task, table_xml
 from chorus.sim.teleop import CARRY_PHASES, GraspScript, Operator, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld

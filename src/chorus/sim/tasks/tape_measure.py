@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from chorus.sim.cues import Cue
+from chorus.sim.cue import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
 from chorus.sim.teleop import GraspScript, Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld

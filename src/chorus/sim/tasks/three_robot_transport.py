@@ -22,7 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from chorus.sim.cues import Cue
+from chorus.sim.cue import Cue
 from chorus.sim.tasks.base import Task, basket_xml, register_task
 from chorus.sim.teleop import CARRY_PHASES, DOWN_Y, GraspScript, Operator, grasp_from_above, off, put_down, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
