@@ -10,7 +10,7 @@ import pytest
 
 from chorus.cli import main
 from chorus.errors import ChorusError
-from chorus.sim.cues import Cue, audit, summarize
+from chorus.sim.cues import MIN_PATCHES, Cue, audit, summarize
 from chorus.sim.tasks import get_task, list_tasks
 
 
@@ -45,14 +45,18 @@ def test_an_event_that_never_happens_fails_and_bad_declarations_are_errors() -> 
 
 
 @pytest.mark.parametrize("task", sorted(list_tasks()))
-def test_every_declared_cue_happens_in_a_scripted_episode(task: str) -> None:
-    """A cue whose event never holds while the demonstrator succeeds is a declaration bug."""
+def test_every_cue_happens_and_shows_in_the_waiting_robots_cameras(task: str) -> None:
+    """Each declared cue holds while the demonstrators succeed (else it is a declaration bug), and at the
+    policy's 64 px and 16 px patches it changes at least MIN_PATCHES patches of one of the waiting robot's
+    own cameras, its own motion excluded, in every one of three scripted scenes."""
     assert get_task(task).cues, f"{task} declares no cues"
-    results = audit(task, episodes=1, seed=0)
-    assert [r.cue for r in results] == list(get_task(task).cues)
+    results = audit(task, episodes=3, seed=0)
+    assert [r.cue for r in results[: len(get_task(task).cues)]] == list(get_task(task).cues)
     for r in results:
-        assert r.t is not None, f"{r.cue.label} never happened"
+        assert r.t is not None, f"{r.cue.label} never happened (seed {r.seed})"
         assert 0 < r.t < get_task(task).horizon_s
+        seen = {c.camera: c.patches for c in r.cameras}
+        assert r.passed, f"{r.cue.label} (seed {r.seed}): patches changed per camera {seen}, need {MIN_PATCHES}"
 
 
 def test_the_command_prints_the_table_and_writes_pictures_and_json(tmp_path, capsys) -> None:
@@ -60,7 +64,8 @@ def test_the_command_prints_the_table_and_writes_pictures_and_json(tmp_path, cap
     out = capsys.readouterr().out
     assert "arx waits for kinova_holds" in out and "16 px patches" in out
     data = json.loads((tmp_path / "basket_lift_cues.json").read_text())
-    assert [c["cue"] for c in data["cues"]] == ["arx waits for kinova_holds", "kinova waits for arx_holds"]
+    assert [c["cue"] for c in data["cues"]] == [c.label for c in get_task("basket_lift").cues]
+    assert data["cues"][0]["cue"] == "arx waits for kinova_holds" and all(c["passed"] == 1 for c in data["cues"])
     assert set(data["cues"][0]["cameras"]) == {"top", "wrist"}
     png = tmp_path / "basket_lift_arx_kinova_holds.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000

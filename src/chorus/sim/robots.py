@@ -46,10 +46,33 @@ class RobotGeometry:
 
 GEOMETRY: dict[str, RobotGeometry] = {
     "kinova": RobotGeometry(
-        0.62, 0.36, 0.34, 0.045, 40.0, 0.05, "0.25 0.25 0.3 1", "0.55 0.6 0.7 1", "0.9 0.5 0.1 1", 1.4, 0.95
+        0.62,
+        0.36,
+        0.34,
+        0.045,
+        40.0,
+        0.05,
+        "0.25 0.25 0.3 1",
+        "0.55 0.6 0.7 1",
+        "0.9 0.5 0.1 1",
+        1.4,
+        0.95,
+        # beside the arm, looking across the desk at the teammate's hands (`chorus sim cues`)
+        head_view=((0.0, 0.28, 1.2), (0.6, -0.05, 0.55), 55.0),
     ),
     "arx": RobotGeometry(
-        0.58, 0.32, 0.30, 0.040, 35.0, 0.045, "0.3 0.2 0.2 1", "0.75 0.3 0.3 1", "0.2 0.8 0.3 1", 1.35, 0.95
+        0.58,
+        0.32,
+        0.30,
+        0.040,
+        35.0,
+        0.045,
+        "0.3 0.2 0.2 1",
+        "0.75 0.3 0.3 1",
+        "0.2 0.8 0.3 1",
+        1.35,
+        0.95,
+        head_view=((0.0, 0.28, 1.25), (0.7, -0.05, 0.55), 50.0),  # likewise, a little higher
     ),
     "yam": RobotGeometry(
         0.62,
@@ -63,8 +86,8 @@ GEOMETRY: dict[str, RobotGeometry] = {
         "0.9 0.8 0.1 1",
         1.3,
         0.95,
-        # beside the arm, looking down at the desk in front of the base (the mast camera saw the arm's back)
-        head_view=((0.05, 0.25, 1.2), (0.38, 0.0, 0.45), 50.0),
+        # beside the arm, looking across the desk at the teammate (the mast camera saw the arm's back)
+        head_view=((0.05, 0.25, 1.2), (0.5, -0.03, 0.5), 55.0),
     ),
 }
 

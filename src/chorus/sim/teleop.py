@@ -1,8 +1,10 @@
 """Scripted teleoperators: the stand-in for the human operators who recorded the paper's demonstrations.
 
 An operator may read privileged simulator state (object poses, whether the teammate holds its end),
-but it reacts to the teammate the way a person does, and it varies like a person: its own speed, small
-jitter on targets, a start delay. It commands the same absolute targets a policy would: base pose,
+but it reacts to the teammate the way a person does: to what it can see or feel of the teammate and the
+shared object (a task's cue events, predicates on the world, never a teammate's internal phase), a
+reaction time after it happens (``Operator.reacts``). It varies like a person: its own speed, small
+jitter on targets, a start delay, a reaction time. It commands the same absolute targets a policy would: base pose,
 end-effector pose in the robot's mount frame, gripper.
 """
 
@@ -32,15 +34,28 @@ class Style:
     delay: float  # s before the first motion
     jitter: float  # m, noise on each waypoint
     pause: float  # s, extra dwell after a grasp
+    reaction: float = 0.0  # s from seeing an event it waits for to acting on it
+    felt: float = 0.0  # s from feeling one (a pull through a shared object) to acting on it
 
 
-def random_style(rng: np.random.Generator, *, extra_delay: float = 0.0) -> Style:
-    return Style(
+#: A person's reaction to a seen event, and to a felt one, s (drawn per episode and operator).
+REACTION_S = (0.3, 0.8)
+FELT_S = (0.1, 0.25)
+
+
+def random_style(rng: np.random.Generator, *, extra_delay: float = 0.0, reacts: bool = False) -> Style:
+    """``reacts``: also draw a reaction time (team tasks; the single-robot corpus has no one to react to,
+    and keeps its random stream)."""
+    style = Style(
         speed=float(rng.uniform(0.14, 0.24)),
         delay=float(rng.uniform(0.0, 0.8) + extra_delay),
         jitter=float(rng.uniform(0.0, 0.002)),
         pause=float(rng.uniform(0.2, 0.6)),
     )
+    if reacts:
+        style.reaction = float(rng.uniform(*REACTION_S))
+        style.felt = float(rng.uniform(*FELT_S))
+    return style
 
 
 @dataclass
@@ -64,6 +79,16 @@ class Operator:
     _via: np.ndarray | None = None
     _offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _last_t: float | None = None
+    _seen: dict[str, float] = field(default_factory=dict)
+
+    def reacts(self, event: str, happening: bool, t: float, *, felt: bool = False) -> bool:
+        """Whether the operator acts on ``event`` now: it was seen happening (``happening`` on this or an
+        earlier tick; once seen, it stays seen) at least the style's reaction time ago (``felt``: the
+        shorter reaction to something felt through a shared object)."""
+        if happening and event not in self._seen:
+            self._seen[event] = t
+        delay = self.style.felt if felt else self.style.reaction
+        return event in self._seen and t - self._seen[event] >= delay
 
     def set_phase(self, phase: str, t: float) -> None:
         self.phase, self.phase_since = phase, t

@@ -37,7 +37,7 @@ class BasketLift(Task):
     #: closes early (docs/demo.md).
     execution_s = 5.0
     #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
-    revision = 4
+    revision = 5
 
     def robots(self) -> list[RobotPlacement]:
         return [
@@ -49,8 +49,8 @@ class BasketLift(Task):
         return {"arx": "you hold the near handle", "kinova": "you hold the far handle"}
 
     def scene(self, rng: np.random.Generator) -> str:
-        bx = float(rng.uniform(-0.14, -0.08))
-        by = float(rng.uniform(-0.02, 0.02))
+        bx = float(rng.uniform(-0.17, -0.05))  # the basket anywhere in a 12 x 8 cm region
+        by = float(rng.uniform(-0.04, 0.04))
         self.start = (bx, by)
         self.mat = (bx + MAT_DX, 0.0)
         clutter = ""
@@ -85,12 +85,29 @@ class BasketLift(Task):
     cues: ClassVar[tuple[Cue, ...]] = (
         Cue("arx", "kinova_holds", ("kinova", "basket"), "the Kinova has hold of its handle: lift together"),
         Cue("kinova", "arx_holds", ("arx", "basket"), "the ARX has hold of its handle: lift together"),
+        # While both hold the basket, what the teammate's end does shows in its arm (the basket's own
+        # motion is partly the waiting robot's doing, so it is not counted)
+        Cue("arx", "basket_up", ("kinova",), "the basket is up at both ends: carry it over"),
+        Cue("kinova", "basket_up", ("arx",), "the basket is up at both ends: carry it over"),
+        Cue("arx", "basket_over_mat", ("kinova",), "the basket is over the mat: lower it"),
+        Cue("kinova", "basket_over_mat", ("arx",), "the basket is over the mat: lower it"),
+        Cue("arx", "basket_down", ("kinova",), "the basket rests on the mat: let go", after="basket_over_mat"),
+        Cue("kinova", "basket_down", ("arx",), "the basket rests on the mat: let go", after="basket_over_mat"),
     )
 
     def cue_event(self, world: SimWorld, event: str) -> bool:
         if event in ("kinova_holds", "arx_holds"):
             r = event.removesuffix("_holds")
             return world.grasping(r, {self.handle_geom(world, r)})
+        if event in ("basket_up", "basket_over_mat", "basket_down"):
+            pos, rot = self.basket(world)
+            height = float(pos[2]) - (TABLE_Z + 0.01)
+            if event == "basket_up":
+                return height > _BasketScript.LIFT - 0.02 and rot[2, 2] > 0.995
+            if event == "basket_over_mat":
+                over = float(np.hypot(pos[0] - self.mat[0], pos[1] - self.mat[1])) < 0.02
+                return over and height > 0.05
+            return height < 0.006 and rot[2, 2] > 0.995
         return super().cue_event(world, event)
 
     def handle_pos(self, world: SimWorld, robot: str) -> np.ndarray:
@@ -135,20 +152,18 @@ class BasketLift(Task):
     # ------------------------------------------------------------------------------------------- operators
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
         late = str(rng.choice(["arx", "kinova"]))  # who moves first varies
-        ops = {
-            r: Operator(world, r, random_style(rng, extra_delay=float(rng.uniform(0, 1.5)) if r == late else 0.0), rng)
-            for r in ("arx", "kinova")
-        }
+        delays = {r: float(rng.uniform(0, 1.5)) if r == late else 0.0 for r in ("arx", "kinova")}
+        ops = {r: Operator(world, r, random_style(rng, extra_delay=d, reacts=True), rng) for r, d in delays.items()}
         scripts = {r: _BasketScript(self, world, ops[r], mate) for r, mate in (("arx", "kinova"), ("kinova", "arx"))}
-        scripts["arx"].peer, scripts["kinova"].peer = scripts["kinova"], scripts["arx"]
         return scripts
 
 
 class _BasketScript(GraspScript):
     """approach roughly above the handle -> align -> descend -> close -> wait for the teammate's grasp -> lift
-    -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits for the
-    teammate at the end of every joint move and both move at one carrying speed, as two people carrying a
-    basket do."""
+    -> carry over the mat -> lower -> release -> retreat. While both hold the basket, each waits at the end
+    of every joint move until it sees the basket there (up at both ends, over the mat, resting on it), and
+    acts a reaction time after it does; both move at one carrying speed, as two people carrying a basket
+    do."""
 
     LIFT = 0.12
     #: A first reach off by up to 3 cm, then align above the handle, with the gripper wide open: with exact
@@ -165,33 +180,37 @@ class _BasketScript(GraspScript):
     def __init__(self, task: BasketLift, world: SimWorld, op: Operator, mate: str) -> None:
         self.task, self.world, self.mate = task, world, mate
         super().__init__(op)
-        self.peer: _BasketScript | None = None
 
     def mate_holds(self) -> bool:
         return self.world.grasping(self.mate, {self.task.handle_geom(self.world, self.mate)})
 
-    def mate_reached(self, phase: str) -> bool:
-        return self.peer is not None and self.ORDER.index(self.peer.op.phase) >= self.ORDER.index(phase)
+    def sees(self, event: str, t: float) -> bool:
+        """The task's cue ``event`` happened at least this operator's reaction time ago."""
+        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
-        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
+        elif (
+            op.phase == "close"
+            and op.elapsed(t) > 0.5 + op.style.pause
+            and op.reacts(f"{self.mate}_holds", self.mate_holds(), t)
+        ):
             op.style.speed = self.CARRY_SPEED
             self.lift_from = op.goal.copy()
             op.aim(self.lift_from + off(0, 0, self.LIFT))
             op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
             op.set_phase("lifted", t)
-        elif op.phase == "lifted" and self.mate_reached("lifted"):
+        elif op.phase == "lifted" and self.sees("basket_up", t):
             op.aim(self.lift_from + off(task.mat[0] - task.start[0], task.mat[1] - task.start[1], self.LIFT))
             op.set_phase("carry", t)
         elif op.phase == "carry" and op.at_goal():
             op.set_phase("carried", t)
-        elif op.phase == "carried" and self.mate_reached("carried") and op.elapsed(t) > 0.3:
+        elif op.phase == "carried" and self.sees("basket_over_mat", t):
             op.aim(op.goal + off(0, 0, -self.LIFT + 0.004))
             op.set_phase("lower", t)
         else:
-            put_down(op, t, self.mate_reached("lowered"), tol=0.006, retreat_up=0.1)
+            put_down(op, t, self.sees("basket_down", t), tol=0.006, retreat_up=0.1)
         return op.action(t)

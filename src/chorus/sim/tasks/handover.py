@@ -23,6 +23,8 @@ BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
 #: Where the YAM presents the book's top edge: 14 cm toward the Kinova from where the book stands (at 8 cm it
 #: was about where a policy's reach ended, and the policy went there first).
 HANDOVER_POINT = np.array([0.0, 0.03, TABLE_Z + 0.25])
+BOOK_PLACES = (-0.10, 0.0, 0.10)  # where the book stands (world x, m; ±1 cm), as the paper's three places
+KINOVA_DISTANCES = (0.68, 0.78)  # the Kinova's start, m from the table's centre line (±1 cm)
 PERTURB_DX = 0.10  # m the YAM moves the book sideways under perturbation ("left" = its own left, -x)
 #: Unperturbed, the YAM presents the book up to this far sideways of HANDOVER_POINT (uniform per
 #: episode). At one fixed point the Kinova's demonstrations always went to the same place, so no policy
@@ -45,7 +47,7 @@ class Handover(Task):
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
     #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
-    revision = 9
+    revision = 10
     record_tail_s = 1.0  # recordings end a second after success (the YAM would stand holding for most of them)
 
     def robots(self) -> list[RobotPlacement]:
@@ -58,9 +60,9 @@ class Handover(Task):
         return {"yam": "you give the book", "kinova": "you take the book"}
 
     def scene(self, rng: np.random.Generator) -> str:
-        # The book stands within ±3 cm of the desk's middle; the Kinova drives its base up to the table from
-        # where configure_episode put it.
-        self.book_start = (float(rng.uniform(-0.03, 0.03)), -0.11)
+        # The book stands at one of three places across the desk (the paper's), the Kinova drives its base up
+        # to the table from one of two distances (configure_episode).
+        self.book_start = (float(rng.choice(BOOK_PLACES) + rng.uniform(-0.01, 0.01)), -0.11)
         hx, hy, hz = BOOK_HALF
         extra = ""
         if self.config.distractors:  # an extra book on the table, absent from demonstrations
@@ -85,8 +87,9 @@ class Handover(Task):
         return getattr(self, "_kinova_start", (0.0, 0.72))
 
     def configure_episode(self, rng: np.random.Generator) -> None:
-        # One start distance (±1 cm) and ±1.5 cm sideways (docs/sim.md, revision 8).
-        self._kinova_start = (float(rng.uniform(-0.015, 0.015)), float(rng.uniform(0.72, 0.74)))
+        # The Kinova starts at one of two distances from the table (the paper's), a few cm sideways.
+        y = float(rng.choice(KINOVA_DISTANCES) + rng.uniform(-0.01, 0.01))
+        self._kinova_start = (float(rng.uniform(-0.03, 0.03)), y)
         spread = 0.0 if self.config.perturb else PRESENT_SPREAD
         self._present_dx = float(rng.uniform(-spread, spread))
 
@@ -112,6 +115,13 @@ class Handover(Task):
     cues: ClassVar[tuple[Cue, ...]] = (
         Cue("kinova", "book_presented", ("yam", "book"), "the YAM holds the book out at the handover point"),
         Cue("yam", "kinova_holds", ("kinova", "book"), "the Kinova has hold of the book: let go"),
+        Cue(
+            "kinova",
+            "yam_let_go",
+            ("yam",),
+            "the YAM let go and drew its hand back: take the book",
+            after="kinova_holds",
+        ),
     )
 
     def cue_event(self, world: SimWorld, event: str) -> bool:
@@ -122,7 +132,15 @@ class Handover(Task):
             return world.grasping("yam", book) and float(np.linalg.norm(ee - goal)) < 0.02
         if event == "kinova_holds":
             return world.grasping("kinova", book)
+        if event == "yam_let_go":
+            ee, _ = world.controllers["yam"].ee_world(world.data)
+            away = float(np.linalg.norm(ee - self.grasp_point(world, "yam"))) > 0.07
+            return away and not self.yam_touches(world)
         return super().cue_event(world, event)
+
+    def yam_touches(self, world: SimWorld) -> bool:
+        book = {world.geom_id("book")}
+        return any(world.in_contact(world.geom_id(f"yam/finger_{s}"), book) for s in ("l", "r"))
 
     def grasp_point(self, world: SimWorld, robot: str) -> np.ndarray:
         """On the book's top edge, beside the teammate's hand."""
@@ -138,9 +156,7 @@ class Handover(Task):
         book = {world.geom_id("book")}
         yam = world.grasping("yam", book)
         kin = world.grasping("kinova", book)
-        yam_touch = world.in_contact(world.geom_id("yam/finger_l"), book) or world.in_contact(
-            world.geom_id("yam/finger_r"), book
-        )
+        yam_touch = self.yam_touches(world)
         pos, _ = self.book(world)
         off_table = not world.in_contact(world.geom_id("table"), book) and bool(pos[2] > TABLE_Z + BOOK_HALF[2] + 0.03)
         ee, _ = world.controllers["kinova"].ee_world(world.data)
@@ -161,9 +177,8 @@ class Handover(Task):
 
     # ------------------------------------------------------------------------------------------- operators
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
-        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng), rng))
-        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng), rng))
-        kin.peer = yam
+        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng, reacts=True), rng))
+        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng, reacts=True), rng))
         return {"yam": yam, "kinova": kin}
 
 
@@ -216,14 +231,14 @@ class _YamScript(GraspScript):
             self.shift = -PERTURB_DX if task.config.perturb == "left" else PERTURB_DX
             op.style.speed = PERTURB_SPEED
             op.aim(op.goal + off(self.shift, 0, 0))
-        elif op.phase == "present" and self.peer_holds(t):
+        elif op.phase == "present" and op.reacts("kinova_holds", self.peer_holds(t), t):
             op.grip = 0.2
             op.set_phase("release", t)
         elif op.phase == "release" and op.elapsed(t) > 0.5:
-            op.aim(op.goal + off(0, 0, 0.08))  # straight up first: the fingers straddle the book
+            op.aim(op.goal + off(0, -0.02, 0.06))  # up first (the fingers straddle the book), a little back: reach
             op.set_phase("retreat", t)
         elif op.phase == "retreat" and op.at_goal():
-            op.aim(op.goal + off(0, -0.12, 0.0))
+            op.aim(op.goal + off(0, -0.10, 0.0))
             op.set_phase("clear", t)
         return op.action(t)
 
@@ -244,13 +259,13 @@ class _KinovaScript:
 
     def __init__(self, task: Handover, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
-        self.peer: _YamScript | None = None
         start_y = task.kinova_start[1]
         self.drive = start_y - 0.48  # the base stops 0.48 m from the table centre
         self.miss = np.zeros(3)  # the first reach's error, drawn when the reach starts
 
-    def presented(self) -> bool:
-        return self.peer is not None and self.peer.op.phase == "present" and self.peer.op.at_goal(0.02)
+    def sees(self, event: str, t: float) -> bool:
+        """The task's cue ``event`` happened at least this operator's reaction time ago."""
+        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
 
     def above(self) -> np.ndarray:
         return self.task.grasp_point(self.world, "kinova") + off(0, 0, self.APPROACH_Z)
@@ -263,7 +278,7 @@ class _KinovaScript:
             op.base[0] = self.drive  # odometry: forward along the robot's own x
             op.hold_local = True
             op.set_phase("drive", t)
-        elif op.phase == "drive" and op.elapsed(t) > 1.5 and self.presented():
+        elif op.phase == "drive" and op.elapsed(t) > 1.5 and self.sees("book_presented", t):
             op.hold_local = False
             op.grip = self.OPEN_TO
             r = self.REACH_ERROR
@@ -293,7 +308,7 @@ class _KinovaScript:
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("hold", t)
-        elif op.phase == "hold" and self.peer is not None and self.peer.op.phase == "clear":
+        elif op.phase == "hold" and self.sees("yam_let_go", t):
             op.style.speed = 0.08  # carry the book off gently
             op.aim(op.goal + off(0, 0.12, 0.03))
             op.set_phase("take", t)

@@ -24,10 +24,10 @@ TAB_HALF = (0.018, 0.008, 0.012)
 PULL_SUCCESS = 0.10  # m of blade out of the case
 HOLD_UP = 0.25  # the YAM lifts the case this far straight up and holds it there, m
 REACH_TOL = 0.08
-#: Where the case lies (x, y ranges on the desk): within what the YAM's grasp tolerates, as basket_lift's
-#: basket (±3 cm).
-START_X = (-0.03, 0.03)
-START_Y = (-0.12, -0.10)
+#: Where the case lies (x, y ranges on the desk): anywhere in the YAM's half of the desk, as the paper's tape
+#: lay anywhere on it.
+START_X = (-0.12, 0.12)
+START_Y = (-0.14, -0.06)
 #: Gripper pointing down, fingers closing along world x (the tab is pulled along y).
 DOWN_X = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
 
@@ -41,8 +41,8 @@ class TapeMeasure(Task):
     #: plans made mid-motion were worse than the rest of the first plan (docs/demo.md).
     execution_s = 50 / 30
     #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator
-    #: revisions". Its next is 9 (8 was tried and undone).
-    revision = 7
+    #: revisions" (8 was tried and undone).
+    revision = 9
     record_tail_s = 1.0  # recordings end a second after success (the YAM would stand holding for most of them)
 
     def robots(self) -> list[RobotPlacement]:
@@ -139,10 +139,9 @@ class TapeMeasure(Task):
 
     # ------------------------------------------------------------------------------------------- operators
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
-        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng), rng))
-        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng), rng))
+        yam = _YamScript(self, world, Operator(world, "yam", random_style(rng, reacts=True), rng))
+        kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng, reacts=True), rng))
         kin.op.rot = DOWN_X.copy()
-        yam.peer, kin.peer = kin, yam
         return {"yam": yam, "kinova": kin}
 
 
@@ -164,7 +163,6 @@ class _YamScript(GraspScript):
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world = task, world
-        self.peer: _KinovaScript | None = None
         super().__init__(op)
 
     def action(self, t: float) -> np.ndarray:
@@ -188,15 +186,15 @@ class _KinovaScript:
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
-        self.peer: _YamScript | None = None
 
-    def held_up(self) -> bool:
-        return self.peer is not None and self.peer.op.phase == "hold" and self.peer.op.at_goal(0.02)
+    def sees(self, event: str, t: float) -> bool:
+        """The task's cue ``event`` happened at least this operator's reaction time ago."""
+        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         tab = task.tab_pos(w)
-        if op.phase == "wait" and t >= op.style.delay and self.held_up():
+        if op.phase == "wait" and t >= op.style.delay and self.sees("case_held_up", t):
             op.grip = 0.0
             op.aim(tab + off(0, 0, 0.08), via_height=tab[2] + 0.08)
             op.set_phase("approach", t)

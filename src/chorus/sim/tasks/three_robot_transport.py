@@ -74,7 +74,7 @@ class ThreeRobotTransport(Task):
     task_text = "open the door and carry the basket into the other room"
     horizon_s = 36.0
     #: The demonstrator's revision: what each one changed, and why, is docs/sim.md's "Demonstrator revisions".
-    revision = 3
+    revision = 4
     overview = ((-2.3, 0.55, 2.3), (0.0, 0.65, 0.25))  # from the side: the wall edge-on, both rooms in view
 
     def configure_episode(self, rng: np.random.Generator) -> None:
@@ -167,6 +167,11 @@ class ThreeRobotTransport(Task):
         Cue("yam2", "yam1_holds", ("yam1", "basket"), "YAM-1 has hold of its handle: lift together"),
         Cue("yam2", "doorway_clear", ("kinova", "door"), "the door is open and the Kinova stepped aside: carry"),
         Cue("yam1", "carry_started", ("yam2", "basket"), "YAM-2 drives off with the basket: back through"),
+        Cue("yam1", "basket_up", ("yam2",), "the basket is up at both ends"),
+        Cue("yam2", "basket_up", ("yam1",), "the basket is up at both ends"),
+        Cue("yam2", "basket_arrived", ("yam1",), "the basket is in the far room: lower it"),
+        Cue("yam1", "basket_down", ("yam2",), "the basket rests on the floor: let go", after="basket_arrived"),
+        Cue("yam2", "basket_down", ("yam1",), "the basket rests on the floor: let go", after="basket_arrived"),
     )
 
     def cue_event(self, world: SimWorld, event: str) -> bool:
@@ -176,8 +181,16 @@ class ThreeRobotTransport(Task):
         if event == "doorway_clear":
             aside = float(self.base_xy(world, "kinova")[0]) > KINOVA_ASIDE - 0.02
             return self.door_angle(world) >= DOOR_OPENED and aside
-        if event == "carry_started":
-            return float(np.linalg.norm(world.controllers["yam2"].base_pose(world.data)[:2])) > 0.02
+        if event == "carry_started":  # felt by YAM-1 as the basket pulling at its hand
+            return float(self.basket(world)[0][1]) - self.start[1] > 0.01
+        if event in ("basket_up", "basket_arrived", "basket_down"):
+            pos, rot = self.basket(world)
+            level = bool(rot[2, 2] > 0.99)
+            if event == "basket_up":
+                return level and float(pos[2]) > 0.01 + LIFT - 0.03
+            if event == "basket_arrived":
+                return float(pos[1]) - self.start[1] > CARRY - 0.08
+            return level and float(pos[2]) < 0.016
         return super().cue_event(world, event)
 
     def door_handle_pos(self, world: SimWorld) -> np.ndarray:
@@ -227,10 +240,9 @@ class ThreeRobotTransport(Task):
 
     # ------------------------------------------------------------------------------------------- operators
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
-        kin = _DoorScript(self, world, Operator(world, "kinova", random_style(rng), rng))
-        yam2 = _CarryScript(self, world, Operator(world, "yam2", random_style(rng), rng), lead=None)
-        yam1 = _CarryScript(self, world, Operator(world, "yam1", random_style(rng), rng), lead=yam2)
-        yam2.mate, yam1.mate, yam2.door = yam1, yam2, kin
+        kin = _DoorScript(self, world, Operator(world, "kinova", random_style(rng, reacts=True), rng))
+        yam2 = _CarryScript(self, world, Operator(world, "yam2", random_style(rng, reacts=True), rng), "yam1")
+        yam1 = _CarryScript(self, world, Operator(world, "yam1", random_style(rng, reacts=True), rng), "yam2")
         return {"kinova": kin, "yam1": yam1, "yam2": yam2}
 
 
@@ -299,37 +311,39 @@ class _CarryScript(GraspScript):
     lift -> lifted -> carry -> (YAM-2: adjust at the door frame; YAM-1: pause meanwhile) -> carried ->
     lower -> release -> retreat.
 
-    YAM-2 (``lead`` None) starts carrying once the Kinova cleared the doorway, which it can see; YAM-1
-    starts when YAM-2 does and keeps its base moving exactly as much as YAM-2's, as two people do who
-    carry a basket between them (each feels the other through it)."""
+    YAM-2 starts carrying a reaction time after it sees the doorway clear (the door open, the Kinova
+    aside); YAM-1, which faces away from the doorway, starts when it feels the basket pull at its hand and
+    then keeps its base with the basket, as two people do who carry a basket between them. Every wait is
+    for something the robot sees or feels (the task's cue events), never for the partner's phase."""
 
     ORDER = CARRY_PHASES
     REACH_ERROR = 0.03  # basket_lift's grasp
     OPEN_TO = 0.0
     DWELL = 0.6
 
-    def __init__(self, task: ThreeRobotTransport, world: SimWorld, op: Operator, lead: _CarryScript | None) -> None:
-        self.task, self.world, self.lead = task, world, lead
-        self.mate: _CarryScript | None = None
-        self.door: _DoorScript | None = None
+    def __init__(self, task: ThreeRobotTransport, world: SimWorld, op: Operator, mate: str) -> None:
+        self.task, self.world, self.mate = task, world, mate
+        self.leads = op.robot == "yam2"  # YAM-2 sees the doorway and leads the carry
+        self._basket_at_lift: tuple[float, float] | None = None  # (x, y) of the basket once lifted
+        self._last_move: tuple[float, float] | None = None  # (t, progress) when YAM-1 last moved on
         super().__init__(op)
         self.progress = 0.0  # m driven toward the other room
         self.adjusting = self.adjusted = False
         self._t: float | None = None
 
-    def reached(self, phase: str) -> bool:
-        return self.mate is not None and self.ORDER.index(self.mate.op.phase) >= self.ORDER.index(phase)
-
-    def mate_holds(self) -> bool:
-        m = self.mate.op.robot  # type: ignore[union-attr]
-        return self.world.grasping(m, {self.task.handle_geom(self.world, m)})
+    def sees(self, event: str, t: float, *, felt: bool = False) -> bool:
+        """The task's cue ``event`` happened at least this operator's reaction time ago."""
+        return self.op.reacts(event, self.task.cue_event(self.world, event), t, felt=felt)
 
     def _drive(self, dt: float) -> None:
         """Advance the base along the carry: YAM-2 forward (+x of its own frame), YAM-1 backward."""
         op, task, w = self.op, self.task, self.world
-        if self.lead is not None:
-            self.progress = self.lead.progress  # move as much as the partner does, pause when it pauses
+        if not self.leads:  # keep with the basket as it is pulled along (pause when it pauses, step sideways)
+            b = task.basket(w)[0]
+            x0, y0 = self._basket_at_lift or (float(b[0]), float(b[1]))
+            self.progress = min(CARRY, max(self.progress, float(b[1]) - y0))
             op.base[0] = -self.progress
+            op.base[1] = float(b[0]) - x0  # odometry y is YAM-1's left: +x in the world, as it faces -y
             return
         x, y = task.base_xy(w, op.robot)
         if not self.adjusted and not self.adjusting and y + CHASSIS_FRONT >= ADJUST_AT:
@@ -349,28 +363,39 @@ class _CarryScript(GraspScript):
         self._t = t
         if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
-        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.mate_holds():
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.sees(f"{self.mate}_holds", t):
             op.style.speed = 0.12
             op.aim(op.goal + off(0, 0, LIFT))
             op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
+            b = task.basket(w)[0]
+            self._basket_at_lift = (float(b[0]), float(b[1]))
             op.set_phase("lifted", t)
-        elif op.phase == "lifted" and self.reached("lifted") and self._may_go(t):
+        elif op.phase == "lifted" and self.sees("basket_up", t) and self._may_go(t):
             op.hold_local = True
             op.set_phase("carry", t)
         elif op.phase == "carry":
             self._drive(dt)
-            if self.progress >= CARRY and not self.adjusting and op.elapsed(t) > 1.0:
+            if self._stopped(t) and not self.adjusting and op.elapsed(t) > 1.0:
                 op.set_phase("carried", t)
-        elif op.phase == "carried" and self.reached("carried") and op.elapsed(t) > 0.5:
+        elif op.phase == "carried" and self.sees("basket_arrived", t) and op.elapsed(t) > 0.5:
             op.hold_local = False
             op.aim(op.world.controllers[op.robot].ee_world(w.data)[0] + off(0, 0, -LIFT + 0.004))
             op.set_phase("lower", t)
         else:
-            put_down(op, t, self.reached("lowered"), tol=0.008, retreat_up=0.12)
+            put_down(op, t, self.sees("basket_down", t), tol=0.008, retreat_up=0.12)
         return op.action(t)
 
+    def _stopped(self, t: float) -> bool:
+        """The carry is over for this YAM: YAM-2 has driven the whole way; YAM-1 feels the basket at rest
+        (it has not moved on for the felt reaction time, and most of the way is done)."""
+        if self.leads:
+            return self.progress >= CARRY
+        if self._last_move is None or self.progress > self._last_move[1] + 0.002:
+            self._last_move = (t, self.progress)
+        return self.progress > CARRY - 0.1 and t - self._last_move[0] > max(0.3, self.op.style.felt)
+
     def _may_go(self, t: float) -> bool:
-        if self.lead is None:  # YAM-2 sees the doorway: go once the Kinova is out of it
-            return self.door is not None and self.door.op.phase == "clear"
-        return self.lead.op.phase == "carry"  # YAM-1 cannot see the doorway: go when YAM-2 goes
+        if self.leads:  # YAM-2 sees the doorway: go once the door is open and the Kinova is out of it
+            return self.sees("doorway_clear", t)
+        return self.sees("carry_started", t, felt=True)  # YAM-1 cannot see the doorway: go when pulled
