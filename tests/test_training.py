@@ -404,3 +404,58 @@ def test_delta_action_policy_serves_absolute_targets(tmp_path: Path) -> None:
             debug(tmp_path, "bad", data=dataclasses.replace(data, delta_groups=("yam/mobil:base",))),
             show_progress=False,
         )
+
+
+def _obs(spec, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    images = {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras}
+    return {"images": images, "state": np.zeros(spec.state_dim, np.float32)}
+
+
+def test_a_blind_policy_is_trained_and_served_without_pixels(tmp_path: Path) -> None:
+    """data.blind: the checkpoint says so and the served policy answers the same whatever its cameras show,
+    while a policy trained with cameras does not."""
+    from chorus.policy import Policy, Query
+
+    seeing = Policy.load(train(debug(tmp_path, "seeing", num_steps=2), show_progress=False).checkpoint)
+    data = dataclasses.replace(get_preset("debug").data, blind=True)
+    ckpt = train(debug(tmp_path, "blind", num_steps=2, data=data), show_progress=False).checkpoint
+    assert ck.read_meta(ckpt)[0].blind and not seeing.meta.blind
+    blind = Policy.load(ckpt)
+    noise = torch.randn(1, blind.model.config.action_horizon, 32, generator=torch.Generator().manual_seed(0))
+    for pol, same in ((blind, True), (seeing, False)):
+        robot = next(iter(pol.robots))
+        spec = pol.robots[robot].spec
+        item = pol.prepare(Query(robot, _obs(spec, 1)))
+        assert (not any(bool(m) for m in item["image_masks"].values())) == same
+        a, b = (pol.infer(robot, _obs(spec, s), noise=noise) for s in (1, 2))
+        assert np.array_equal(a, b) == same
+
+
+def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path) -> None:
+    from chorus.models.config import get_model_config
+    from chorus.models.inputs import ModelInputs
+    from chorus.training.config import check_config
+    from chorus.training.trainer import _micro_inputs
+
+    def masks(p: float, step: int) -> torch.Tensor:
+        cfg = debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_dropout=p), batch_size=400)
+        batch = {"state_dim_mask": torch.ones(400, 32, dtype=torch.bool), "images": {}}
+        seen = {}
+
+        class Spy(ModelInputs):
+            def __call__(self, b):  # what the model would be given
+                seen["mask"] = b["state_dim_mask"]
+                raise StopIteration
+
+        with pytest.raises(StopIteration):
+            _micro_inputs(batch, Spy(get_model_config("pi05_dummy")), cfg, step, 0, 400, torch.device("cpu"))
+        return seen["mask"]
+
+    assert masks(0.0, 3).all()
+    dropped = ~masks(0.3, 3).any(dim=1)  # (400,) whole prompts lose their state, never some dims
+    assert 80 < int(dropped.sum()) < 160 and (masks(0.3, 3).all(dim=1) | dropped).all()
+    assert torch.equal(dropped, ~masks(0.3, 3).any(dim=1))  # the same step draws the same
+    assert not torch.equal(dropped, ~masks(0.3, 4).any(dim=1))
+    with pytest.raises(ChorusError, match="state-dropout"):
+        check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_dropout=1.0)))

@@ -103,6 +103,7 @@ class PolicyMeta:
     team: str
     delta_groups: tuple[str, ...] = ()  # action groups predicted relative to the state (stats are of deltas)
     min_spread: float = MIN_SCALE  # checkpoints written before it was recorded were all trained with the default
+    blind: bool = False  # trained with no camera (every image slot absent); served the same way
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -115,6 +116,7 @@ class PolicyMeta:
             "team": self.team,
             "delta_groups": list(self.delta_groups),
             "min_spread": self.min_spread,
+            "blind": self.blind,
         }
 
     @classmethod
@@ -128,6 +130,7 @@ class PolicyMeta:
             obj["team"],
             tuple(obj.get("delta_groups", ())),
             float(obj.get("min_spread", MIN_SCALE)),
+            bool(obj.get("blind", False)),
         )
 
 

@@ -153,6 +153,7 @@ class Policy:
                 norm_mode=self.meta.norm_mode,
                 delta_groups=self.meta.delta_groups,
                 min_spread=self.meta.min_spread,
+                blind=self.meta.blind,
             )
             for r in self.meta.robots
         }

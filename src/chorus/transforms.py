@@ -215,9 +215,11 @@ class RobotPipeline:
         norm_mode: NormMode = "quantile",
         delta_groups: tuple[str, ...] = (),
         min_spread: float = MIN_SCALE,
+        blind: bool = False,
     ) -> None:
         """``stats``: the action stats must describe what the model sees, i.e. the deltas of delta dims
-        (:func:`chorus.data.stats.delta_action_stats`)."""
+        (:func:`chorus.data.stats.delta_action_stats`). ``blind``: every camera slot absent whatever images
+        arrive (the policy sees no pixels)."""
         if stats.state.dim != spec.state_dim or stats.action.dim != spec.action_dim:
             raise ChorusError(
                 f"norm stats for '{spec.key}' have state/action dims {stats.state.dim}/"
@@ -242,6 +244,7 @@ class RobotPipeline:
         self.held_offsets[self.delta.action_idx] = True
         self.held_offsets &= self.action_norm.constant
         self._slot_of = {c.name: c.slot_name for c in spec.cameras}
+        self.blind = blind
 
     def inputs(self, raw: dict[str, Any]) -> dict[str, Any]:
         """raw: ``state`` (state_dim,), ``images`` {camera: (H, W, 3) uint8}, optional ``actions`` (H, action_dim)."""
@@ -257,7 +260,7 @@ class RobotPipeline:
         for slot in self.slots:
             images[slot] = np.zeros((h, w, 3), np.uint8)
             masks[slot] = False
-        for cam, img in raw["images"].items():
+        for cam, img in ({} if self.blind else raw["images"]).items():
             slot = self._slot_of[cam]
             images[slot] = resize_image(img, (h, w))
             masks[slot] = True

@@ -43,6 +43,7 @@ class TupleConfig:
     norm_mode: NormMode = "quantile"  # quantile -> [-1, 1] (π0.5) or zscore
     min_spread: float = MIN_SCALE  # dims whose spread is below this (data units) are only shifted
     delta_groups: tuple[str, ...] = ()  # action groups relative to the state (stats must be delta stats)
+    blind: bool = False  # every image slot absent (the no-image ablation)
     frame_source: FrameSource = "video"  # decode frames from mp4 per tuple, or decode every episode once into memory
     memory_budget_gb: float = 8.0  # refuse to cache more decoded frames than this
 
@@ -140,6 +141,7 @@ class TeamTupleDataset(torch.utils.data.Dataset):
                 norm_mode=config.norm_mode,
                 min_spread=config.min_spread,
                 delta_groups=config.delta_groups,
+                blind=config.blind,
             )
             for r in team.robots
         ]

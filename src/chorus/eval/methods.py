@@ -8,6 +8,8 @@ served, and how the team is deployed against it.
 - ``centralized_down`` / ``centralized_up`` (``chorus.baselines.centralized``): one LoRA policy on the
   same base for the whole team, fed every robot's cameras and state, predicting the joint action at the
   slowest (downsample) or fastest (upsample) robot's rate; one controller gathers all observations.
+- ``no_images`` (CHORUS w/o images): CHORUS's recipe with every camera absent in training and serving
+  (``data.blind``), the ablation that says how much of a score the cameras carry.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -69,15 +71,25 @@ class Method:
         return {"steps": self.steps(budget), "base": budget.base if self.name != "diffusion" else None}
 
 
-def train_chorus(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
-    from chorus.data.team import TeamDataset
-    from chorus.training.presets import shortened_finetune
-    from chorus.training.trainer import train_to_completion
+def _train_shared(*, blind: bool) -> Trainer:
+    def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+        import dataclasses
 
-    cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps, init=budget.base,
-                             seed=seed)  # fmt: skip
-    run = train_to_completion(cfg)
-    return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
+        from chorus.data.team import TeamDataset
+        from chorus.training.presets import shortened_finetune
+        from chorus.training.trainer import train_to_completion
+
+        cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps,
+                                 init=budget.base, seed=seed)  # fmt: skip
+        if blind:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, blind=True, augment_shift=0))
+        run = train_to_completion(cfg)
+        return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
+
+    return trainer
+
+
+train_chorus = _train_shared(blind=False)
 
 
 def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
@@ -128,6 +140,8 @@ METHODS: dict[str, Method] = {
     for m in (
         Method("chorus", "CHORUS", train_chorus),
         Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+        # the same recipe with every camera absent in training and serving: what the state and prompt alone give
+        Method("no_images", "CHORUS (w/o images)", _train_shared(blind=True)),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

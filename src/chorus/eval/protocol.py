@@ -205,10 +205,18 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q1",
             "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
             Q1_TASKS,
-            ("chorus", "wo_ws", "diffusion"),
+            ("chorus", "wo_ws", "diffusion", "no_images"),
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
+                Ahead(
+                    "chorus",
+                    "no_images",
+                    Q1_TASKS,
+                    0.20,
+                    text="CHORUS ahead of CHORUS (w/o images) by ≥ 20 % "
+                    "(mean over the q1 tasks): the cameras carry the coordination",
+                ),
             ),
             ablations=ABLATIONS,
         ),

@@ -43,6 +43,12 @@ class DataConfig:
     frame_source: Literal["video", "memory"] = "memory"  # decode every episode once, or per tuple
     num_workers: int = 2  # DataLoader worker processes
     augment_shift: int = 0  # random-shift image augmentation, in pixels (0: off)
+    #: each training tuple's state is left out of its prompt with this probability (the prompt then reads
+    #: "State: ;"), so the policy cannot time every step from its own state alone; never at serving
+    state_dropout: float = 0.0
+    #: train (and serve) with no camera at all: every image slot absent (the "without images" ablation);
+    #: recorded in the checkpoint, so the served policy is as blind as it was trained
+    blind: bool = False
 
 
 @dataclass(frozen=True)
@@ -155,6 +161,8 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError("no training data: set --data.path to a team or corpus directory")
     if not 0.0 <= config.data.val_fraction < 1.0:
         raise ChorusError("data.val_fraction must be in [0, 1)")
+    if not 0.0 <= config.data.state_dropout < 1.0:
+        raise ChorusError(f"--data.state-dropout must be in [0, 1), got {config.data.state_dropout}")
     if not config.data.min_spread > 0:
         raise ChorusError(f"--data.min-spread must be > 0 (data units; default 1e-4), got {config.data.min_spread}")
     if config.ema_decay is not None and not 0.0 < config.ema_decay < 1.0:

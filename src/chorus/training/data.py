@@ -36,7 +36,8 @@ from chorus.training.config import TrainConfig
 
 
 def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
-    """An independent generator per (seed, step, stream): 0 data, 1 noise/time, 2 augmentation, 3 validation."""
+    """An independent generator per (seed, step, stream): 0 data, 1 noise/time, 2 augmentation, 3 validation,
+    4 state dropout."""
     return torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, stream]).generate_state(1)[0]))
 
 
@@ -125,6 +126,7 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
         min_spread=d.min_spread,
         frame_source=d.frame_source,
         delta_groups=d.delta_groups,
+        blind=d.blind,
     )
     train_eps, val_eps = split_source(source, d.val_fraction, config.seed)
     if d.robots:

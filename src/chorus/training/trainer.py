@@ -107,6 +107,9 @@ def _micro_inputs(
         slots = sorted(batch["images"])
         offs = torch.randint(0, 2 * pad + 1, (n, len(slots), 2), generator=step_generator(cfg.seed, step, 2))
         batch = {**batch, "images": random_shift(batch["images"], pad, offs[a:b])}
+    if cfg.data.state_dropout > 0:
+        drop = torch.rand(n, generator=step_generator(cfg.seed, step, 4)) < cfg.data.state_dropout  # (n,)
+        batch = {**batch, "state_dim_mask": batch["state_dim_mask"] & ~drop[a:b, None]}  # (B, 32)
     mb = inputs(batch).to(device)
     noise = torch.randn(
         n * k, model_cfg.action_horizon, model_cfg.action_dim, generator=step_generator(cfg.seed, step, 1)
@@ -460,6 +463,7 @@ def _policy_meta(data: TrainData, cfg: TrainConfig) -> ck.PolicyMeta:
         data.source.name,
         tuple(cfg.data.delta_groups),
         cfg.data.min_spread,
+        cfg.data.blind,
     )
 
 
