@@ -239,6 +239,35 @@ def test_two_robots_query_at_once_and_get_their_own_layouts(server) -> None:
     assert replies["kinova"]["server_timing"]["batch_size"] == 2
 
 
+def test_a_batch_does_not_wait_for_company_that_cannot_come() -> None:
+    """With every sender's query in it a batch runs at once (a 30 s window is never waited out); while
+    another sender could still send, it waits its window."""
+    import asyncio
+
+    from chorus.serving.batcher import MicroBatcher
+
+    def infer(queries):
+        return [np.zeros(1) for _ in queries]
+
+    async def run(senders: int, queries: int, window_ms: float):
+        b = MicroBatcher(infer, max_batch=8, window_ms=window_ms, senders=lambda: senders)
+        b.start()
+        try:
+            out = await asyncio.wait_for(
+                asyncio.gather(*(b.submit(Query("r", {})) for _ in range(queries))), timeout=10.0
+            )
+        finally:
+            await b.stop()
+        return b.batches, [t for _, t in out]
+
+    batches, _ = asyncio.run(run(1, 1, 30_000.0))  # a lone robot: straight to the model
+    assert batches == [1]
+    batches, timings = asyncio.run(run(2, 2, 30_000.0))  # both robots in: one batch, no waiting
+    assert batches == [2] and all(t.batch_size == 2 for t in timings)
+    batches, timings = asyncio.run(run(2, 1, 300.0))  # the other robot could still send: wait the window
+    assert batches == [1] and timings[0].queue_ms >= 290.0
+
+
 def test_batched_answers_are_the_single_answers(checkpoint: Path) -> None:
     import torch
 

@@ -2,7 +2,10 @@
 
 The first query of a batch waits at most ``window_ms`` for company, and a batch holds at most
 ``max_batch`` queries; the model runs in one worker thread, so the event loop keeps receiving while it
-works (queries that arrive meanwhile form the next batch).
+works (queries that arrive meanwhile form the next batch). A batch does not wait for company that cannot
+come: given ``senders`` (how many clients could have a query in it: the server's open sessions, each
+with at most one query in flight), it closes as soon as it holds that many — a lone robot's query goes
+straight to the model.
 """
 
 from __future__ import annotations
@@ -36,10 +39,12 @@ class MicroBatcher:
         *,
         max_batch: int = 8,
         window_ms: float = 5.0,
+        senders: Callable[[], int] | None = None,
     ) -> None:
         if max_batch < 1 or window_ms < 0:
             raise ValueError("max_batch must be >= 1 and window_ms >= 0")
         self.infer_batch, self.max_batch, self.window = infer_batch, max_batch, window_ms / 1e3
+        self.senders = senders  # None: unknown, every batch waits out its window
         self._queue: asyncio.Queue[tuple[Query, float, asyncio.Future]] = asyncio.Queue()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-infer")
         self._task: asyncio.Task | None = None
@@ -66,6 +71,8 @@ class MicroBatcher:
             batch = [await self._queue.get()]
             deadline = loop.time() + self.window
             while len(batch) < self.max_batch:
+                if self.senders is not None and len(batch) >= self.senders():
+                    break  # everyone who could send is in this batch
                 left = deadline - loop.time()
                 try:
                     batch.append(

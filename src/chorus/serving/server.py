@@ -227,7 +227,9 @@ class PolicyServer:
     # ------------------------------------------------------------------------------------ lifecycle
     async def serve(self, ready: threading.Event | None = None) -> None:
         self._loop = asyncio.get_running_loop()
-        self.batcher = MicroBatcher(self._infer_checked, max_batch=self.max_batch, window_ms=self.window_ms)
+        self.batcher = MicroBatcher(
+            self._infer_checked, max_batch=self.max_batch, window_ms=self.window_ms, senders=lambda: self.sessions
+        )
         self.batcher.start()
         async with serve(
             self._handler,
