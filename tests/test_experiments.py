@@ -73,6 +73,10 @@ def test_goals_on_constructed_outcomes() -> None:
     assert both.measured == pytest.approx(0.5) and "paired over 20 rollouts" in both.detail
     missing = AtLeast("chorus", "other", 0.7).evaluate(out, label)
     assert missing.met is None and missing.to_json()["met"] is None  # not evaluated is not "failed"
+    assert json.loads(json.dumps(missing.to_json(), allow_nan=False))["measured"] is None  # strict JSON: null
+    # a mean over some of a goal's tasks is shown but decides nothing yet
+    part = Ahead("chorus", "diffusion", ("t", "other"), 0.40).evaluate(out, label)
+    assert part.met is None and part.measured == pytest.approx(0.6) and part.detail.startswith("so far t only")
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -145,6 +149,7 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert f"../videos/{videos[0].name})" in text
     index = write_index(s, TINY).read_text()
     assert "[Q2](q2/report.md)" in index and "goals met" in index and "Wilson" in index
+    assert "- Q1: " in index and "not run yet (`chorus experiment q1`)" in index  # no dead links
     # A rerun finds every cell cached: nothing is trained or evaluated again.
     stamp = {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")}
     capsys.readouterr()

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -97,11 +98,17 @@ class GoalResult:
     measured: float
     low: float
     high: float
-    met: bool | None  # None: no cells yet
+    met: bool | None  # None: not decided yet (no cells, or not every task's)
     detail: str = ""
 
     def to_json(self) -> dict[str, Any]:
-        return {"goal": self.goal, "measured": self.measured, "low": self.low, "high": self.high, "met": self.met}
+        """Strict JSON: what is not measured yet is null (never NaN)."""
+
+        def num(x: float) -> float | None:
+            return None if math.isnan(x) else x
+
+        return {"goal": self.goal, "measured": num(self.measured), "low": num(self.low), "high": num(self.high),
+                "met": self.met}  # fmt: skip
 
 
 def _rate(outs: list[Outcome]) -> tuple[float, float, float]:
@@ -147,7 +154,7 @@ class Ahead:
     def evaluate(self, outcomes: Outcomes, label: Callable[[str], str]) -> GoalResult:
         from chorus.eval.stats import mcnemar_p, paired_bootstrap
 
-        diffs, xa, xb, b_only, c_only = [], [], [], 0, 0
+        diffs, xa, xb, b_only, c_only, done = [], [], [], 0, 0, []
         for task in self.tasks:
             # paired over (variant, training seed, scene): variants may share scene seeds
             pa = {(v, o.seed, o.scene): o for v in self.variants for o in outcomes(task, self.a, v)}
@@ -155,6 +162,7 @@ class Ahead:
             common = sorted(set(pa) & set(pb))
             if not common:
                 continue
+            done.append(task)
             sa = [float(pa[k].success) for k in common]
             sb = [float(pb[k].success) for k in common]
             diffs.append(sum(sa) / len(sa) - sum(sb) / len(sb))
@@ -176,7 +184,10 @@ class Ahead:
         p = mcnemar_p(b_only, c_only)
         # a tie at zero successes is no evidence that a is at least as good: it must succeed somewhere
         met = mean >= self.margin and sum(xa) > 0 and (not self.significant or p < 0.05)
-        return GoalResult(text, mean, lo, hi, met, f"paired over {len(xa)} rollouts, McNemar p = {p:.3g}")
+        detail = f"paired over {len(xa)} rollouts, McNemar p = {p:.3g}"
+        if len(done) < len(self.tasks):  # a mean over some of the tasks decides nothing yet
+            return GoalResult(text, mean, lo, hi, None, f"so far {', '.join(done)} only; {detail}")
+        return GoalResult(text, mean, lo, hi, met, detail)
 
 
 Goal = AtLeast | Ahead

@@ -6,6 +6,7 @@ links to the rollout videos. ``reports/README.md`` names the protocol and the ca
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -85,8 +86,8 @@ def _goal_table(results: list[GoalResult]) -> list[str]:
     lines = ["| goal | measured | 95 % interval | met? | |", "|---|---|---|---|---|"]
     for g in results:
         met = "—" if g.met is None else ("yes" if g.met else "**no**")
-        interval = "—" if g.met is None else f"[{g.low:.2f}, {g.high:.2f}]"
-        measured = "no cells yet" if g.met is None else f"{g.measured:.2f}"
+        interval = "—" if math.isnan(g.low) else f"[{g.low:.2f}, {g.high:.2f}]"
+        measured = "no cells yet" if math.isnan(g.measured) else f"{g.measured:.2f}"
         lines.append(f"| {g.goal} | {measured} | {interval} | {met} | {g.detail} |")
     return lines
 
@@ -280,6 +281,9 @@ def _chart(exp: Experiment, res: Results, out: Path) -> Path | None:
         rates = np.array([v[0] for v in data[m]])
         err = np.array([[v[0] - v[1] for v in data[m]], [v[2] - v[0] for v in data[m]]])
         ax.bar(x + i * width, rates, width, yerr=err, capsize=3, label=_label(m))
+        for j, v in enumerate(data[m]):
+            if not v[3]:  # not evaluated yet: say so rather than draw what reads as a zero
+                ax.text(x[j] + i * width, 0.02, "not run", rotation=90, ha="center", va="bottom", fontsize=6)
     ax.set_xticks(x + width * (len(exp.methods) - 1) / 2)
     ax.set_xticklabels([t if len(exp.variants) == 1 else f"{t}\n{v}" for t, v in groups], fontsize=8)
     ax.set_ylim(0, 1.05)
@@ -319,9 +323,14 @@ def write_index(s: HarnessSettings, base: EvalSettings) -> Path:
         gs = goals(exp, res)
         met = sum(1 for g in gs if g.met)
         known = sum(1 for g in gs if g.met is not None)
+        if not (s.reports / name / "report.md").is_file():
+            lines.append(f"- {name.upper()}: {exp.question} — not run yet (`chorus experiment {name}`)")
+            continue
         lines.append(f"- [{name.upper()}]({name}/report.md): {exp.question} — goals met {met}/{len(gs)}"
                      + (f" ({len(gs) - known} not evaluated yet)" if known < len(gs) else ""))  # fmt: skip
-    lines += ["- [Table 1](table1/report.md): parameters and context length as the team grows", ""]
+    table1 = "parameters and context length as the team grows"
+    lines += [f"- [Table 1](table1/report.md): {table1}" if (s.reports / "table1" / "report.md").is_file()
+              else f"- Table 1: {table1} — not run yet (`chorus experiment table1`)", ""]  # fmt: skip
     path = s.reports / "README.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
