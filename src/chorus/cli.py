@@ -4,7 +4,7 @@ Groups and commands:
   data info | validate | stats | team-create | synth | tour   team datasets
   embodiments list | show                               registered robots
   model configs | inspect | random                      the π0.5 backbone and its checkpoints
-  sim tasks | collect | play | perturb | collect-pretrain   simulated teams (MuJoCo)
+  sim tasks | collect | play | perturb | collect-pretrain | cues   simulated teams (MuJoCo)
   train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
   serve CHECKPOINT [--host 127.0.0.1] [--port 8000] [--robot NAME]   the policy server
   rollout CHECKPOINT TASK [--episodes 30] [--network-ms R MS] [--video out.mp4]   rollouts in simulation
