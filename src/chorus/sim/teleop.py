@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import partial
+from typing import Protocol
 
 import numpy as np
 
@@ -58,6 +59,10 @@ def random_style(rng: np.random.Generator, *, extra_delay: float = 0.0, reacts: 
     return style
 
 
+class HasCues(Protocol):
+    def cue_event(self, world: SimWorld, event: str) -> bool: ...
+
+
 @dataclass
 class Operator:
     """Moves one robot's end effector toward a world-frame goal at the style's speed; phases advance on
@@ -89,6 +94,10 @@ class Operator:
             self._seen[event] = t
         delay = self.style.felt if felt else self.style.reaction
         return event in self._seen and t - self._seen[event] >= delay
+
+    def sees(self, task: HasCues, event: str, t: float, *, felt: bool = False) -> bool:
+        """The task's cue ``event`` (``Task.cue_event``) happened at least this operator's reaction time ago."""
+        return self.reacts(event, task.cue_event(self.world, event), t, felt=felt)
 
     def set_phase(self, phase: str, t: float) -> None:
         self.phase, self.phase_since = phase, t

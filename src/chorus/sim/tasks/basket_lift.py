@@ -181,36 +181,25 @@ class _BasketScript(GraspScript):
         self.task, self.world, self.mate = task, world, mate
         super().__init__(op)
 
-    def mate_holds(self) -> bool:
-        return self.world.grasping(self.mate, {self.task.handle_geom(self.world, self.mate)})
-
-    def sees(self, event: str, t: float) -> bool:
-        """The task's cue ``event`` happened at least this operator's reaction time ago."""
-        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
-
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
-        elif (
-            op.phase == "close"
-            and op.elapsed(t) > 0.5 + op.style.pause
-            and op.reacts(f"{self.mate}_holds", self.mate_holds(), t)
-        ):
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and op.sees(task, f"{self.mate}_holds", t):
             op.style.speed = self.CARRY_SPEED
             self.lift_from = op.goal.copy()
             op.aim(self.lift_from + off(0, 0, self.LIFT))
             op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
             op.set_phase("lifted", t)
-        elif op.phase == "lifted" and self.sees("basket_up", t):
+        elif op.phase == "lifted" and op.sees(task, "basket_up", t):
             op.aim(self.lift_from + off(task.mat[0] - task.start[0], task.mat[1] - task.start[1], self.LIFT))
             op.set_phase("carry", t)
         elif op.phase == "carry" and op.at_goal():
             op.set_phase("carried", t)
-        elif op.phase == "carried" and self.sees("basket_over_mat", t):
+        elif op.phase == "carried" and op.sees(task, "basket_over_mat", t):
             op.aim(op.goal + off(0, 0, -self.LIFT + 0.004))
             op.set_phase("lower", t)
         else:
-            put_down(op, t, self.sees("basket_down", t), tol=0.006, retreat_up=0.1)
+            put_down(op, t, op.sees(task, "basket_down", t), tol=0.006, retreat_up=0.1)
         return op.action(t)

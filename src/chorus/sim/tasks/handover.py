@@ -263,10 +263,6 @@ class _KinovaScript:
         self.drive = start_y - 0.48  # the base stops 0.48 m from the table centre
         self.miss = np.zeros(3)  # the first reach's error, drawn when the reach starts
 
-    def sees(self, event: str, t: float) -> bool:
-        """The task's cue ``event`` happened at least this operator's reaction time ago."""
-        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
-
     def above(self) -> np.ndarray:
         return self.task.grasp_point(self.world, "kinova") + off(0, 0, self.APPROACH_Z)
 
@@ -278,7 +274,7 @@ class _KinovaScript:
             op.base[0] = self.drive  # odometry: forward along the robot's own x
             op.hold_local = True
             op.set_phase("drive", t)
-        elif op.phase == "drive" and op.elapsed(t) > 1.5 and self.sees("book_presented", t):
+        elif op.phase == "drive" and op.elapsed(t) > 1.5 and op.sees(task, "book_presented", t):
             op.hold_local = False
             op.grip = self.OPEN_TO
             r = self.REACH_ERROR
@@ -308,7 +304,7 @@ class _KinovaScript:
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
             op.set_phase("hold", t)
-        elif op.phase == "hold" and self.sees("yam_let_go", t):
+        elif op.phase == "hold" and op.sees(task, "yam_let_go", t):
             op.style.speed = 0.08  # carry the book off gently
             op.aim(op.goal + off(0, 0.12, 0.03))
             op.set_phase("take", t)

@@ -187,14 +187,10 @@ class _KinovaScript:
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
 
-    def sees(self, event: str, t: float) -> bool:
-        """The task's cue ``event`` happened at least this operator's reaction time ago."""
-        return self.op.reacts(event, self.task.cue_event(self.world, event), t)
-
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
         tab = task.tab_pos(w)
-        if op.phase == "wait" and t >= op.style.delay and self.sees("case_held_up", t):
+        if op.phase == "wait" and t >= op.style.delay and op.sees(task, "case_held_up", t):
             op.grip = 0.0
             op.aim(tab + off(0, 0, 0.08), via_height=tab[2] + 0.08)
             op.set_phase("approach", t)

@@ -331,10 +331,6 @@ class _CarryScript(GraspScript):
         self.adjusting = self.adjusted = False
         self._t: float | None = None
 
-    def sees(self, event: str, t: float, *, felt: bool = False) -> bool:
-        """The task's cue ``event`` happened at least this operator's reaction time ago."""
-        return self.op.reacts(event, self.task.cue_event(self.world, event), t, felt=felt)
-
     def _drive(self, dt: float) -> None:
         """Advance the base along the carry: YAM-2 forward (+x of its own frame), YAM-1 backward."""
         op, task, w = self.op, self.task, self.world
@@ -363,7 +359,7 @@ class _CarryScript(GraspScript):
         self._t = t
         if self.grasp(t, task.handle_pos(w, op.robot)):
             pass
-        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and self.sees(f"{self.mate}_holds", t):
+        elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause and op.sees(task, f"{self.mate}_holds", t):
             op.style.speed = 0.12
             op.aim(op.goal + off(0, 0, LIFT))
             op.set_phase("lift", t)
@@ -371,19 +367,19 @@ class _CarryScript(GraspScript):
             b = task.basket(w)[0]
             self._basket_at_lift = (float(b[0]), float(b[1]))
             op.set_phase("lifted", t)
-        elif op.phase == "lifted" and self.sees("basket_up", t) and self._may_go(t):
+        elif op.phase == "lifted" and op.sees(task, "basket_up", t) and self._may_go(t):
             op.hold_local = True
             op.set_phase("carry", t)
         elif op.phase == "carry":
             self._drive(dt)
             if self._stopped(t) and not self.adjusting and op.elapsed(t) > 1.0:
                 op.set_phase("carried", t)
-        elif op.phase == "carried" and self.sees("basket_arrived", t) and op.elapsed(t) > 0.5:
+        elif op.phase == "carried" and op.sees(task, "basket_arrived", t) and op.elapsed(t) > 0.5:
             op.hold_local = False
             op.aim(op.world.controllers[op.robot].ee_world(w.data)[0] + off(0, 0, -LIFT + 0.004))
             op.set_phase("lower", t)
         else:
-            put_down(op, t, self.sees("basket_down", t), tol=0.008, retreat_up=0.12)
+            put_down(op, t, op.sees(task, "basket_down", t), tol=0.008, retreat_up=0.12)
         return op.action(t)
 
     def _stopped(self, t: float) -> bool:
@@ -397,5 +393,5 @@ class _CarryScript(GraspScript):
 
     def _may_go(self, t: float) -> bool:
         if self.leads:  # YAM-2 sees the doorway: go once the door is open and the Kinova is out of it
-            return self.sees("doorway_clear", t)
-        return self.sees("carry_started", t, felt=True)  # YAM-1 cannot see the doorway: go when pulled
+            return self.op.sees(self.task, "doorway_clear", t)
+        return self.op.sees(self.task, "carry_started", t, felt=True)  # YAM-1 cannot see the doorway: go when pulled
