@@ -8,7 +8,9 @@ centralized context length and latency (the paper's Table 1, measured).
    by ``chorus serve`` in its own process over loopback websockets. N robots (one client and thread
    each) query at the same instant, ``rounds`` times; each query's round trip is timed at the robot.
    Once with micro-batching (``max_batch`` = 8), once with ``max_batch`` = 1 (queries served one after
-   another). p50/p99 over all queries.
+   another). p50/p99 over all queries. Against them, the same N queries through ``Policy.infer_batch`` in
+   this process (the whole input and output pipeline and the forward, no server; on the torch thread,
+   ``chorus.compute``), interleaved round by round: served ÷ in-process is what serving adds.
 2. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
    query per robot, batched: the context stays one robot's) versus centralized (one query holding every
    robot's cameras and state: the context grows with N). Parameters: one shared model for CHORUS and the
@@ -35,10 +37,11 @@ import tyro
 from chorus_client import PolicyClient
 from rich.console import Console
 
+from chorus import compute
 from chorus.models.config import get_model_config
 from chorus.models.flops import count_parameters, query_cost
 from chorus.models.pi05.model import Observation, Pi05Model
-from chorus.policy import Policy
+from chorus.policy import Policy, Query
 from chorus.training.presets import get_preset
 from chorus.training.trainer import train
 from common import args_dict, machine, median_ms, save, table
@@ -100,16 +103,24 @@ def start_server(
     raise RuntimeError("the server did not come up")
 
 
-def round_trips(ckpt: Path, policy: Policy, n: int, rounds: int, max_batch: int, args: Args) -> list[float]:
+def round_trips(
+    ckpt: Path, policy: Policy, n: int, rounds: int, max_batch: int, args: Args
+) -> tuple[list[float], list[float]]:
+    """ms per served query (N robots asking at once, each timed at its robot) and, interleaved round by
+    round with them while the server idles, ms per ``Policy.infer_batch`` of the same N queries in this
+    process (the whole pipeline and the forward, on the torch thread)."""
     proc, port = start_server(ckpt, max_batch, args.window_ms, args.threads, args.device)
     names = [list(policy.robots)[i % len(policy.robots)] for i in range(n)]
     clients = [PolicyClient("127.0.0.1", port, robot=r) for r in names]
     rng = np.random.default_rng(0)
     obs = [obs_for(policy, r, rng) for r in names]
+    queries = [Query(r, o) for r, o in zip(names, obs, strict=True)]
     for _ in range(3):
         for c, o in zip(clients, obs, strict=True):
             c.infer(o)  # warm-up
-    times: list[float] = []
+        compute.run(policy.infer_batch, queries)
+    served: list[float] = []
+    local: list[float] = []
     lock = threading.Lock()
     for _ in range(rounds):
         barrier = threading.Barrier(n)
@@ -119,60 +130,25 @@ def round_trips(ckpt: Path, policy: Policy, n: int, rounds: int, max_batch: int,
             t = time.perf_counter()
             clients[i].infer(obs[i])
             with lock:
-                times.append((time.perf_counter() - t) * 1e3)
+                served.append((time.perf_counter() - t) * 1e3)
 
         ts = [threading.Thread(target=one, args=(i,)) for i in range(n)]
         for t in ts:
             t.start()
         for t in ts:
             t.join()
+        t0 = time.perf_counter()
+        compute.run(policy.infer_batch, queries)
+        local.append((time.perf_counter() - t0) * 1e3)
     for c in clients:
         c.close()
     proc.terminate()
     proc.wait(30)
-    return times
+    return served, local
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
-    console = Console()
-    ckpt = make_checkpoint(args.config, Path(tempfile.mkdtemp(prefix="chorus_bench_serve_")))
-    policy = Policy.load(ckpt, device=args.device)
-    rows = []
-    for n in args.robots:
-        b = round_trips(ckpt, policy, n, args.rounds, 8, args)
-        s = round_trips(ckpt, policy, n, args.rounds, 1, args)
-        rows.append(
-            {
-                "robots": n,
-                "batched_p50": float(np.percentile(b, 50)),
-                "batched_p99": float(np.percentile(b, 99)),
-                "sequential_p50": float(np.percentile(s, 50)),
-                "sequential_p99": float(np.percentile(s, 99)),
-            }
-        )
-    one = rows[0]["batched_p50"] if rows[0]["robots"] == 1 else float("nan")
-    t1 = table(
-        f"{args.config} served on {args.device}: round trip per query (ms), N robots at once",
-        "N",
-        "batched p50",
-        "batched p99",
-        "one after another p50",
-        "one after another p99",
-        "batched p50 / N=1",
-    )
-    for r in rows:
-        t1.add_row(
-            str(r["robots"]),
-            f"{r['batched_p50']:.1f}",
-            f"{r['batched_p99']:.1f}",
-            f"{r['sequential_p50']:.1f}",
-            f"{r['sequential_p99']:.1f}",
-            f"{r['batched_p50'] / one:.2f}",
-        )
-    console.print(t1)
-
-    # ---------------------------------------------------------------- Table 1: decentralized vs centralized
+def table1_rows(args: Args) -> list[dict]:
+    """Context length and one query's latency, decentralized versus centralized (on the torch thread)."""
     mcfg = get_model_config(args.config)
     model = Pi05Model(mcfg).eval().to(args.device)
     params = count_parameters(mcfg)["total"]
@@ -210,6 +186,56 @@ def main(args: Args) -> dict:
                 "pi05_tflop_centralized": query_cost(full, cameras=cams * n, prompt_tokens=200).total / 1e12,
             }
         )
+    return table1
+
+
+def main(args: Args) -> dict:
+    compute.run(torch.set_num_threads, args.threads)
+    console = Console()
+    ckpt = compute.run(make_checkpoint, args.config, Path(tempfile.mkdtemp(prefix="chorus_bench_serve_")))
+    policy = compute.run(Policy.load, ckpt, device=args.device)
+    rows = []
+    for n in args.robots:
+        b, p = round_trips(ckpt, policy, n, args.rounds, 8, args)
+        s, _ = round_trips(ckpt, policy, n, args.rounds, 1, args)
+        rows.append(
+            {
+                "robots": n,
+                "batched_p50": float(np.percentile(b, 50)),
+                "batched_p99": float(np.percentile(b, 99)),
+                "sequential_p50": float(np.percentile(s, 50)),
+                "sequential_p99": float(np.percentile(s, 99)),
+                "in_process_p50": float(np.percentile(p, 50)),
+                "served_over_in_process": float(np.percentile(b, 50) / np.percentile(p, 50)),
+            }
+        )
+    one = rows[0]["batched_p50"] if rows[0]["robots"] == 1 else float("nan")
+    t1 = table(
+        f"{args.config} served on {args.device}: round trip per query (ms), N robots at once",
+        "N",
+        "batched p50",
+        "batched p99",
+        "one after another p50",
+        "one after another p99",
+        "batched p50 / N=1",
+        "in-process p50",
+        "served ÷ in-process",
+    )
+    for r in rows:
+        t1.add_row(
+            str(r["robots"]),
+            f"{r['batched_p50']:.1f}",
+            f"{r['batched_p99']:.1f}",
+            f"{r['sequential_p50']:.1f}",
+            f"{r['sequential_p99']:.1f}",
+            f"{r['batched_p50'] / one:.2f}",
+            f"{r['in_process_p50']:.1f}",
+            f"{r['served_over_in_process']:.2f}",
+        )
+    console.print(t1)
+
+    # ---------------------------------------------------------------- Table 1: decentralized vs centralized
+    table1 = compute.run(table1_rows, args)
     t2 = table(
         f"Table 1, measured ({args.config}, {args.device}) with pi05 analytic",
         "N",

@@ -518,3 +518,55 @@ def test_eval_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: P
     assert any(ln.startswith("success ") and "/1;" in ln for ln in lines)
     assert main(["eval", "grasps", str(checkpoint_sim), "basket_lift", "--gripper-open-below", "1.5"]) == 2
     assert "fraction in [0, 1)" in capsys.readouterr().err
+
+
+def test_torch_thread_runs_calls_in_order_raises_their_errors_and_nests() -> None:
+    from chorus import compute
+
+    names = [compute.run(lambda: threading.current_thread().name) for _ in range(2)]
+    assert names == [compute.THREAD_NAME] * 2 and not compute.on_torch_thread()
+    assert compute.run(lambda: compute.run(lambda: 7)) == 7  # a call from the thread itself runs inline
+    with pytest.raises(ValueError, match="bad"):
+        compute.run(lambda: (_ for _ in ()).throw(ValueError("bad")))
+    order: list[int] = []
+    futures = [compute.executor().submit(order.append, i) for i in range(20)]
+    for f in futures:
+        f.result(10)
+    assert order == list(range(20))
+    compute.executor().shutdown()  # the process's thread outlives any one server
+    assert compute.run(lambda: 1) == 1
+
+
+def test_evaluation_loads_and_serves_every_policy_on_the_torch_thread(checkpoint: Path) -> None:
+    """Torch work on two threads of one process slows both (benchmarks/torch_thread.py): a policy is
+    loaded, and every batch of every server runs, on the one torch thread."""
+    from chorus import compute
+    from chorus.runtime.evaluate import serve_checkpoints
+
+    seen: dict[str, set[str]] = {"load": set(), "batch": set()}
+
+    def load(path: str) -> Policy:
+        seen["load"].add(threading.current_thread().name)
+        pol = Policy.load(path)
+        infer_batch = pol.infer_batch
+
+        def recorded(queries, **kw):
+            seen["batch"].add(threading.current_thread().name)
+            return infer_batch(queries, **kw)
+
+        pol.infer_batch = recorded  # type: ignore[method-assign]
+        return pol
+
+    ckpts = {"kinova": checkpoint, "yam": checkpoint.parent / "copy"}
+    import shutil
+
+    shutil.copytree(checkpoint, ckpts["yam"], dirs_exist_ok=True)  # two checkpoints: two servers
+    with serve_checkpoints(ckpts, load) as connect:
+        for robot in ("kinova", "yam"):
+            with connect(robot) as client:
+                pol = Policy.load(checkpoint)
+                assert client.infer(good_obs(pol, robot))["actions"].shape == (
+                    pol.horizon,
+                    11 if robot == "kinova" else 7,
+                )
+    assert seen == {"load": {compute.THREAD_NAME}, "batch": {compute.THREAD_NAME}}

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from chorus import compute
 from chorus.console import console, progress, table
 from chorus.errors import ChorusError
 from chorus.runtime.settings import EvalSettings
@@ -97,7 +98,7 @@ def ensure_base(settings: DemoSettings) -> Path:
     cfg = dataclasses.replace(
         cfg, exp_name="base", runs_dir=str(settings.out / "runs"), data=dataclasses.replace(cfg.data, path=str(corpus))
     )
-    result = train(cfg)
+    result = compute.run(train, cfg)
     export_checkpoint(result.run, base)
     return base
 
@@ -129,7 +130,7 @@ def run_demo(settings: DemoSettings = DemoSettings()) -> dict[str, Any]:
         cfg = shortened_finetune(
             settings.task, data=out / "data", runs_dir=out / "runs", exp_name="demo", steps=settings.steps, init=base
         )
-        result = train(cfg)
+        result = compute.run(train, cfg)  # the thread that serves it next (chorus.compute)
         console.print(f"   {result.steps} steps, final loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
     with (
         _stage("serving + decentralized rollouts", timings),

@@ -68,14 +68,15 @@ class Serve:
     def run(self) -> None:
         import logging
 
+        from chorus import compute
         from chorus.eval.methods import method_of_checkpoint
         from chorus.serving.server import PolicyServer
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         api_key = resolve_api_key(self.api_key, self.api_key_file, os.environ.get(API_KEY_ENV))
-        policy = method_of_checkpoint(self.checkpoint).load(
-            self.checkpoint, device=self.device, noise_scale=self.noise_scale
-        )
+        # loaded on the thread that will run every batch: torch work on two threads slows both (chorus.compute)
+        load = method_of_checkpoint(self.checkpoint).load
+        policy = compute.run(load, self.checkpoint, device=self.device, noise_scale=self.noise_scale)
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms,
                               max_connections=self.max_connections, idle_timeout_s=self.idle_timeout_s)  # fmt: skip

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from chorus import compute
 from chorus.console import console, progress
 from chorus.errors import ChorusError
 from chorus.eval.methods import Budget, get_method
@@ -145,7 +146,8 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
         return json.loads(done.read_text())
     data = ensure_data(s, task)
     t0 = time.perf_counter()
-    robots = get_method(method).train(task, data, out, seed, s.budget)
+    # on the torch thread that will also serve the models (chorus.compute)
+    robots = compute.run(get_method(method).train, task, data, out, seed, s.budget)
     info = {"robots": robots, "train_s": time.perf_counter() - t0, "key": key, "data": str(data)}
     _write_json(done, info)
     return info

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from chorus_client import PolicyClient
 
+from chorus import compute
 from chorus.runtime.deployment import DECENTRALIZED, Deployment
 from chorus.runtime.rollout import EpisodeReport, run_rollout
 from chorus.runtime.settings import EvalSettings
@@ -29,7 +30,8 @@ def serve_checkpoints(
     checkpoints: str | Path | Mapping[str, str | Path], load: Loader, *, api_key: str | None = None
 ) -> Iterator[Connect]:
     """Serve one checkpoint for the whole team, or ``{robot: checkpoint}``, each loaded with ``load``;
-    yields ``connect(name)``. Servers listen on 127.0.0.1 (free ports) and stop on exit."""
+    yields ``connect(name)``. Servers listen on 127.0.0.1 (free ports) and stop on exit. Policies are loaded
+    on the torch thread that runs their batches (``chorus.compute``)."""
     from chorus.serving.server import PolicyServer
 
     per_robot = dict(checkpoints) if isinstance(checkpoints, Mapping) else None
@@ -37,7 +39,7 @@ def serve_checkpoints(
     servers: dict[str, tuple[PolicyServer, int]] = {}
     try:
         for path in paths:
-            server = PolicyServer(load(path), port=0, api_key=api_key)
+            server = PolicyServer(compute.run(load, path), port=0, api_key=api_key)
             servers[path] = (server, server.start_in_thread())
 
         def connect(name: str) -> PolicyClient:

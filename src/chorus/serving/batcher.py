@@ -1,17 +1,16 @@
 """Micro-batching: queries that arrive within a short window go through the model together.
 
 The first query of a batch waits at most ``window_ms`` for company, and a batch holds at most
-``max_batch`` queries; the model runs in one worker thread, so the event loop keeps receiving while it
-works (queries that arrive meanwhile form the next batch). A batch does not wait for company that cannot
-come: given ``senders`` (how many clients could have a query in it: the server's open sessions, each
-with at most one query in flight), it closes as soon as it holds that many — a lone robot's query goes
-straight to the model.
+``max_batch`` queries; the model runs on the process's torch thread (``chorus.compute``), so the event
+loop keeps receiving while it works (queries that arrive meanwhile form the next batch). A batch does not
+wait for company that cannot come: given ``senders`` (how many clients could have a query in it: the
+server's open sessions, each with at most one query in flight), it closes as soon as it holds that many:
+a lone robot's query goes straight to the model.
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import logging
 import time
@@ -20,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chorus import compute
 from chorus.policy import Query
 
 log = logging.getLogger("chorus.serving")
@@ -46,7 +46,7 @@ class MicroBatcher:
         self.infer_batch, self.max_batch, self.window = infer_batch, max_batch, window_ms / 1e3
         self.senders = senders  # None: unknown, every batch waits out its window
         self._queue: asyncio.Queue[tuple[Query, float, asyncio.Future]] = asyncio.Queue()
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-infer")
+        self._pool = compute.executor()  # every forward on the process's one torch thread
         self._task: asyncio.Task | None = None
         self.batches: list[int] = []  # sizes of the batches run, for tests and logs
 
@@ -58,7 +58,6 @@ class MicroBatcher:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
-        self._pool.shutdown(wait=False, cancel_futures=True)
 
     async def submit(self, query: Query) -> tuple[np.ndarray, Timing]:
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
