@@ -25,6 +25,7 @@ from chorus.data.team import team_prompt
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.models.inputs import inputs_for_checkpoint
+from chorus.models.pi05.guidance import MAX_GUIDANCE, Inpainting, soft_mask
 from chorus.transforms import RobotPipeline
 
 
@@ -45,7 +46,8 @@ DEFAULT_NOISE_SCALE = 0.0
 
 #: What a query may hold: the robot's name, its own cameras and state, and optionally a task instruction,
 #: as ``prompt`` (openpi's clients) or ``task``. Any other key is an error.
-OBSERVATION_KEYS = frozenset({"robot", "images", "state", "task", "prompt"})
+#: ``prev_actions`` and ``delay`` are optional, for real-time chunking (``check_stitch``); openpi's clients omit them.
+OBSERVATION_KEYS = frozenset({"robot", "images", "state", "task", "prompt", "prev_actions", "delay"})
 MAX_INSTRUCTION_CHARS = 500
 
 
@@ -84,6 +86,35 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
     if not np.isfinite(state).all():
         raise ObservationError("'state' holds NaN or inf")
     instruction(obs)  # 'task' / 'prompt' well formed
+    check_stitch(spec, obs, None)
+
+
+def check_stitch(spec: EmbodimentSpec, obs: Mapping[str, Any], horizon: int | None) -> tuple[np.ndarray, int] | None:
+    """A query's real-time chunking request, checked: ``prev_actions`` (L, action_dim), what the robot's
+    running chunk commands from this observation's tick on, in its own units, 1 <= L <= ``horizon``; and
+    ``delay`` d, 0 <= d <= L, the ticks it will execute before the answer can start. Both or neither."""
+    has = [k in obs for k in ("prev_actions", "delay")]
+    if not any(has):
+        return None
+    if not all(has):
+        raise ObservationError("real-time chunking sends both 'prev_actions' and 'delay'")
+    prev, delay = obs["prev_actions"], obs["delay"]
+    if (
+        not isinstance(prev, np.ndarray)
+        or prev.dtype.kind not in "fiu"
+        or prev.ndim != 2
+        or prev.shape[1] != spec.action_dim
+    ):
+        got = f"{prev.dtype} {prev.shape}" if isinstance(prev, np.ndarray) else type(prev).__name__
+        raise ObservationError(f"'prev_actions' must be numeric (L, {spec.action_dim}), got {got}")
+    top = len(prev) if horizon is None else horizon
+    if not 1 <= len(prev) <= top:
+        raise ObservationError(f"'prev_actions' holds {len(prev)} actions; send 1 to {top} (the horizon)")
+    if not np.isfinite(prev).all():
+        raise ObservationError("'prev_actions' holds NaN or inf")
+    if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or not 0 <= delay <= len(prev):
+        raise ObservationError(f"'delay' must be an integer number of ticks in [0, {len(prev)}], got {shown(delay)}")
+    return prev.astype(np.float64), int(delay)
 
 
 def instruction(obs: Mapping[str, Any]) -> str | None:
@@ -139,6 +170,7 @@ class Policy:
         device: str = "cpu",
         num_steps: int | None = None,
         noise_scale: float = DEFAULT_NOISE_SCALE,
+        max_guidance: float = MAX_GUIDANCE,
     ) -> None:
         self.model, self.checkpoint, self.device = model.to(device), ckpt, device
         self.meta, self.stats = read_meta(ckpt)
@@ -159,6 +191,10 @@ class Policy:
         }
         self.num_steps = num_steps
         self.noise_scale = check_noise_scale(noise_scale)
+        if not (np.isfinite(max_guidance) and max_guidance >= 0):
+            raise ChorusError(f"the maximum guidance weight must be a finite number >= 0, got {max_guidance}")
+        #: real-time chunking's maximum guidance weight β (0: the frozen prefix only, no guidance)
+        self.max_guidance = float(max_guidance)
 
     @classmethod
     def load(
@@ -169,10 +205,11 @@ class Policy:
         use_ema: bool = True,
         num_steps: int | None = None,
         noise_scale: float = DEFAULT_NOISE_SCALE,
+        max_guidance: float = MAX_GUIDANCE,
     ) -> Policy:
         check_noise_scale(noise_scale)  # before the weights load
         model, ckpt = load_policy_model(path, device=device, use_ema=use_ema)
-        return cls(model, ckpt, device=device, num_steps=num_steps, noise_scale=noise_scale)
+        return cls(model, ckpt, device=device, num_steps=num_steps, noise_scale=noise_scale, max_guidance=max_guidance)
 
     @property
     def horizon(self) -> int:
@@ -187,6 +224,13 @@ class Policy:
             "source": self.meta.source,
             "horizon": self.horizon,
             "noise_scale": self.noise_scale,
+            "stitching": {
+                "keys": ["prev_actions", "delay"],
+                "max_guidance": self.max_guidance,
+                "note": "optional real-time chunking: the running chunk from this tick on (L, action_dim) in the "
+                "robot's units and the ticks d it executes before the answer starts; the answer's first d "
+                "actions are those",
+            },
             "instruction": {
                 "keys": ["prompt", "task"],
                 "max_chars": MAX_INSTRUCTION_CHARS,
@@ -203,6 +247,7 @@ class Policy:
         if robot not in self.robots:
             raise ObservationError(f"unknown robot {shown(robot)}; this policy serves {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs)
+        check_stitch(self.robots[robot].spec, obs, self.horizon)
         text = instruction(obs)
         if self.meta.source == "corpus" and text is None:
             raise ObservationError("this policy was trained on single-robot tasks: send the 'task' (or 'prompt') text")
@@ -232,6 +277,25 @@ class Policy:
             "state_dim_mask": torch.from_numpy(out["state_dim_mask"]),
             "images": {s: torch.from_numpy(v) for s, v in out["images"].items()},
             "image_masks": {s: torch.tensor(v) for s, v in out["image_masks"].items()},
+            **self._stitch_target(q, out["action_dim_mask"]),
+        }
+
+    def _stitch_target(self, q: Query, dim_mask: np.ndarray) -> dict[str, torch.Tensor]:
+        """The running chunk as the model's normalised, padded target (H, 32), its soft mask (H, 32) and
+        delay; zeros (no guidance) for a query without one."""
+        h, width = self.horizon, len(dim_mask)
+        target, weights, delay = np.zeros((h, width), np.float32), torch.zeros(h, width), 0
+        req = check_stitch(self.robots[q.robot].spec, q.obs, h)
+        if req is not None:
+            prev, delay = req
+            state = np.asarray(q.obs["state"], np.float64)
+            t = self.pipelines[q.robot].action_inputs(prev, state)  # (L, 32)
+            target[: len(t)] = t
+            weights = soft_mask(delay, len(t), h)[:, None] * torch.from_numpy(dim_mask.astype(np.float32))
+        return {
+            "stitch_target": torch.from_numpy(target),
+            "stitch_weights": weights,
+            "stitch_delay": torch.tensor(delay),
         }
 
     @torch.no_grad()
@@ -252,8 +316,15 @@ class Policy:
     @torch.no_grad()
     def sample(self, items: Sequence[Mapping[str, Any]], *, noise: torch.Tensor | None = None) -> np.ndarray:
         """Prepared items (:meth:`prepare`) -> (B, H, action_dim) float32 chunks, still normalised and padded."""
-        obs = self.inputs.observation(default_collate(list(items))).to(self.device)
-        out = self.model.sample_actions(obs, noise=noise, num_steps=self.num_steps, noise_scale=self.noise_scale)
+        batch = default_collate(list(items))
+        obs = self.inputs.observation(batch).to(self.device)
+        inpaint = None
+        if "stitch_weights" in batch and (batch["stitch_weights"].any() or batch["stitch_delay"].any()):
+            inpaint = Inpainting(batch["stitch_target"].to(self.device), batch["stitch_weights"].to(self.device),
+                                 batch["stitch_delay"].to(self.device), max_guidance=self.max_guidance)  # fmt: skip
+        out = self.model.sample_actions(
+            obs, noise=noise, num_steps=self.num_steps, noise_scale=self.noise_scale, inpaint=inpaint
+        )
         return out.float().cpu().numpy()
 
     def infer(self, robot: str, obs: Mapping[str, Any], *, noise: torch.Tensor | None = None) -> np.ndarray:

@@ -267,6 +267,12 @@ class RobotPipeline:
         out["images"], out["image_masks"] = images, masks
         return out
 
+    def action_inputs(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """(L, action_dim) absolute actions in the robot's units -> (L, 32) as the model predicts them
+        (deltas from ``state`` where the model predicts deltas, normalised, padded): the inverse of
+        :meth:`outputs` up to its clipping."""
+        return pad_dims(self.action_norm.normalize(self.delta.to_delta(np.asarray(actions, np.float64), state)))[0]
+
     def outputs(self, actions: np.ndarray, state: np.ndarray | None = None, *, clip: bool = True) -> np.ndarray:
         """Model actions (..., 32) normalised -> (..., action_dim) absolute, in the robot's own units
         (clipped to limits). ``state``: the raw (state_dim,) state the query was made from (needed with

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +12,7 @@ import tyro
 
 from chorus.console import console, err_console
 from chorus.errors import ChorusError
+from chorus.models.pi05.guidance import MAX_GUIDANCE
 from chorus.policy import DEFAULT_NOISE_SCALE
 
 API_KEY_ENV = "CHORUS_API_KEY"
@@ -64,6 +66,9 @@ class Serve:
     #: multiply the sampler's starting noise by this (0, the default: each observation's deterministic
     #: chunk, as the reports evaluate; 1: π0.5's sampling; docs/serving.md)
     noise_scale: float = DEFAULT_NOISE_SCALE
+    #: real-time chunking's maximum guidance weight β for queries that send their running chunk
+    #: (``prev_actions``, ``delay``); 0 keeps only the frozen prefix (docs/serving.md)
+    max_guidance: float = MAX_GUIDANCE
 
     def run(self) -> None:
         import logging
@@ -76,7 +81,11 @@ class Serve:
         api_key = resolve_api_key(self.api_key, self.api_key_file, os.environ.get(API_KEY_ENV))
         # loaded on the thread that will run every batch: torch work on two threads slows both (chorus.compute)
         load = method_of_checkpoint(self.checkpoint).load
+        if not (math.isfinite(self.max_guidance) and self.max_guidance >= 0):
+            raise ChorusError(f"--max-guidance must be a finite number >= 0, got {self.max_guidance}")
         policy = compute.run(load, self.checkpoint, device=self.device, noise_scale=self.noise_scale)
+        if hasattr(policy, "max_guidance"):  # a CHORUS policy (a diffusion policy refuses stitching queries)
+            policy.max_guidance = self.max_guidance
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms,
                               max_connections=self.max_connections, idle_timeout_s=self.idle_timeout_s)  # fmt: skip

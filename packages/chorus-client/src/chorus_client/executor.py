@@ -17,9 +17,19 @@ rarely exactly open; a few percent of closing moves the fingers, the robot's sta
 policy that reads its own gripper state can take that for the start of a grasp and close early
 (docs/experiments_log.md, the YAM).
 
-``blend`` > 0 cross-fades chunk boundaries (like ACT's temporal ensembling, over a fixed window): for the
-first ``blend`` ticks of a new chunk the command is ``w·new + (1 - w)·old`` with ``w`` rising linearly
-to 1, where ``old`` is what the previous chunk planned for that tick (while it still has one).
+How a new chunk joins the running one is ``stitch``:
+
+- ``"none"``: the new chunk takes over at its index ``now - q``;
+- ``"blend"`` (``blend`` > 0 ticks): a cross-fade, like ACT's temporal ensembling over a fixed window: for
+  the first ``blend`` ticks of a new chunk the command is ``w·new + (1 - w)·old`` with ``w`` rising
+  linearly to 1, where ``old`` is what the previous chunk planned for that tick (while it still has one);
+- ``"rtc"``: real-time chunking (Black, Galliker, Levine 2025). Each query also sends ``prev_actions``,
+  what the running chunk commands from the query's tick on, and ``delay``, the ticks it expects to
+  execute before the answer can start (its measured latency, rounded up); the server samples the new
+  chunk by inpainting: its first ``delay`` actions are those, and the rest of the overlap is guided
+  towards the running chunk. A CHORUS server takes these keys; an openpi-style client simply omits them.
+
+``stats.switch_ticks`` records the ticks on which a chunk replaced another, for measuring the jumps there.
 
 Time is counted in control ticks, so the same executor runs against a wall clock (a robot) or a
 simulated one (rollouts), given a matching requester.
@@ -97,6 +107,10 @@ class ExecutorStats:
     dropped: int = 0  # actions skipped because they elapsed during inference
     held: int = 0  # ticks on which the last command was held (no usable chunk)
     latency_ticks: list[int] = field(default_factory=list)
+    switch_ticks: list[int] = field(default_factory=list)  # ticks whose command came first from a new chunk
+
+
+STITCHES = ("none", "blend", "rtc")
 
 
 class ChunkExecutor:
@@ -114,6 +128,7 @@ class ChunkExecutor:
         blend: int = 0,
         grippers: list[int] | tuple[int, ...] | np.ndarray = (),
         open_below: float = DEFAULT_OPEN_BELOW,
+        stitch: str | None = None,
     ) -> None:
         self.requester: Requester = requester if hasattr(requester, "poll") else ThreadRequester(requester)  # type: ignore[arg-type]
         self.hz, self.execute = float(hz), int(execute)
@@ -122,6 +137,11 @@ class ChunkExecutor:
         if blend < 0:
             raise ValueError(f"blend must be >= 0 ticks, got {blend}")
         self.blend = int(blend)
+        self.stitch = stitch if stitch is not None else ("blend" if blend else "none")
+        if self.stitch not in STITCHES:
+            raise ValueError(f"stitch is one of {STITCHES}, got {stitch!r}")
+        if (self.stitch == "blend") != (self.blend > 0):
+            raise ValueError("stitch='blend' needs blend > 0 ticks, and blend > 0 means stitch='blend'")
         if not 0.0 <= open_below < 1.0:
             raise ValueError(f"open_below is a fraction of the gripper's range in [0, 1), got {open_below}")
         self.grippers = np.asarray(grippers, dtype=np.int64).reshape(-1)
@@ -138,6 +158,7 @@ class ChunkExecutor:
         self.asked_at: int | None = None
         self.last = None if initial is None else self.clip(np.asarray(initial, np.float32))
         self.k = 0
+        self._replaces = False  # the current chunk replaced another and has not yet given a command
         self.stats = ExecutorStats()
 
     @property
@@ -169,6 +190,7 @@ class ChunkExecutor:
             self.stats.refused += 1  # it arrived after all of its actions were due
             return
         self._prev = (self.chunk, self.start) if self.blend and self.chunk is not None else None
+        self._replaces = self.chunk is not None
         self.chunk, self.start, self.arrived = self.clip(chunk), q, self.k
         self.stats.chunks += 1
         self.stats.dropped += lat
@@ -184,6 +206,15 @@ class ChunkExecutor:
         w = (ran + 1) / (self.blend + 1)
         return (w * new + (1.0 - w) * old_chunk[j]).astype(np.float32)
 
+    def _with_plan(self, obs: dict[str, Any], k: int) -> dict[str, Any]:
+        """With ``stitch="rtc"``, the query also carries the running chunk from tick ``k`` on and the delay."""
+        if self.stitch != "rtc" or self.chunk is None:
+            return obs
+        prev = self.chunk[k - self.start :]
+        if not len(prev):
+            return obs
+        return {**obs, "prev_actions": prev, "delay": min(len(prev), math.ceil(self._latency))}
+
     def tick(self, obs: dict[str, Any] | Callable[[], dict[str, Any]]) -> np.ndarray | None:
         """The command for this control tick (None only before any chunk arrived and without ``initial``).
         ``obs`` may be a callable, so the observation is taken only on ticks that ask for a chunk."""
@@ -196,13 +227,16 @@ class ChunkExecutor:
         ran = k - self.arrived  # actions of this chunk executed so far
         due = idx is None or ran >= self.execute - self.lead or idx >= len(self.chunk) - self.lead
         if not self.requester.busy and due:
-            self.requester.submit(obs() if callable(obs) else obs, k)
+            self.requester.submit(self._with_plan(obs() if callable(obs) else obs, k), k)
             self.asked_at = k
             self.stats.requests += 1
         late = self.asked_at is not None and k - self.asked_at > self.deadline_ticks
         usable = self.chunk is not None and idx is not None and idx < len(self.chunk)
         if usable and (ran < self.execute or not late):
             self.last = self._dead_band(self._blended(idx, ran))
+            if self._replaces:
+                self.stats.switch_ticks.append(k)
+                self._replaces = False
         else:
             self.stats.held += 1 if self.chunk is not None or self.last is not None else 0
         self.k += 1

@@ -86,6 +86,8 @@ class DiffusionRobots:
         if robot not in self.robots:
             raise ObservationError(f"unknown robot {shown(robot)}; this server holds {sorted(self.robots)}")
         check_observation(robot, self.robots[robot].spec, obs, history=self.models[robot].cfg.n_obs_steps)
+        if "prev_actions" in obs or "delay" in obs:
+            raise ObservationError("a diffusion policy does not stitch chunks: run it without real-time chunking")
         text, trained = instruction(obs), self.robots[robot].task
         if text is not None and text != trained.strip():
             raise ObservationError(

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from chorus.models.config import Pi05Config
 from chorus.models.pi05.attention import KVCache, make_attention_mask, positions_from_pad, run_streams
 from chorus.models.pi05.gemma import GemmaStream
+from chorus.models.pi05.guidance import Inpainting
 from chorus.models.pi05.siglip import SiglipVisionTower
 
 
@@ -305,12 +306,14 @@ class Pi05Model(nn.Module):
         num_steps: int | None = None,
         use_cache: bool = True,
         noise_scale: float = 1.0,
+        inpaint: Inpainting | None = None,
     ) -> Tensor:
         """Integrate the flow from tau = 1 (noise) to 0 with Euler steps -> actions (B, H, 32), normalised.
 
         ``noise_scale`` multiplies the drawn starting noise (1: π0.5's sampling; 0: the deterministic chunk
         the flow carries the origin to); a given ``noise`` is used as it is. ``use_cache=False`` re-encodes
-        the prefix jointly at every step (slower; the same result).
+        the prefix jointly at every step (slower; the same result). ``inpaint``: real-time chunking, each
+        step guided towards the chunk still executing and its frozen prefix kept (``guidance.py``).
         """
         c = self.config
         steps = num_steps or c.num_steps
@@ -321,11 +324,28 @@ class Pi05Model(nn.Module):
         x = noise.float()
         cache = self.encode_prefix(obs) if use_cache else None
         dt = -1.0 / steps
+        guided = inpaint is not None and inpaint.max_guidance > 0
         for i in range(steps):
-            tau = torch.full((b,), 1.0 + i * dt, device=device)
-            v = self.denoise(cache, x, tau) if cache is not None else self.predict_velocity(obs, x, tau)
+            t = 1.0 + i * dt
+            tau = torch.full((b,), t, device=device)
+            if guided:
+                v = self._guided_velocity(obs, cache, x, tau, t, inpaint)
+            else:
+                v = self.denoise(cache, x, tau) if cache is not None else self.predict_velocity(obs, x, tau)
             x = x + dt * v
-        return x
+        return x if inpaint is None else inpaint.freeze(x)
+
+    def _guided_velocity(
+        self, obs: Observation, cache: PrefixCache | None, x: Tensor, tau: Tensor, t: float, inpaint: Inpainting
+    ) -> Tensor:
+        """v - w(t) (∂â/∂x)^T [W ⊙ (target - â)], â = x - t v: one vector-Jacobian product per step."""
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)  # (B, H, 32)
+            v = self.denoise(cache, xg, tau) if cache is not None else self.predict_velocity(obs, xg, tau)
+            clean = xg - t * v  # the step's estimate of the finished chunk
+            err = (inpaint.target.to(clean) - clean.detach()) * inpaint.weights.to(clean)
+            (g,) = torch.autograd.grad(clean, xg, grad_outputs=err)
+        return (v - inpaint.guidance_weight(t) * g).detach()
 
 
 #: Parameters that stay float32 when the rest of the model is cast to bfloat16 (openpi's choice).
