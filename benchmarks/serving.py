@@ -11,7 +11,10 @@ centralized context length and latency (the paper's Table 1, measured).
    another). p50/p99 over all queries. Against them, the same N queries through ``Policy.infer_batch`` in
    this process (the whole input and output pipeline and the forward, no server; on the torch thread,
    ``chorus.compute``), interleaved round by round: served ÷ in-process is what serving adds.
-2. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
+2. Real-time chunking's cost: the same N queries through ``Policy.infer_batch`` plain and with a running
+   chunk to inpaint (``prev_actions`` of H - 10 actions, ``delay`` 3; guidance takes a vector-Jacobian
+   product through the action expert at every sampling step), interleaved, ``rounds`` times.
+3. Context length and one query's latency, N = 1..8 robots with two cameras each: decentralized (one
    query per robot, batched: the context stays one robot's) versus centralized (one query holding every
    robot's cameras and state: the context grows with N). Parameters: one shared model for CHORUS and the
    centralized policy, N models for per-robot policies without weight sharing. Full-size pi05 FLOPs per
@@ -147,6 +150,25 @@ def round_trips(
     return served, local
 
 
+def stitch_cost(policy: Policy, n: int, rounds: int) -> dict[str, float]:
+    """ms per ``infer_batch`` of N queries without and with real-time chunking (call on the torch thread)."""
+    names = [list(policy.robots)[i % len(policy.robots)] for i in range(n)]
+    rng = np.random.default_rng(0)
+    plain = [Query(r, obs_for(policy, r, rng)) for r in names]
+    running = [policy.infer(q.robot, q.obs)[: policy.horizon - 10] for q in plain]
+    rtc = [Query(q.robot, {**q.obs, "prev_actions": p, "delay": 3}) for q, p in zip(plain, running, strict=True)]
+    a: list[float] = []
+    b: list[float] = []
+    for i in range(rounds + 2):
+        for qs, out in ((plain, a), (rtc, b)):
+            t = time.perf_counter()
+            policy.infer_batch(qs)
+            if i >= 2:  # warm-up
+                out.append((time.perf_counter() - t) * 1e3)
+    return {"robots": n, "plain_p50": float(np.median(a)), "rtc_p50": float(np.median(b)),
+            "ratio": float(np.median(b) / np.median(a))}  # fmt: skip
+
+
 def table1_rows(args: Args) -> list[dict]:
     """Context length and one query's latency, decentralized versus centralized (on the torch thread)."""
     mcfg = get_model_config(args.config)
@@ -235,6 +257,12 @@ def main(args: Args) -> dict:
     console.print(t1)
 
     # ---------------------------------------------------------------- Table 1: decentralized vs centralized
+    stitch = [compute.run(stitch_cost, policy, n, args.rounds) for n in sorted({args.robots[0], args.robots[-1]})]
+    t3 = table(f"{args.config}: real-time chunking's cost per batch (ms, in-process)", "N", "plain p50", "rtc p50",
+               "rtc ÷ plain")  # fmt: skip
+    for r in stitch:
+        t3.add_row(str(r["robots"]), f"{r['plain_p50']:.1f}", f"{r['rtc_p50']:.1f}", f"{r['ratio']:.2f}")
+    console.print(t3)
     table1 = compute.run(table1_rows, args)
     t2 = table(
         f"Table 1, measured ({args.config}, {args.device}) with pi05 analytic",
@@ -267,6 +295,7 @@ def main(args: Args) -> dict:
             "machine": machine(),
             "args": args_dict(args),
             "round_trip_ms": rows,
+            "stitch_cost_ms": stitch,
             "table1": table1,
         },
         args.out,

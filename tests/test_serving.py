@@ -570,3 +570,31 @@ def test_evaluation_loads_and_serves_every_policy_on_the_torch_thread(checkpoint
                     11 if robot == "kinova" else 7,
                 )
     assert seen == {"load": {compute.THREAD_NAME}, "batch": {compute.THREAD_NAME}}
+
+
+def test_rollout_with_real_time_chunking_and_a_late_start(checkpoint_sim: Path, monkeypatch) -> None:
+    """``stitch="rtc"`` reaches every executor (its queries carry the running chunk, the server answers
+    them) and the boundary jumps are measured; a robot that starts late gets no command until then."""
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks.basket_lift import BasketLift
+    from chorus.sim.team import RobotHandle
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 4.0)
+    first: dict[str, float] = {}
+    act = RobotHandle.act
+
+    def recording(self, action) -> None:
+        first.setdefault(self.name, self.now())
+        act(self, action)
+
+    monkeypatch.setattr(RobotHandle, "act", recording)
+    srv = PolicyServer(Policy.load(checkpoint_sim), port=0)
+    port = srv.start_in_thread()
+    try:
+        settings = EvalSettings(stitch="rtc", execution_s=1.0, start_delay_s={"kinova": 1.5})
+        rep = run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), settings, seed=5)
+    finally:
+        srv.stop()
+    for name, s in rep.robots.items():
+        assert s["errors"] == 0 and s["chunks"] >= 2 and len(s["switch_jump"]) == s["chunks"] - 1, (name, s)
+    assert first["arx"] < 0.2 and first["kinova"] >= 1.5 - 1e-6, first

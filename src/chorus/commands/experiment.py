@@ -1,4 +1,4 @@
-"""`chorus experiment q1|q2|q3|q4|table1|all|prune`: the paper's questions rerun in simulation under the
+"""`chorus experiment q1|q2|q3|q4|async|table1|all|prune`: the paper's questions rerun in simulation under the
 evaluation protocol, with one report per question (``chorus.eval``)."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ class ExperimentCommand:
     write reports/<question>/report.md (goals, intervals, paired tests, chart, ablations, videos) and
     reports/README.md. Interrupted runs resume. `prune` deletes cached cells no report uses."""
 
-    name: tyro.conf.Positional[str]  # q1 | q2 | q3 | q4 | table1 | all | prune
+    name: tyro.conf.Positional[str]  # q1 | q2 | q3 | q4 | async | table1 | all | prune
     harness: Annotated[HarnessSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=HarnessSettings)
     #: the evaluation of every cell (the canonical one is the library's defaults; anything else makes
     #: cells of its own and is said in the reports)

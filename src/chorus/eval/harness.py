@@ -30,6 +30,7 @@ from chorus.eval.protocol import (
     Experiment,
     Outcome,
     Variant,
+    apply_changes,
     cell_key,
     digest,
     model_key,
@@ -77,7 +78,7 @@ class Cell:
 
     def settings(self, base: EvalSettings) -> EvalSettings:
         s = self.variant.settings(base)
-        return dataclasses.replace(s, **dict(self.ablation.changes)) if self.ablation else s
+        return apply_changes(s, self.ablation.changes) if self.ablation else s
 
     def key(self, s: HarnessSettings, base: EvalSettings) -> dict[str, Any]:
         return cell_key(models_key(s, self.task, self.method, self.seed), self.settings(base))
@@ -116,7 +117,7 @@ def experiment_cells(exp: Experiment, s: HarnessSettings, *, selected: bool = Tr
             if not exp.runs(task, method) or (selected and s.methods and method not in s.methods):
                 continue
             for seed in range(s.seeds):
-                out += [Cell(task, method, seed, v) for v in exp.variants]
+                out += [Cell(task, method, seed, v) for v in exp.variants if v.runs(method)]
                 if s.ablations:
                     out += [Cell(task, method, seed, exp.variants[0], a) for a in exp.ablations if method in a.methods]
     return out

@@ -40,15 +40,37 @@ DEMOS = {"basket_lift": 60, "handover": 60, "tape_measure": 60, "three_robot_tra
 SHORT_STREAMS = {"three_robot_transport": {"kinova": 16 / 34}}
 
 
+def apply_changes(base: EvalSettings, changes: tuple[tuple[str, Any], ...]) -> EvalSettings:
+    """``base`` with (field, value) changes. Kept hashable, so a value for ``latency`` is itself a tuple
+    of (LatencyModel field, value) pairs changed on the base's latency, and a dict field's value is a
+    tuple of (key, value) pairs."""
+    out = {}
+    for name, value in changes:
+        if name == "latency":
+            lat = {k: dict(v) if k == "network_ms" else v for k, v in value}
+            out[name] = dataclasses.replace(base.latency, **lat)
+        elif name == "start_delay_s":
+            out[name] = dict(value)
+        else:
+            out[name] = value
+    return dataclasses.replace(base, **out)
+
+
 @dataclass(frozen=True)
 class Variant:
-    """One way a question evaluates its models: the canonical settings with these changes."""
+    """One way a question evaluates its models: the canonical settings with these changes
+    (``apply_changes``); ``methods``: only these methods are evaluated under it (default every one)."""
 
     name: str
     changes: tuple[tuple[str, Any], ...] = ()  # (EvalSettings field, value) pairs
+    methods: tuple[str, ...] = ()
+    label: str = ""
 
     def settings(self, base: EvalSettings) -> EvalSettings:
-        return dataclasses.replace(base, **dict(self.changes))
+        return apply_changes(base, self.changes)
+
+    def runs(self, method: str) -> bool:
+        return not self.methods or method in self.methods
 
 
 STANDARD = (Variant("standard"),)
@@ -190,7 +212,69 @@ class Ahead:
         return GoalResult(text, mean, lo, hi, met, detail)
 
 
-Goal = AtLeast | Ahead
+@dataclass(frozen=True)
+class HoldsUp:
+    """A method's success under ``variant`` is no lower than under ``reference`` minus the half-width of
+    the reference's Wilson interval (what "no lower, within the interval" can mean on 60 rollouts)."""
+
+    method: str
+    task: str
+    variant: str
+    reference: str = "standard"
+    text: str = ""
+
+    def evaluate(self, outcomes: Outcomes, label: Callable[[str], str]) -> GoalResult:
+        got, ref = outcomes(self.task, self.method, self.variant), outcomes(self.task, self.method, self.reference)
+        text = self.text or f"{label(self.method)} under {self.variant} no lower than under {self.reference}"
+        if not got or not ref:
+            return GoalResult(text, float("nan"), float("nan"), float("nan"), None)
+        rate, lo, hi = _rate(got)
+        r0, lo0, hi0 = _rate(ref)
+        slack = (hi0 - lo0) / 2
+        detail = f"{sum(o.success for o in got)}/{len(got)} against {sum(o.success for o in ref)}/{len(ref)}"
+        return GoalResult(text, rate - r0, lo - r0, hi - r0, rate >= r0 - slack, f"{detail}; allowed −{slack:.2f}")
+
+
+RobotStats = Callable[[str, str, str], list[dict[str, Any]]]  # (task, method, variant) -> per episode and robot
+
+
+@dataclass(frozen=True)
+class Smoother:
+    """The median chunk-boundary jump (``switch_jump`` of every robot's switches, pooled) under
+    ``variant`` is at most ``factor`` times that under ``reference``; measured is the ratio, with a
+    bootstrap interval over the switches."""
+
+    method: str
+    task: str
+    variant: str
+    reference: str
+    factor: float = 0.5
+    text: str = ""
+
+    def evaluate_stats(self, stats: RobotStats, label: Callable[[str], str]) -> GoalResult:
+        import numpy as np
+
+        text = self.text or (
+            f"{label(self.method)}: boundary jumps under {self.variant} ≤ {self.factor:g}× {self.reference}"
+        )
+        a = [j for r in stats(self.task, self.method, self.variant) for j in r.get("switch_jump", [])]
+        b = [j for r in stats(self.task, self.method, self.reference) for j in r.get("switch_jump", [])]
+        if not a or not b:
+            return GoalResult(text, float("nan"), float("nan"), float("nan"), None)
+        rng = np.random.default_rng(0)
+        xa, xb = np.asarray(a), np.asarray(b)
+        ratio = float(np.median(xa) / max(np.median(xb), 1e-12))
+        boots = [
+            np.median(rng.choice(xa, len(xa))) / max(np.median(rng.choice(xb, len(xb))), 1e-12) for _ in range(2000)
+        ]
+        lo, hi = (float(v) for v in np.percentile(boots, [2.5, 97.5]))
+        detail = (
+            f"median jump {np.median(xa):.4f} vs {np.median(xb):.4f} of the range ({len(xa)} and {len(xb)} switches)"
+        )
+        return GoalResult(text, ratio, lo, hi, ratio <= self.factor, detail)
+
+
+Goal = AtLeast | Ahead | HoldsUp | Smoother
 
 
 @dataclass(frozen=True)
@@ -209,6 +293,41 @@ class Experiment:
 
 
 Q1_TASKS = ("basket_lift", "tape_measure", "handover")
+
+
+def _net(**ms: float) -> tuple[tuple[str, Any], ...]:
+    return (("latency", (("network_ms", tuple(ms.items())),)),)
+
+
+#: The asynchrony sweep, on top of the canonical 50 ms inference: added round trip for one robot or
+#: both, jitter, one robot's link down for a while, one robot starting late; and, for CHORUS at both
+#: robots' +500 ms, the three ways of joining chunks. A centralized query waits for its latest member.
+ASYNC_VARIANTS = (
+    Variant("standard", label="none added"),
+    Variant("kinova_250ms", _net(kinova=250.0), label="Kinova +250 ms"),
+    Variant("kinova_1000ms", _net(kinova=1000.0), label="Kinova +1000 ms"),
+    Variant("both_500ms", _net(kinova=500.0, arx=500.0), label="both +500 ms"),
+    Variant("jitter_250ms", (("latency", (("jitter_ms", 250.0),)),), label="±250 ms jitter on every query"),
+    Variant(
+        "kinova_stall_2s",
+        (("latency", (("stall_robot", "kinova"), ("stall_at_s", 3.0), ("stall_s", 2.0))),),
+        label="Kinova's link down for 2 s from 3 s",
+    ),
+    Variant("kinova_late_1.5s", (("start_delay_s", (("kinova", 1.5),)),), label="Kinova starts 1.5 s late"),
+    Variant(
+        "both_500ms_blend",
+        (*_net(kinova=500.0, arx=500.0), ("stitch", "blend"), ("blend_s", 0.5)),
+        methods=("chorus",),
+        label="both +500 ms, chunks cross-faded over 0.5 s",
+    ),
+    Variant(
+        "both_500ms_rtc",
+        (*_net(kinova=500.0, arx=500.0), ("stitch", "rtc")),
+        methods=("chorus",),
+        label="both +500 ms, real-time chunking",
+    ),
+)
+SWEEP = tuple(v.name for v in ASYNC_VARIANTS if not v.methods and v.name != "standard")
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in (
@@ -262,6 +381,41 @@ EXPERIMENTS: dict[str, Experiment] = {
             ("chorus", "centralized_down", "centralized_up"),
             only={"centralized_up": ("handover",)},  # the paper compares both rate reconciliations there (App. C)
             goals=(Ahead("chorus", "centralized_down", ("handover",), 0.0, significant=False),),
+        ),
+        Experiment(
+            "async",
+            "Does decentralized execution tolerate latency and desynchronisation better than a centralized policy?",
+            ("basket_lift",),
+            ("chorus", "centralized_down"),
+            ASYNC_VARIANTS,
+            goals=(
+                Ahead(
+                    "chorus",
+                    "centralized_down",
+                    ("basket_lift",),
+                    0.0,
+                    SWEEP,
+                    significant=False,
+                    text="CHORUS at least as good as the centralized baseline over the sweep (pooled: added "
+                    "latency, jitter, a stalled link, a late start)",
+                ),
+                Smoother(
+                    "chorus",
+                    "basket_lift",
+                    "both_500ms_rtc",
+                    "both_500ms",
+                    0.5,
+                    "real-time chunking at least halves the chunk-boundary jump at +500 ms",
+                ),
+                HoldsUp(
+                    "chorus",
+                    "basket_lift",
+                    "both_500ms_rtc",
+                    "standard",
+                    "with real-time chunking, success at +500 ms no lower than with none added (within "
+                    "the interval's half-width)",
+                ),
+            ),
         ),
         Experiment(
             "q4",

@@ -55,6 +55,16 @@ class Results:
             for o in outcomes(j)
         ]
 
+    def robot_stats(self, task: str, method: str, variant: str) -> list[dict[str, Any]]:
+        """Every episode's per-controller stats (requests, latency, chunk-boundary jumps) in these cells."""
+        return [
+            r
+            for c, j in self.cells.items()
+            if (c.task, c.method, c.variant.name) == (task, method, variant) and c.ablation is None
+            for e in j["episodes"]
+            for r in e["robots"].values()
+        ]
+
     def of(self, task: str, method: str) -> list[dict[str, Any]]:
         return [j for c, j in self.cells.items() if (c.task, c.method) == (task, method)]
 
@@ -79,7 +89,10 @@ def _label(method: str) -> str:
 
 
 def goals(exp: Experiment, res: Results) -> list[GoalResult]:
-    return [g.evaluate(res.outcomes, _label) for g in exp.goals]
+    return [
+        g.evaluate_stats(res.robot_stats, _label) if hasattr(g, "evaluate_stats") else g.evaluate(res.outcomes, _label)
+        for g in exp.goals
+    ]
 
 
 def _goal_table(results: list[GoalResult]) -> list[str]:
@@ -135,7 +148,12 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "## Results",
         "",
     ]
-    lines += _perturbation_table(exp, res) if exp.name == "q2" else _score_table(exp, res)
+    if exp.name == "q2":
+        lines += _perturbation_table(exp, res)
+    elif len(exp.variants) > 1:
+        lines += [*_sweep_table(exp, res), "", *_boundary_table(exp, res)]
+    else:
+        lines += _score_table(exp, res)
     if "note" in PAPER.get(exp.name, {}):
         lines += ["", f"Paper: {PAPER[exp.name]['note']}"]
     lines += ["", *_differences(exp, res), "", *_outcome_lines(exp, res), "", *_cost_table(exp, res, done)]
@@ -173,6 +191,61 @@ def _score_table(exp: Experiment, res: Results) -> list[str]:
             ref = paper.get(task, {}).get(m, "")
             lines.append(f"| {task} | {_label(m)} | {_rate_text(outs)} | {_score_text(outs)} | {ref} |")
     return lines
+
+
+def _sweep_table(exp: Experiment, res: Results) -> list[str]:
+    """One row per condition: each method's success and CHORUS minus each other method, paired."""
+    lines = []
+    for task in exp.tasks:
+        others = [m for m in exp.methods if m != "chorus" and exp.runs(task, m)]
+        head = ["condition", *(_label(m) for m in exp.methods)]
+        head += [f"CHORUS − {_label(m)} [95 %], McNemar p" for m in others]
+        lines += [f"{task}:", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+        for v in exp.variants:
+            row = [v.label or v.name]
+            row += [_rate_text(res.outcomes(task, m, v.name)) if v.runs(m) else "" for m in exp.methods]
+            a = {(o.seed, o.scene): o for o in res.outcomes(task, "chorus", v.name)}
+            for m in others:
+                b = {(o.seed, o.scene): o for o in res.outcomes(task, m, v.name)} if v.runs(m) else {}
+                common = sorted(set(a) & set(b))
+                if not common:
+                    row.append("")
+                    continue
+                sa, sb = [float(a[k].success) for k in common], [float(b[k].success) for k in common]
+                d, lo, hi = paired_bootstrap(sa, sb)
+                n01 = sum(1 for x, y in zip(sa, sb, strict=True) if x and not y)
+                n10 = sum(1 for x, y in zip(sa, sb, strict=True) if y and not x)
+                row.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}], p = {mcnemar_p(n01, n10):.3g}")
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    return lines
+
+
+def _boundary_table(exp: Experiment, res: Results) -> list[str]:
+    """Chunk-boundary jumps per condition (CHORUS): the commanded position's change on the tick a new
+    chunk takes over, and its second difference there, as fractions of each dim's range (the largest
+    over the arm's dims), against the median change on every other tick."""
+    import numpy as np
+
+    lines = ["Chunk boundaries (CHORUS; commanded position as a fraction of each dim's range, the largest "
+             "arm dim; median [90th percentile] over every robot's switches):", "",
+             "| condition | switches | jump at a switch | acceleration at a switch | change on other ticks |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    any_row = False
+    for task in exp.tasks:
+        for v in exp.variants:
+            stats = res.robot_stats(task, "chorus", v.name)
+            jumps = [x for r in stats for x in r.get("switch_jump", [])]
+            accel = [x for r in stats for x in r.get("switch_accel", [])]
+            other = [x for r in stats for x in r.get("other_jump", [])]
+            if not jumps:
+                continue
+            any_row = True
+            lines.append(
+                f"| {v.label or v.name} | {len(jumps)} | {np.median(jumps):.4f} [{np.percentile(jumps, 90):.4f}] | "
+                f"{np.median(accel):.4f} [{np.percentile(accel, 90):.4f}] | {np.median(other):.4f} |"
+            )
+    return lines if any_row else []
 
 
 def _perturbation_table(exp: Experiment, res: Results) -> list[str]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +37,23 @@ __all__ = ["EpisodeReport", "LatencyModel", "run_rollout"]
 
 
 class SimRequester(ThreadRequester):
-    """A robot's requests in simulated time: the query goes to the server at once (in a thread, so
-    robots querying at the same instant are batched) and its reply is released ``latency`` later."""
+    """A controller's requests in simulated time: the query goes to the server at once (in a thread, so
+    robots querying at the same instant are batched) and its reply is released ``latency`` later (the
+    slowest of the robots whose observations it carries; ``LatencyModel.delay_s``). ``start_s``: the
+    simulated time of the controller's tick 0."""
 
-    def __init__(self, client: PolicyClient, robot: str, hz: float, latency: LatencyModel, rng: np.random.Generator):
+    def __init__(
+        self,
+        client: PolicyClient,
+        robots: tuple[str, ...],
+        hz: float,
+        latency: LatencyModel,
+        rng: np.random.Generator,
+        start_s: float = 0.0,
+    ):
         super().__init__(self._infer)
-        self.client, self.robot, self.hz, self.latency, self.rng = client, robot, hz, latency, rng
+        self.client, self.robots, self.hz, self.latency, self.rng = client, robots, hz, latency, rng
+        self.start_s = start_s
         self._ready = 0
         self.server_ms: list[float] = []
 
@@ -52,7 +63,8 @@ class SimRequester(ThreadRequester):
         return np.asarray(reply["actions"], np.float32)
 
     def submit(self, obs: dict[str, Any], tick: int) -> None:
-        self._ready = tick + math.ceil(self.latency.sample(self.robot, self.rng) / 1e3 * self.hz - 1e-9)
+        delay = self.latency.delay_s(self.robots, self.start_s + tick / self.hz, self.rng)
+        self._ready = tick + math.ceil(delay * self.hz - 1e-9)
         super().submit(obs, tick)
 
     def join(self) -> None:
@@ -87,8 +99,12 @@ class _Controller:
     slices: dict[str, np.ndarray]  # robot -> indices of the command that robot executes
     history: ObservationHistory | None = None  # for policies that condition on the last n observations
     last: np.ndarray | None = None  # the latest command
+    start_s: float = 0.0  # the controller holds still until this simulated time
+    commands: list[np.ndarray] = field(default_factory=list)  # one per executor tick (NaN before the first)
 
-    def tick(self) -> None:
+    def tick(self, t: float) -> None:
+        if t < self.start_s - 1e-9:
+            return
         if self.history is not None:
             self.history.push(self.observe())  # every tick: the history is at the control rate
             cmd = self.executor.tick(self.history.stacked)
@@ -96,6 +112,31 @@ class _Controller:
             cmd = self.executor.tick(self.observe)
         if cmd is not None:
             self.last = cmd
+        self.commands.append(self.last if self.last is not None else np.full(len(self.executor.low), np.nan))
+
+
+def boundary_jumps(
+    commands: list[np.ndarray], switch_ticks: list[int], low: np.ndarray, high: np.ndarray, grippers: list[int]
+) -> dict[str, list[float]]:
+    """At each tick where a new chunk took over: the jump in commanded position (largest over the
+    non-gripper dims, as a fraction of each dim's range) and the acceleration spike (the second
+    difference, likewise); and the same jump on every other tick, for scale."""
+    if len(commands) < 3:
+        return {"switch_jump": [], "switch_accel": [], "other_jump": []}
+    c = np.stack(commands).astype(np.float64)  # (T, A)
+    arm = np.setdiff1d(np.arange(c.shape[1]), np.asarray(grippers, int))
+    span = np.maximum(np.asarray(high, np.float64) - np.asarray(low, np.float64), 1e-9)[arm]
+    x = c[:, arm] / span
+    jump = np.r_[np.nan, np.abs(np.diff(x, axis=0)).max(axis=1)]  # jump[k]: tick k - 1 -> k
+    accel = np.r_[np.nan, np.abs(x[2:] - 2 * x[1:-1] + x[:-2]).max(axis=1), np.nan]
+    switches = [k for k in switch_ticks if 1 <= k < len(c) - 1 and np.isfinite(accel[k])]
+    others = np.setdiff1d(np.arange(1, len(c)), switches)
+    others = others[np.isfinite(jump[others])]
+    return {
+        "switch_jump": [float(jump[k]) for k in switches],
+        "switch_accel": [float(accel[k]) for k in switches],
+        "other_jump": [float(np.median(jump[others]))] if len(others) else [],
+    }
 
 
 def gripper_dims(spec: dict[str, Any]) -> list[int]:
@@ -145,10 +186,13 @@ def run_rollout(
         for cname, client in clients.items():
             spec = client.spec
             plan = deployment.plan(cname, spec, team, driven)
+            members = tuple(plan.slices)  # the robots whose observations its queries carry
+            start_s = max((s.start_delay_s.get(m, 0.0) for m in members), default=0.0)
+            rng = np.random.default_rng([seed, len(controllers)])
             req = (
                 ThreadRequester(client.request)
                 if s.realtime
-                else SimRequester(client, cname, plan.hz, s.latency, np.random.default_rng([seed, len(controllers)]))
+                else SimRequester(client, members, plan.hz, s.latency, rng, start_s=start_s)
             )
             n_obs = int(spec.get("n_obs_steps", 1))
             lat = s.latency
@@ -164,11 +208,13 @@ def run_rollout(
                     blend=round(s.blend_s * plan.hz),
                     grippers=gripper_dims(spec),
                     open_below=s.gripper_open_below,
+                    stitch=s.stitch,
                 ),
                 req,
                 plan.observe,
                 plan.slices,
                 ObservationHistory(n_obs) if n_obs > 1 else None,
+                start_s=start_s,
             )
         driver = {robot: c for c in controllers.values() for robot in c.slices}
         missing = sorted(set(driven) - set(driver))
@@ -184,7 +230,7 @@ def run_rollout(
             team.advance_to(t)
             for cname in ticking:
                 if cname in controllers:
-                    controllers[cname].tick()
+                    controllers[cname].tick(t)
             for name in ticking:
                 if name not in team.handles:
                     continue  # a team controller's tick: its robots act at their own ticks
@@ -216,6 +262,9 @@ def run_rollout(
                 "median_server_ms": float(np.nanmedian(server)) if server else float("nan"),
                 "errors": len(req.errors),
                 "first_error": req.errors[0] if req.errors else None,
+                **boundary_jumps(
+                    c.commands, st.switch_ticks, c.executor.low, c.executor.high, c.executor.grippers.tolist()
+                ),
             }
         outcome = dict(task.outcome)
         return EpisodeReport(seed, team.score(), outcome, robots, time.perf_counter() - t_wall, distractors)

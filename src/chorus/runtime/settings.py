@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from chorus_client.executor import DEFAULT_OPEN_BELOW
@@ -29,15 +30,37 @@ DISTRACTOR_SEED = 2000  # scenes with distractors: seeds 2000..
 @dataclass(frozen=True)
 class LatencyModel:
     """Per-query latency in simulated time: the server's modelled inference time plus each robot's
-    network round trip, with optional uniform jitter (seeded per episode)."""
+    network round trip, with optional uniform jitter (seeded per episode), and optionally one robot's
+    link stalled for a while. A query that gathers several robots' observations (the centralized
+    baseline's) is as late as its latest member: each member's round trip is drawn, the largest counts."""
 
     inference_ms: float = 50.0
     network_ms: dict[str, float] = field(default_factory=dict)  # robot -> extra round trip, ms
-    jitter_ms: float = 0.0  # uniform +- on every query
+    jitter_ms: float = 0.0  # uniform +- on every query, drawn per member
+    stall_robot: str | None = None  # this robot's link is down from stall_at_s for stall_s seconds
+    stall_at_s: float = 0.0
+    stall_s: float = 0.0
 
     def sample(self, robot: str, rng: np.random.Generator) -> float:
-        j = rng.uniform(-self.jitter_ms, self.jitter_ms) if self.jitter_ms > 0 else 0.0
-        return max(0.0, self.inference_ms + self.network_ms.get(robot, 0.0) + j)
+        return self.sample_members((robot,), rng)
+
+    def sample_members(self, robots: tuple[str, ...], rng: np.random.Generator) -> float:
+        """ms from a query of these robots' observations to its reply (the slowest member's)."""
+        worst = 0.0
+        for robot in robots:
+            j = rng.uniform(-self.jitter_ms, self.jitter_ms) if self.jitter_ms > 0 else 0.0
+            worst = max(worst, self.network_ms.get(robot, 0.0) + j)
+        return max(0.0, self.inference_ms + worst)
+
+    def delay_s(self, robots: tuple[str, ...], sent_s: float, rng: np.random.Generator) -> float:
+        """Seconds from a query sent at ``sent_s`` (simulated) to its answer. A query in flight while a
+        member's link is down is answered only a full round trip after the link is back."""
+        lat = self.sample_members(robots, rng) / 1e3
+        if self.stall_robot in robots and self.stall_s > 0:
+            down, up = self.stall_at_s, self.stall_at_s + self.stall_s
+            if sent_s < up and sent_s + lat > down:
+                return up + lat - sent_s
+        return lat
 
 
 @dataclass(frozen=True)
@@ -59,6 +82,11 @@ class EvalSettings:
     noise_scale: float = DEFAULT_NOISE_SCALE  # the sampler's starting noise (1: π0.5's sampling; 0: deterministic)
     perturb: str | None = None  # the task's teammate perturbation (handover: left, right, both)
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (the perturbation protocol)
+    #: how a new chunk joins the running one: none, blend (over blend_s), rtc (real-time chunking)
+    stitch: Literal["none", "blend", "rtc"] = "none"
+    #: robot -> seconds after the episode's start at which it starts (its controller holds until then;
+    #: a controller that gathers several robots starts with the last of them)
+    start_delay_s: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_eval_settings(self)
@@ -84,6 +112,12 @@ def check_eval_settings(s: EvalSettings) -> None:
         raise ChorusError(f"--gripper-open-below is a fraction in [0, 1), got {s.gripper_open_below}")
     if s.blend_s < 0:
         raise ChorusError(f"--blend-s must be >= 0 seconds, got {s.blend_s}")
+    if (s.stitch == "blend") != (s.blend_s > 0):
+        raise ChorusError("--stitch blend goes with --blend-s > 0 (and --blend-s > 0 with --stitch blend)")
+    if any(not (math.isfinite(v) and v >= 0) for v in s.start_delay_s.values()):
+        raise ChorusError("--start-delay-s values must be finite seconds >= 0")
+    if s.latency.stall_s < 0 or s.latency.stall_at_s < 0 or not math.isfinite(s.latency.stall_s + s.latency.stall_at_s):
+        raise ChorusError("--latency.stall-at-s and --latency.stall-s must be finite seconds >= 0")
     if s.execution_s is not None and not s.execution_s > 0:
         raise ChorusError(f"--execution-s must be > 0 seconds, got {s.execution_s}")
     lat = s.latency
@@ -94,6 +128,10 @@ def check_eval_settings(s: EvalSettings) -> None:
     check_noise_scale(s.noise_scale)
 
 
+LATER_DEFAULTS: dict[str, Any] = {"stitch": "none", "start_delay_s": {}}
+LATER_LATENCY_DEFAULTS: dict[str, Any] = {"stall_robot": None, "stall_at_s": 0.0, "stall_s": 0.0}
+
+
 def settings_key(s: EvalSettings) -> dict:
     """The settings as plain JSON values (what a cached evaluation is keyed by)."""
     import dataclasses
@@ -101,4 +139,13 @@ def settings_key(s: EvalSettings) -> dict:
     d = dataclasses.asdict(s)
     d["scripted"] = list(s.scripted)
     d["latency"]["network_ms"] = dict(sorted(s.latency.network_ms.items()))
+    d["start_delay_s"] = dict(sorted(s.start_delay_s.items()))
+    # Settings added after cells were first cached are keyed only when they differ from their default,
+    # so that adding one does not orphan every cell measured without it.
+    for name, default in LATER_DEFAULTS.items():
+        if d.get(name) == default:
+            d.pop(name, None)
+    for name, default in LATER_LATENCY_DEFAULTS.items():
+        if d["latency"].get(name) == default:
+            d["latency"].pop(name, None)
     return d
