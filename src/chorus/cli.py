@@ -8,7 +8,7 @@ Groups and commands:
   train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
   serve CHECKPOINT [--host 127.0.0.1] [--port 8000] [--robot NAME]   the policy server
   rollout CHECKPOINT TASK [--episodes 30] [--network-ms R MS] [--video out.mp4]   rollouts in simulation
-  experiment q1|q2|q3|q4|table1|all|prune   the paper's questions on the fixed protocol, with reports
+  experiment q1|q2|q3|q4|async|table1|all|prune  the paper's questions on the fixed protocol, with reports
   eval grasps CKPT TASK [--trace] | probe CKPT TASK ROBOT   what a trained policy does and depends on
   demo                                                  the main job, end to end
 """
