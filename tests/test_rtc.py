@@ -253,3 +253,16 @@ def test_async_experiment_runs_stitching_for_chorus_only() -> None:
     assert rtc.latency.inference_ms == base.latency.inference_ms  # changed on the base, not replaced
     late = next(c for c in cells if c.variant.name == "kinova_late_1.5s").settings(base)
     assert late.start_delay_s == {"kinova": 1.5}
+
+
+def test_a_sweep_naming_a_robot_the_task_lacks_is_a_one_line_error() -> None:
+    from chorus.errors import ChorusError
+    from chorus.runtime.rollout import run_rollout
+    from chorus.runtime.settings import EvalSettings, LatencyModel
+
+    def never(_name: str):
+        raise AssertionError("no client should be made")
+
+    for s in (EvalSettings(start_delay_s={"yam": 1.0}), EvalSettings(latency=LatencyModel(stall_robot="kinnova"))):
+        with pytest.raises(ChorusError, match="not in task 'basket_lift'"):
+            run_rollout("basket_lift", never, s, seed=0)

@@ -171,6 +171,10 @@ def run_rollout(
         unknown = sorted(set(s.scripted) - set(names))
         if unknown:
             raise ChorusError(f"scripted robots {unknown} are not in task '{task_name}' (robots: {names})")
+        named = {*s.start_delay_s, *([s.latency.stall_robot] if s.latency.stall_robot is not None else [])}
+        if named - set(names):
+            raise ChorusError(f"robots {sorted(named - set(names))} (start delay, stall) are not in task "
+                              f"'{task_name}' (robots: {names})")  # fmt: skip
         driven = [n for n in names if n not in s.scripted]
         if not driven:
             raise ChorusError("every robot is scripted: nothing to evaluate")
