@@ -266,3 +266,19 @@ def test_a_sweep_naming_a_robot_the_task_lacks_is_a_one_line_error() -> None:
     for s in (EvalSettings(start_delay_s={"yam": 1.0}), EvalSettings(latency=LatencyModel(stall_robot="kinnova"))):
         with pytest.raises(ChorusError, match="not in task 'basket_lift'"):
             run_rollout("basket_lift", never, s, seed=0)
+
+
+def test_real_time_chunking_against_a_server_that_cannot_is_refused_before_the_episode() -> None:
+    from chorus.errors import ChorusError
+    from chorus.runtime.rollout import run_rollout
+    from chorus.runtime.settings import EvalSettings
+
+    class NoStitching:  # a server's metadata without the "stitching" entry (a diffusion policy's)
+        def __init__(self) -> None:
+            self.metadata = {"robots": {}}
+
+        def close(self) -> None:
+            pass
+
+    with pytest.raises(ChorusError, match="does not take real-time chunking"):
+        run_rollout("basket_lift", lambda _n: NoStitching(), EvalSettings(stitch="rtc"), seed=0)

@@ -180,6 +180,9 @@ def run_rollout(
             raise ChorusError("every robot is scripted: nothing to evaluate")
         for cname in deployment.clients(driven):
             clients[cname] = connect(cname)
+            if s.stitch == "rtc" and "stitching" not in clients[cname].metadata:
+                raise ChorusError(f"the server for {cname} does not take real-time chunking queries "
+                                  "(a diffusion policy?): use --stitch none or blend")  # fmt: skip
         if image_hw is None:
             cams = next(iter(clients.values())).spec["cameras"]
             image_hw = tuple(next(iter(cams.values())))  # type: ignore[assignment]
