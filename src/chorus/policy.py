@@ -86,7 +86,6 @@ def check_observation(robot: str, spec: EmbodimentSpec, obs: Mapping[str, Any], 
     if not np.isfinite(state).all():
         raise ObservationError("'state' holds NaN or inf")
     instruction(obs)  # 'task' / 'prompt' well formed
-    check_stitch(spec, obs, None)
 
 
 def check_stitch(spec: EmbodimentSpec, obs: Mapping[str, Any], horizon: int | None) -> tuple[np.ndarray, int] | None:
@@ -135,6 +134,14 @@ def check_noise_scale(noise_scale: float) -> float:
     x = float(noise_scale)
     if not np.isfinite(x) or x < 0:
         raise ChorusError(f"the noise scale must be a finite number >= 0 (1: standard sampling), got {noise_scale}")
+    return x
+
+
+def check_max_guidance(max_guidance: float) -> float:
+    """Real-time chunking's maximum guidance weight as a float, or ChorusError: a finite number >= 0."""
+    x = float(max_guidance)
+    if not (np.isfinite(x) and x >= 0):
+        raise ChorusError(f"--max-guidance (the maximum guidance weight) must be finite and >= 0, got {max_guidance}")
     return x
 
 
@@ -191,10 +198,8 @@ class Policy:
         }
         self.num_steps = num_steps
         self.noise_scale = check_noise_scale(noise_scale)
-        if not (np.isfinite(max_guidance) and max_guidance >= 0):
-            raise ChorusError(f"the maximum guidance weight must be a finite number >= 0, got {max_guidance}")
         #: real-time chunking's maximum guidance weight β (0: the frozen prefix only, no guidance)
-        self.max_guidance = float(max_guidance)
+        self.max_guidance = check_max_guidance(max_guidance)
 
     @classmethod
     def load(

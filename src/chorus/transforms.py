@@ -251,10 +251,8 @@ class RobotPipeline:
         out: dict[str, Any] = {}
         out["state"], out["state_dim_mask"] = pad_dims(self.state_norm.normalize(raw["state"]))
         if "actions" in raw:
-            actions = self.delta.to_delta(raw["actions"], raw["state"])
-            out["actions"], out["action_dim_mask"] = pad_dims(self.action_norm.normalize(actions))
-        else:
-            out["action_dim_mask"] = pad_dims(np.zeros(self.spec.action_dim))[1]
+            out["actions"] = self.action_inputs(raw["actions"], raw["state"])
+        out["action_dim_mask"] = pad_dims(np.zeros(self.spec.action_dim))[1]
         h, w = self.image_hw
         images, masks = {}, {}
         for slot in self.slots:
@@ -271,7 +269,7 @@ class RobotPipeline:
         """(L, action_dim) absolute actions in the robot's units -> (L, 32) as the model predicts them
         (deltas from ``state`` where the model predicts deltas, normalised, padded): the inverse of
         :meth:`outputs` up to its clipping."""
-        return pad_dims(self.action_norm.normalize(self.delta.to_delta(np.asarray(actions, np.float64), state)))[0]
+        return pad_dims(self.action_norm.normalize(self.delta.to_delta(np.asarray(actions), state)))[0]
 
     def outputs(self, actions: np.ndarray, state: np.ndarray | None = None, *, clip: bool = True) -> np.ndarray:
         """Model actions (..., 32) normalised -> (..., action_dim) absolute, in the robot's own units

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +12,7 @@ import tyro
 from chorus.console import console, err_console
 from chorus.errors import ChorusError
 from chorus.models.pi05.guidance import MAX_GUIDANCE
-from chorus.policy import DEFAULT_NOISE_SCALE
+from chorus.policy import DEFAULT_NOISE_SCALE, check_max_guidance
 
 API_KEY_ENV = "CHORUS_API_KEY"
 
@@ -81,11 +80,10 @@ class Serve:
         api_key = resolve_api_key(self.api_key, self.api_key_file, os.environ.get(API_KEY_ENV))
         # loaded on the thread that will run every batch: torch work on two threads slows both (chorus.compute)
         load = method_of_checkpoint(self.checkpoint).load
-        if not (math.isfinite(self.max_guidance) and self.max_guidance >= 0):
-            raise ChorusError(f"--max-guidance must be a finite number >= 0, got {self.max_guidance}")
+        max_guidance = check_max_guidance(self.max_guidance)  # before the weights load
         policy = compute.run(load, self.checkpoint, device=self.device, noise_scale=self.noise_scale)
         if hasattr(policy, "max_guidance"):  # a CHORUS policy (a diffusion policy refuses stitching queries)
-            policy.max_guidance = self.max_guidance
+            policy.max_guidance = max_guidance
         server = PolicyServer(policy, host=self.host, port=self.port, robot=self.robot, api_key=api_key,
                               max_batch=self.max_batch, window_ms=self.window_ms,
                               max_connections=self.max_connections, idle_timeout_s=self.idle_timeout_s)  # fmt: skip

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from chorus_client.executor import DEFAULT_OPEN_BELOW
@@ -40,9 +40,6 @@ class LatencyModel:
     stall_robot: str | None = None  # this robot's link is down from stall_at_s for stall_s seconds
     stall_at_s: float = 0.0
     stall_s: float = 0.0
-
-    def sample(self, robot: str, rng: np.random.Generator) -> float:
-        return self.sample_members((robot,), rng)
 
     def sample_members(self, robots: tuple[str, ...], rng: np.random.Generator) -> float:
         """ms from a query of these robots' observations to its reply (the slowest member's)."""
@@ -117,7 +114,9 @@ def check_eval_settings(s: EvalSettings) -> None:
     if any(not (math.isfinite(v) and v >= 0) for v in s.start_delay_s.values()):
         raise ChorusError("--start-delay-s values must be finite seconds >= 0")
     if s.latency.stall_s < 0 or s.latency.stall_at_s < 0 or not math.isfinite(s.latency.stall_s + s.latency.stall_at_s):
-        raise ChorusError("--latency.stall-at-s and --latency.stall-s must be finite seconds >= 0")
+        raise ChorusError("--stall-at-s and --stall-s must be finite seconds >= 0")
+    if s.latency.stall_s > 0 and s.latency.stall_robot is None:
+        raise ChorusError("--stall-s needs --stall-robot: whose link goes down")
     if s.execution_s is not None and not s.execution_s > 0:
         raise ChorusError(f"--execution-s must be > 0 seconds, got {s.execution_s}")
     lat = s.latency
@@ -128,8 +127,9 @@ def check_eval_settings(s: EvalSettings) -> None:
     check_noise_scale(s.noise_scale)
 
 
-LATER_DEFAULTS: dict[str, Any] = {"stitch": "none", "start_delay_s": {}}
-LATER_LATENCY_DEFAULTS: dict[str, Any] = {"stall_robot": None, "stall_at_s": 0.0, "stall_s": 0.0}
+#: Settings added after cells were first cached (EvalSettings' and LatencyModel's field names).
+LATER_FIELDS = ("stitch", "start_delay_s")
+LATER_LATENCY_FIELDS = ("stall_robot", "stall_at_s", "stall_s")
 
 
 def settings_key(s: EvalSettings) -> dict:
@@ -142,10 +142,11 @@ def settings_key(s: EvalSettings) -> dict:
     d["start_delay_s"] = dict(sorted(s.start_delay_s.items()))
     # Settings added after cells were first cached are keyed only when they differ from their default,
     # so that adding one does not orphan every cell measured without it.
-    for name, default in LATER_DEFAULTS.items():
-        if d.get(name) == default:
-            d.pop(name, None)
-    for name, default in LATER_LATENCY_DEFAULTS.items():
-        if d["latency"].get(name) == default:
-            d["latency"].pop(name, None)
+    defaults = dataclasses.asdict(EvalSettings())
+    for name in LATER_FIELDS:
+        if d[name] == defaults[name]:
+            del d[name]
+    for name in LATER_LATENCY_FIELDS:
+        if d["latency"][name] == defaults["latency"][name]:
+            del d["latency"][name]
     return d
