@@ -230,3 +230,52 @@ def test_writer_refuses_bad_frames_and_empty_episodes(tmp_path):
         LeRobotV3Writer.create(tmp_path / "ds", fps=10, state_names=["x"], action_names=["x"], cameras={})
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "ds").rglob("*"))
     assert [p.name for p in (tmp_path / "ds" / "meta").iterdir()] == ["info.json"]
+
+
+def test_environment_state_round_trips_and_is_all_or_nothing(tmp_path):
+    w = LeRobotV3Writer.create(
+        tmp_path / "ds", fps=10, state_names=["x"], action_names=["x"], cameras={}, env_state_names=["a", "b"]
+    )
+    ep = w.start_episode("reach")
+    for t in range(5):
+        ep.add_frame(state=[t], action=[t], images={}, env_state=[t, -2.0 * t])
+    w.save_episode(ep)
+    w.finalize()
+    info = json.loads((tmp_path / "ds/meta/info.json").read_text())
+    assert info["features"][lr.ENV_STATE_KEY] == {"dtype": "float32", "shape": [2], "names": ["a", "b"]}
+    ds = LeRobotV3Dataset(tmp_path / "ds")
+    assert ds.env_state_names == ["a", "b"]
+    np.testing.assert_array_equal(ds.episode(0).env_state, [[t, -2.0 * t] for t in range(5)])
+    assert (
+        f"stats/{lr.ENV_STATE_KEY}/mean"
+        in pq.read_table(tmp_path / "ds/meta/episodes/chunk-000/file-000.parquet").column_names
+    )
+
+    ep = w.start_episode("reach")
+    with pytest.raises(DataError, match="declares it"):
+        ep.add_frame(state=[0], action=[0], images={})  # the dataset has it: every frame carries it
+    with pytest.raises(DataError, match=r"expected shape \(2,\)"):
+        ep.add_frame(state=[0], action=[0], images={}, env_state=[1.0])
+    ep.discard()
+    plain = _write(tmp_path / "plain", lengths=(3,), tasks=("reach",))
+    assert (
+        LeRobotV3Dataset(plain.root).episode(0).env_state is None and LeRobotV3Dataset(plain.root).env_state_names == []
+    )
+    ep = plain.start_episode("reach")
+    with pytest.raises(DataError, match="does not declare it"):
+        ep.add_frame(state=[0, 0], action=[0, 0], images=_frame(0), env_state=[1.0])
+    ep.discard()
+
+
+def test_a_declared_environment_state_without_its_column_is_a_data_error(tmp_path):
+    w = LeRobotV3Writer.create(tmp_path / "ds", fps=10, state_names=["x"], action_names=["x"], cameras={})
+    ep = w.start_episode("reach")
+    for t in range(3):
+        ep.add_frame(state=[t], action=[t], images={})
+    w.save_episode(ep)
+    info_path = tmp_path / "ds/meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["features"][lr.ENV_STATE_KEY] = {"dtype": "float32", "shape": [3], "names": ["a", "b", "c"]}
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DataError, match=r"environment_state.*column is missing"):
+        LeRobotV3Dataset(tmp_path / "ds")

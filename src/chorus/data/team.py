@@ -234,8 +234,10 @@ class TeamWriter:
         task: str,
         robots: list[tuple[str, EmbodimentSpec, str]],
         codec: str = DEFAULT_CODEC,
+        env_state_names: list[str] | None = None,
     ) -> TeamWriter:
-        """``robots``: (name, embodiment spec, role) per robot."""
+        """``robots``: (name, embodiment spec, role) per robot. ``env_state_names``: every robot's frames also
+        carry ``observation.environment_state`` with these entries (privileged simulator state)."""
         root = Path(root)
         if (root / MANIFEST_NAME).exists():
             raise DataError(root / MANIFEST_NAME, None, "a team dataset already exists here; use TeamWriter.open")
@@ -244,7 +246,7 @@ class TeamWriter:
             if float(spec.control_hz) != int(spec.control_hz):
                 raise DataError(None, f"{spec.key}.control_hz", "LeRobot datasets need an integer rate")
             rel = f"{ROBOTS_DIR}/{name}"
-            writers[name] = LeRobotV3Writer.for_spec(root / rel, spec, codec)
+            writers[name] = LeRobotV3Writer.for_spec(root / rel, spec, codec, env_state_names=env_state_names)
             entries.append(
                 RobotEntry(
                     name=name,

@@ -31,6 +31,10 @@ STAGING_DIR = ".staging"  # temporary files of the episode in flight; removed on
 
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
+#: LeRobot's key for privileged simulator state (as its simulation datasets use it): here, per frame, where
+#: the robot's hand has to go, in the frame its end-effector actions use. Training may read it out of the
+#: image tokens (``--aux.weight``); a policy never receives it.
+ENV_STATE_KEY = "observation.environment_state"
 IMAGE_PREFIX = "observation.images."
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
@@ -124,12 +128,16 @@ def make_features(
     cameras: dict[str, tuple[int, int]],
     fps: int,
     codec: str = DEFAULT_CODEC,
+    env_state_names: list[str] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """LeRobot feature specs for one robot: state, action, one video per camera, and the index columns."""
+    """LeRobot feature specs for one robot: state, action, optionally the environment state, one video per
+    camera, and the index columns."""
     feats: dict[str, dict[str, Any]] = {
         ACTION_KEY: {"dtype": "float32", "shape": [len(action_names)], "names": list(action_names)},
         STATE_KEY: {"dtype": "float32", "shape": [len(state_names)], "names": list(state_names)},
     }
+    if env_state_names:
+        feats[ENV_STATE_KEY] = {"dtype": "float32", "shape": [len(env_state_names)], "names": list(env_state_names)}
     for name, (h, w) in cameras.items():
         feats[camera_key(name)] = {
             "dtype": "video",

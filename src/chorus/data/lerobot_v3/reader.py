@@ -15,6 +15,7 @@ from chorus.data.lerobot_v3.layout import (
     _EPISODE_COLUMNS,
     ACTION_KEY,
     CODEBASE_VERSION,
+    ENV_STATE_KEY,
     EPISODES_PATH,
     IMAGE_PREFIX,
     INFO_PATH,
@@ -46,6 +47,7 @@ class Episode:
     state: np.ndarray  # (T, state_dim) float32
     action: np.ndarray  # (T, action_dim) float32
     videos: dict[str, VideoSlice]  # camera name -> slice
+    env_state: np.ndarray | None = None  # (T, k) float32: observation.environment_state, where recorded
 
     @property
     def length(self) -> int:
@@ -83,6 +85,8 @@ class LeRobotV3Dataset:
         }
         self.state_names = list(feats[state_key].get("names") or [])
         self.action_names = list(feats[action_key].get("names") or [])
+        #: names of observation.environment_state's entries ([] when the dataset has none)
+        self.env_state_names = list(feats[ENV_STATE_KEY].get("names") or []) if ENV_STATE_KEY in feats else []
         self.allow_empty = allow_empty
         if allow_empty and not (self.root / TASKS_PATH).exists():
             self.tasks: list[str] = []
@@ -112,8 +116,10 @@ class LeRobotV3Dataset:
                 f"is '{info['codebase_version']}', only '{CODEBASE_VERSION}'"
                 " is supported (convert with LeRobot's v2.1 -> v3.0 script)",
             )
-        for key in (self.state_key, self.action_key):
+        for key in (self.state_key, self.action_key, ENV_STATE_KEY):
             if key not in info["features"]:
+                if key == ENV_STATE_KEY:
+                    continue  # optional
                 raise DataError(path, f"features.{key}", "feature is missing")
             shape = info["features"][key].get("shape")
             if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] > 0):
@@ -206,6 +212,11 @@ class LeRobotV3Dataset:
             feats = self.info["features"]
             state = _matrix(sel, self.state_key, path, ep, width=feats[self.state_key]["shape"][0])
             action = _matrix(sel, self.action_key, path, ep, width=feats[self.action_key]["shape"][0])
+            env = None
+            if ENV_STATE_KEY in feats:
+                if ENV_STATE_KEY not in sel.column_names:
+                    raise DataError(path, ENV_STATE_KEY, "data column is missing (info.json declares it)")
+                env = _matrix(sel, ENV_STATE_KEY, path, ep, width=feats[ENV_STATE_KEY]["shape"][0])
             videos = {}
             for cam in self.cameras:
                 ck = camera_key(cam)
@@ -226,7 +237,7 @@ class LeRobotV3Dataset:
                     ) from None
             task_idx = int(sel.column("task_index")[0].as_py()) if "task_index" in sel.column_names else 0
             task = self.tasks[task_idx] if task_idx < len(self.tasks) else (row["tasks"] or [""])[0]
-            episodes.append(Episode(ep, task, ts, state, action, videos))
+            episodes.append(Episode(ep, task, ts, state, action, videos, env))
         return episodes
 
     # -- access

@@ -19,6 +19,7 @@ from chorus.data.lerobot_v3.layout import (
     CODEBASE_VERSION,
     DATA_FILES_SIZE_MB,
     DATA_PATH,
+    ENV_STATE_KEY,
     EPISODES_PATH,
     IMAGE_PREFIX,
     INFO_PATH,
@@ -54,6 +55,7 @@ class EpisodeBuffer:
         self.task = task
         self.states: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
+        self.env_states: list[np.ndarray] = []
         self.timestamps: list[float] = []
         self.staging = writer.root / STAGING_DIR / uuid.uuid4().hex[:12]
         self.staging.mkdir(parents=True)
@@ -67,12 +69,29 @@ class EpisodeBuffer:
         return len(self.states)
 
     def add_frame(
-        self, *, state: np.ndarray, action: np.ndarray, images: dict[str, np.ndarray], timestamp: float | None = None
+        self,
+        *,
+        state: np.ndarray,
+        action: np.ndarray,
+        images: dict[str, np.ndarray],
+        timestamp: float | None = None,
+        env_state: np.ndarray | None = None,
     ) -> None:
-        """Append one control step: the robot's state, its commanded action and one frame per camera."""
+        """Append one control step: the robot's state, its commanded action and one frame per camera (and the
+        environment state, exactly when the dataset declares it)."""
         w = self.writer
         state = np.asarray(state, dtype=np.float32)
         action = np.asarray(action, dtype=np.float32)
+        if (env_state is None) != (not w.env_state_names):
+            has = "declares" if w.env_state_names else "does not declare"
+            raise DataError(None, ENV_STATE_KEY, f"the dataset {has} it; every frame must match")
+        if env_state is not None:
+            env_state = np.asarray(env_state, dtype=np.float32)
+            if env_state.shape != (len(w.env_state_names),):
+                want = len(w.env_state_names)
+                raise DataError(None, ENV_STATE_KEY, f"expected shape ({want},), got {env_state.shape}")
+            if not np.isfinite(env_state).all():
+                raise DataError(None, ENV_STATE_KEY, f"frame {len(self)} contains NaN or inf")
         if state.shape != (len(w.state_names),):
             raise DataError(None, STATE_KEY, f"expected shape ({len(w.state_names)},), got {state.shape}")
         if action.shape != (len(w.action_names),):
@@ -91,6 +110,8 @@ class EpisodeBuffer:
                 self._image_samples[cam].append(np.asarray(frame))
         self.states.append(state)
         self.actions.append(action)
+        if env_state is not None:
+            self.env_states.append(env_state)
         self.timestamps.append(t)
 
     def discard(self) -> None:
@@ -139,6 +160,7 @@ class LeRobotV3Writer:
         self.fps = int(info["fps"])
         self.state_names = list(feats[STATE_KEY]["names"])
         self.action_names = list(feats[ACTION_KEY]["names"])
+        self.env_state_names = list(feats[ENV_STATE_KEY]["names"]) if ENV_STATE_KEY in feats else []
         self.cameras = {
             k[len(IMAGE_PREFIX) :]: (v["shape"][0], v["shape"][1]) for k, v in feats.items() if v["dtype"] == "video"
         }
@@ -154,8 +176,10 @@ class LeRobotV3Writer:
         cameras: dict[str, tuple[int, int]],
         robot_type: str | None = None,
         codec: str = DEFAULT_CODEC,
+        env_state_names: list[str] | None = None,
     ) -> LeRobotV3Writer:
-        """Start a new, empty dataset at ``root`` (which must not exist or be empty)."""
+        """Start a new, empty dataset at ``root`` (which must not exist or be empty). ``env_state_names``:
+        record ``observation.environment_state`` with these entries on every frame."""
         root = Path(root)
         if root.exists() and any(root.iterdir()):
             raise DataError(root, None, "already exists and is not empty; open it with LeRobotV3Writer.open")
@@ -175,7 +199,12 @@ class LeRobotV3Writer:
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH if cameras else None,
             "features": make_features(
-                state_names=state_names, action_names=action_names, cameras=cameras, fps=int(fps), codec=codec
+                state_names=state_names,
+                action_names=action_names,
+                cameras=cameras,
+                fps=int(fps),
+                codec=codec,
+                env_state_names=env_state_names,
             ),
         }
         root.mkdir(parents=True, exist_ok=True)
@@ -183,7 +212,13 @@ class LeRobotV3Writer:
         return cls(root, info, [], [], [], codec)
 
     @classmethod
-    def for_spec(cls, root: str | Path, spec: EmbodimentSpec, codec: str = DEFAULT_CODEC) -> LeRobotV3Writer:
+    def for_spec(
+        cls,
+        root: str | Path,
+        spec: EmbodimentSpec,
+        codec: str = DEFAULT_CODEC,
+        env_state_names: list[str] | None = None,
+    ) -> LeRobotV3Writer:
         """A new dataset recording one embodiment: its rate, state/action names and cameras."""
         return cls.create(
             root,
@@ -193,6 +228,7 @@ class LeRobotV3Writer:
             cameras={c.name: (c.height, c.width) for c in spec.cameras},
             robot_type=spec.key,
             codec=codec,
+            env_state_names=env_state_names,
         )
 
     @classmethod
@@ -248,6 +284,9 @@ class LeRobotV3Writer:
             STATE_KEY: pa.FixedSizeListArray.from_arrays(pa.array(states.reshape(-1)), states.shape[1]),
             ACTION_KEY: pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), actions.shape[1]),
         }
+        env = np.stack(buffer.env_states) if buffer.env_states else None
+        if env is not None:
+            columns[ENV_STATE_KEY] = pa.FixedSizeListArray.from_arrays(pa.array(env.reshape(-1)), env.shape[1])
         table = pa.table(columns).replace_schema_metadata(
             {b"huggingface": json.dumps(_hf_features(self.info["features"])).encode()}
         )
@@ -275,6 +314,7 @@ class LeRobotV3Writer:
         stats = {
             STATE_KEY: _array_stats(states),
             ACTION_KEY: _array_stats(actions),
+            **({ENV_STATE_KEY: _array_stats(env)} if env is not None else {}),
             "timestamp": _array_stats(ts[:, None]),
             "frame_index": _array_stats(frame_index[:, None]),
             "episode_index": _array_stats(np.full((length, 1), ep)),
