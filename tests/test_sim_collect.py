@@ -138,3 +138,32 @@ def test_perturbation_moves_the_book_and_the_scripted_kinova_recovers(capsys, tm
     assert json.loads((tmp_path / "p.json").read_text())["results"]["right"][0]["score"] == 1.0
     code, _, err = run(capsys, "sim", "perturb", "basket_lift", "--trials", "1")
     assert code == 2 and "has no perturbation 'left'" in err
+
+
+def test_collect_records_each_robots_look_target_in_its_arm_frame(tmp_path: Path) -> None:
+    """observation.environment_state is the grasp target where the robot's end-effector actions live: at
+    t = 0 it equals the handle in the arm mount's frame, and it moves with the basket from scene to scene."""
+    from chorus.sim.collect import LOOK_TARGET_NAMES
+    from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.team import SimTeam
+
+    collect("basket_lift", 2, tmp_path / "team", image_hw=(32, 32), seed=7)
+    team = TeamDataset(tmp_path / "team")
+    firsts = {}
+    for r in team.robots:
+        assert r.dataset.env_state_names == list(LOOK_TARGET_NAMES)
+        for e in range(2):
+            ep = r.dataset.episode(e)
+            assert ep.env_state.shape == (ep.length, 3)
+            firsts[r.name, e] = ep.env_state[0]
+    for e, seed in enumerate((7, 8)):  # both scripted episodes succeed, so episode e is seed 7 + e
+        sim = SimTeam(get_task("basket_lift", TaskConfig((32, 32))), seed=seed)
+        try:
+            for name in ("arx", "kinova"):
+                o, rot = sim.world.controllers[name].base_frame(sim.world.data)
+                handle = sim.task.grasp_target(sim.world, name)
+                np.testing.assert_allclose(firsts[name, e], rot.T @ (handle - o), atol=1e-5)
+        finally:
+            sim.close()
+    moved = np.linalg.norm(firsts["arx", 1] - firsts["arx", 0])
+    assert moved > 0.005  # the basket is placed anew in each scene

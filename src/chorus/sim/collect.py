@@ -25,6 +25,8 @@ from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import EpisodeResult, Recording, SimTeam, run_episode, scripted_controllers
 
 VISIBILITY_EVERY = 5  # check the collection rule on every 5th control tick of each robot
+#: observation.environment_state's entries in collected teams: Task.look_target
+LOOK_TARGET_NAMES = ("target_x", "target_y", "target_z")
 
 
 @dataclass
@@ -98,7 +100,11 @@ def collect(
     placements = task.robots()
     roles = task.roles()
     writer = TeamWriter.create(
-        out, team=task.name, task=task.task_text, robots=[(p.name, p.spec, roles[p.name]) for p in placements]
+        out,
+        team=task.name,
+        task=task.task_text,
+        robots=[(p.name, p.spec, roles[p.name]) for p in placements],
+        env_state_names=list(LOOK_TARGET_NAMES),
     )
     report = CollectReport(task_name, out, shortened={r: [] for r in short})
     limit = max_attempts or max(episodes + 5, int(episodes * 1.5))
@@ -142,7 +148,7 @@ class _Shortener:
         if episode not in self.cut_episodes.get(robot, ()):
             return rec
         n = max(1, int(len(rec.times) * self.rng.uniform(0.3, 0.7)))
-        return Recording(rec.times[:n], rec.states[:n], rec.actions[:n], rec.images[:n])
+        return rec.cut(n)
 
 
 def _record(

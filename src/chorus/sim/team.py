@@ -136,11 +136,18 @@ class Recording:
     states: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
     images: list[dict[str, np.ndarray]] = field(default_factory=list)
+    #: per step, the task's look target (Task.look_target): privileged, for training's image read-out only
+    env_states: list[np.ndarray] = field(default_factory=list)
+
+    def cut(self, n: int) -> Recording:
+        """The first ``n`` steps."""
+        return Recording(self.times[:n], self.states[:n], self.actions[:n], self.images[:n], self.env_states[:n])
 
     def write_to(self, buffer) -> None:  # buffer: chorus.data.lerobot_v3.EpisodeBuffer
         """Append every recorded control step to a dataset episode."""
-        for state, action, images in zip(self.states, self.actions, self.images, strict=True):
-            buffer.add_frame(state=state, action=action, images=images)
+        envs = self.env_states or [None] * len(self.states)
+        for state, action, images, env in zip(self.states, self.actions, self.images, envs, strict=True):
+            buffer.add_frame(state=state, action=action, images=images, env_state=env)
 
 
 @dataclass
@@ -192,6 +199,9 @@ def run_episode(
                 r.states.append(obs["state"])
                 r.actions.append(team.world.current_action(name).astype(np.float32))
                 r.images.append(obs["images"])
+                look = team.task.look_target(team.world, name)
+                if look is not None:
+                    r.env_states.append(np.asarray(look, np.float32))
             if check_visibility_every and counts[name] % check_visibility_every == 0:
                 v = team.visible(name)
                 vis_n[name] += 1

@@ -149,6 +149,16 @@ class Task(ABC):
         """Where ``robot``'s hand should be when it grasps (world frame, m): its handle, its grasp point."""
         raise ChorusError(f"task '{self.name}' declares no grasp target for '{robot}'")
 
+    def look_target(self, world: SimWorld, robot: str) -> np.ndarray | None:
+        """What ``robot`` has to find in its cameras: its grasp target in its arm mount's frame (the frame of
+        its end-effector actions), m, (3,); None for a task without grasp targets. Recorded as
+        ``observation.environment_state`` (never sent to a policy); training can make the image tokens read
+        it out (``--aux.weight``)."""
+        if robot not in self.grasp_events:
+            return None
+        o, r = world.controllers[robot].base_frame(world.data)
+        return r.T @ (self.grasp_target(world, robot) - o)
+
     #: What each waiting robot waits for and what shows it (`chorus sim cues` audits them).
     cues: ClassVar[tuple[Cue, ...]] = ()
 
