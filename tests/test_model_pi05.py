@@ -239,3 +239,61 @@ def test_activation_checkpointing_gives_the_same_loss_and_every_gradient(finetun
         assert torch.allclose(grads_a[n], grads_b[n], rtol=1e-4, atol=1e-6), n
     assert any(g.abs().sum() > 0 for g in grads_a.values())
     assert saved_b < 0.5 * saved_a  # what forward kept for backward (the checkpointed layers' inputs only)
+
+
+# ------------------------------------------------------------------------------------- image read-out
+def test_look_loss_is_the_fixed_readout_of_each_cameras_mean_image_token(dummy_model: Pi05Model) -> None:
+    from chorus.models.pi05.model import look_readout
+
+    cfg = dummy_model.config
+    base = _batch(cfg, b=3)
+    target = torch.randn(3, 3, generator=torch.Generator().manual_seed(1))
+    batch = dataclasses.replace(base, look_target=target)
+    prefix, _, _ = dummy_model.embed_prefix(batch.obs)
+    n = cfg.vision.num_tokens
+    feats = torch.cat([prefix[:, i * n : (i + 1) * n].mean(1) for i in range(len(SLOTS))], dim=1)  # (B, C·D)
+    want = (feats @ look_readout(feats.shape[1], 3) - target).square().mean(1)
+    torch.testing.assert_close(dummy_model.look_loss(batch.obs, prefix, target), want)
+    assert torch.equal(look_readout(feats.shape[1], 3), look_readout(feats.shape[1], 3))  # one fixed draw
+    # The total is the flow loss plus the weighted read-out, through either path (1 or 4 draws).
+    for draws in (1, 4):
+        noise = torch.randn(3 * draws, cfg.action_horizon, cfg.action_dim, generator=torch.Generator().manual_seed(2))
+        tau = torch.linspace(0.1, 0.9, 3 * draws)
+        plain = dummy_model.compute_loss(base, noise=noise, time=tau, noise_draws=draws)
+        same = dummy_model.compute_loss(batch, noise=noise, time=tau, noise_draws=draws)  # look_weight 0
+        both = dummy_model.compute_loss(batch, noise=noise, time=tau, noise_draws=draws, look_weight=0.5)
+        torch.testing.assert_close(same, plain)
+        torch.testing.assert_close(both, plain + 0.5 * want, rtol=1e-5, atol=1e-6)
+
+
+def test_an_absent_camera_adds_nothing_to_the_readout(dummy_model: Pi05Model) -> None:
+    cfg = dummy_model.config
+    batch = _batch(cfg, b=2)
+    target = torch.zeros(2, 3)
+    masks = {**batch.obs.image_masks, SLOTS[1]: torch.tensor([True, False])}
+    obs = dataclasses.replace(batch.obs, image_masks=masks)
+    other = dict(obs.images)
+    other[SLOTS[1]] = torch.rand_like(other[SLOTS[1]]) * 2 - 1
+    obs2 = dataclasses.replace(obs, images=other)
+    a = dummy_model.look_loss(obs, dummy_model.embed_prefix(obs)[0], target)
+    b = dummy_model.look_loss(obs2, dummy_model.embed_prefix(obs2)[0], target)
+    assert a[1] == b[1] and a[0] != b[0]  # sample 1's missing camera is not read; sample 0's is
+
+
+def test_training_on_the_readout_makes_the_image_tokens_carry_the_target() -> None:
+    """Targets that are a function of the image (its mean colour): a few steps on the read-out alone fit
+    them, which a model that does not encode them in its tokens cannot."""
+    torch.manual_seed(0)
+    cfg = get_model_config("pi05_dummy")
+    model = Pi05Model(cfg)
+    batch = _batch(cfg, b=8)
+    target = torch.stack([batch.obs.images[s].mean(dim=(2, 3)) for s in SLOTS[:1]], 1).flatten(1) * 10  # (8, 3)
+    target = (target - target.mean(0)) / target.std(0)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = model.look_loss(batch.obs, model.embed_prefix(batch.obs)[0], target).mean().item()
+    for _ in range(40):
+        opt.zero_grad()
+        model.look_loss(batch.obs, model.embed_prefix(batch.obs)[0], target).mean().backward()
+        opt.step()
+    last = model.look_loss(batch.obs, model.embed_prefix(batch.obs)[0], target).mean().item()
+    assert last < 0.1 * first, (first, last)

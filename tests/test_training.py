@@ -459,3 +459,30 @@ def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path
     assert not torch.equal(dropped, ~masks(0.3, 4).any(dim=1))
     with pytest.raises(ChorusError, match="state-dropout"):
         check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_dropout=1.0)))
+
+
+# ------------------------------------------------------------------------------------- image read-out
+def test_look_weight_trains_on_collected_look_targets_and_needs_them(tmp_path: Path, capsys) -> None:
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+    from chorus.sim.collect import collect
+
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "x", "--runs-dir", tmp_path / "runs",
+                       "--num-steps", "1", "--look-weight", "0.1")  # fmt: skip
+    assert code == 2 and "observation.environment_state" in err and "Traceback" not in err  # synthetic data has none
+    code, _, err = run(
+        capsys, "train", "debug", "--exp-name", "x", "--runs-dir", tmp_path / "runs", "--look-weight", "-1"
+    )
+    assert code == 2 and "--look-weight must be >= 0" in err
+
+    collect("basket_lift", 2, tmp_path / "team", image_hw=(32, 32))
+    save_stats(tmp_path / "team" / NORM_STATS_NAME, compute_team_stats(TeamDataset(tmp_path / "team")))
+    code, _, err = run(capsys, "train", "debug", "--exp-name", "look", "--runs-dir", tmp_path / "runs",
+                       "--data.path", tmp_path / "team", "--data.no-synthetic", "--num-steps", "3",
+                       "--log-every", "1", "--look-weight", "0.5")  # fmt: skip
+    assert code == 0, err
+    rows = [json.loads(x) for x in (tmp_path / "runs/debug/look/metrics.jsonl").read_text().splitlines()]
+    looks = [x["train/look_loss"] for x in rows if "train/look_loss" in x]
+    assert len(looks) == 3 and all(np.isfinite(looks)) and all(v > 0 for v in looks)
+    cfg = json.loads((ck.resolve_checkpoint(tmp_path / "runs/debug/look") / "train_config.json").read_text())
+    assert cfg["look_weight"] == 0.5

@@ -116,10 +116,14 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         config: TupleConfig = TupleConfig(),
         *,
         episodes: list[int] | dict[str, list[int]] | None = None,
+        look_norm: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
     ) -> None:
+        """``look_norm``: {robot: (mean, std)} of ``observation.environment_state``; given, every item has a
+        ``look_target`` (k,) normalised with it, for training's image read-out."""
         if config.horizon < 1:
             raise ChorusError(f"horizon must be at least 1, got {config.horizon}")
         self.team, self.config = team, config
+        self.look_norm = look_norm
         if stats is None:
             stats = load_stats(Path(team.root) / NORM_STATS_NAME)
         missing = [r.name for r in team.robots if r.name not in stats]
@@ -225,6 +229,13 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         robot: TeamRobot = raw["robot"]
         ep: Episode = raw["episode"]
         out = self.pipelines[robot.index].inputs(raw)
+        extra = {}
+        if self.look_norm is not None:
+            if ep.env_state is None:
+                raise ChorusError(f"robot '{robot.name}' episode {ep.index} has no observation.environment_state")
+            mean, std = self.look_norm[robot.name]
+            look = (ep.env_state[raw["frame_index"]] - mean) / std
+            extra["look_target"] = torch.from_numpy(look.astype(np.float32))
         return {
             "robot": robot.name,
             "robot_index": robot.index,
@@ -241,6 +252,7 @@ class TeamTupleDataset(torch.utils.data.Dataset):
             "action_is_pad": torch.from_numpy(raw["action_is_pad"]),
             "images": {s: torch.from_numpy(v) for s, v in out["images"].items()},
             "image_masks": {s: torch.tensor(v) for s, v in out["image_masks"].items()},
+            **extra,
         }
 
     def cache_bytes(self) -> int:

@@ -135,6 +135,11 @@ class ModelInputs:
                 f"action chunks are {tuple(actions.shape[1:])}, the model predicts ({h}, {self.config.action_dim}); "
                 "cut tuples with the model's action_horizon"
             )
+        look = batch.get("look_target")
         return ModelBatch(
-            self.observation(batch), actions, batch["action_dim_mask"].bool(), batch["action_is_pad"].bool()
+            self.observation(batch),
+            actions,
+            batch["action_dim_mask"].bool(),
+            batch["action_is_pad"].bool(),
+            None if look is None else look.float(),
         )

@@ -82,6 +82,10 @@ class TrainConfig:
     grad_accum: int = 1  # micro-steps per optimizer step
     num_steps: int = 20_000
     noise_draws: int = 1  # flow-matching (noise, time) draws per tuple, reusing one prefix encoding
+    #: weight of the image read-out: each camera's mean image token, through one fixed random matrix, must
+    #: give the robot's look target (observation.environment_state, normalised; `chorus sim collect`
+    #: records it). Training only: nothing is added to the model or sent by a robot (docs/training.md).
+    look_weight: float = 0.0
     precision: Precision = "auto"  # auto: bf16 autocast on GPUs that support it, float32 on a CPU
     #: keep only each transformer layer's input for backward and recompute the layer (same gradients,
     #: a fraction of the activation memory, ~1/3 more compute; `chorus model memory` shows what fits)
@@ -165,6 +169,8 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError(f"--data.state-dropout must be in [0, 1), got {config.data.state_dropout}")
     if not config.data.min_spread > 0:
         raise ChorusError(f"--data.min-spread must be > 0 (data units; default 1e-4), got {config.data.min_spread}")
+    if not config.look_weight >= 0:
+        raise ChorusError(f"--look-weight must be >= 0 (0: no image read-out), got {config.look_weight}")
     if config.ema_decay is not None and not 0.0 < config.ema_decay < 1.0:
         raise ChorusError("ema_decay must be in (0, 1)")
     if config.overwrite and config.resume:

@@ -136,14 +136,41 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
             raise ChorusError(f"data.robots {unknown} are not in {root} (robots: {names})")
         train_eps = {r: (e if r in d.robots else []) for r, e in train_eps.items()}
         val_eps = {r: (e if r in d.robots else []) for r, e in val_eps.items()}
-    train = TeamTupleDataset(source, stats, tcfg, episodes=train_eps)
+    look = look_norm(source, train_eps) if config.look_weight > 0 else None
+    train = TeamTupleDataset(source, stats, tcfg, episodes=train_eps, look_norm=look)
     has_val = any(val_eps.values())
-    val = TeamTupleDataset(source, stats, tcfg, episodes=val_eps) if has_val and config.val_every > 0 else None
+    val = (
+        TeamTupleDataset(source, stats, tcfg, episodes=val_eps, look_norm=look)
+        if has_val and config.val_every > 0
+        else None
+    )
     weighting = dict(d.robot_weights) if d.robot_weights else d.weighting
     if d.robot_weights and d.weighting == "balanced":
         raise ChorusError("data.robot_weights multiply per-tuple weights; use them with weighting 'uniform'")
     sampler = RobotSampler(train, weighting, seed=config.seed, rank=0, world_size=1)  # one global stream
     return TrainData(source, stats, train, val, sampler)
+
+
+#: the look target's spread below which it is only shifted (m): a target that never moves is not scaled up
+LOOK_MIN_STD = 1e-3
+
+
+def look_norm(source: TupleSource, episodes: dict[str, list[int]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per robot, the mean and std of ``observation.environment_state`` over its training episodes; a robot
+    whose data lacks it is a one-line error (``--look-weight`` needs it)."""
+    out = {}
+    for r in source.robots:
+        eps = episodes.get(r.name, [])
+        if not eps:
+            continue
+        if not r.dataset.env_state_names:
+            raise ChorusError(
+                f"--look-weight needs observation.environment_state (the look target `chorus sim collect` records); "
+                f"robot '{r.name}' in {source.root} has none: record it, or train with --look-weight 0"
+            )
+        x = np.concatenate([r.dataset.episode(e).env_state for e in eps]).astype(np.float64)
+        out[r.name] = (x.mean(0), np.maximum(x.std(0), LOOK_MIN_STD))
+    return out
 
 
 def make_loader(data: TrainData, config: TrainConfig, sl: Slice, start: int) -> DataLoader:

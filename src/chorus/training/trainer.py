@@ -337,6 +337,7 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
         disable=not (show_progress and info.is_main),
     )
     window: list[float] = []
+    look_window: list[float] = []  # the image read-out's part of the loss (with --look-weight)
     last_val: dict[str, float] = {}
     last_ckpt: Path | None = None
     loss_log = float("nan")
@@ -352,7 +353,11 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
                 sync = k == cfg.grad_accum - 1 or not info.enabled or cfg.strategy != "ddp"
                 ctx = contextlib.nullcontext() if sync else wrapped.no_sync()
                 with ctx, _autocast(cfg, device):
-                    loss = wrapped(mb, noise=noise, time=tau, noise_draws=cfg.noise_draws).float().mean()
+                    loss = (
+                        wrapped(mb, noise=noise, time=tau, noise_draws=cfg.noise_draws, look_weight=cfg.look_weight)
+                        .float()
+                        .mean()
+                    )
                     (loss / cfg.grad_accum).backward()
                 step_loss += loss.detach() / cfg.grad_accum
             if cfg.optim.clip_grad_norm > 0:
@@ -370,6 +375,8 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
             if not math.isfinite(loss_all):
                 raise ChorusError(f"step {done}: the loss is {loss_all}; lower --optim.peak-lr or check the data")
             window.append(loss_all)
+            if cfg.look_weight > 0 and getattr(model, "last_look_loss", None) is not None:
+                look_window.append(float(model.last_look_loss))
             counters["tuples"] += cfg.batch_size
             elapsed = counters["seconds"] + time.perf_counter() - t_loop
             rate = (done - start) * cfg.batch_size / max(time.perf_counter() - t_loop, 1e-9)
@@ -377,6 +384,8 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
             if done % cfg.log_every == 0 or done == cfg.num_steps:
                 loss_log = sum(window) / len(window)
                 window = []
+                extra = {"train/look_loss": sum(look_window) / len(look_window)} if look_window else {}
+                look_window = []
                 if logger is not None:
                     logger.log(
                         done,
@@ -385,7 +394,8 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
                             "train/lr": lr,
                             "train/grad_norm": float(gnorm),
                             "train/tuples_per_s": rate,
-                        },
+                        }
+                        | extra,
                     )
             if cfg.val_every > 0 and (done % cfg.val_every == 0 or done == cfg.num_steps):
                 last_val = validate(wrapped, data, inputs, cfg, sl, device)

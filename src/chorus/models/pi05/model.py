@@ -12,6 +12,7 @@ torch.Size([2, 8, 32])
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
@@ -71,9 +72,10 @@ class ModelBatch:
     actions: Tensor  # (B, H, 32) normalised, zero-padded
     action_dim_mask: Tensor  # (B, 32) bool: the robot's real action dims
     action_is_pad: Tensor  # (B, H) bool: steps past the episode's end (edge-repeated, not learned)
+    look_target: Tensor | None = None  # (B, k) normalised: what the cameras show (training's image read-out)
 
     def to(self, device: torch.device | str) -> ModelBatch:
-        return ModelBatch(*(getattr(self, f.name).to(device) for f in fields(self)))
+        return ModelBatch(*(None if (v := getattr(self, f.name)) is None else v.to(device) for f in fields(self)))
 
 
 def sinusoidal_embedding(tau: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
@@ -82,6 +84,15 @@ def sinusoidal_embedding(tau: Tensor, dim: int, min_period: float, max_period: f
     period = min_period * (max_period / min_period) ** fraction
     angle = tau.double()[:, None] * (2 * math.pi / period)[None]
     return torch.cat([angle.sin(), angle.cos()], dim=1).float()
+
+
+@functools.lru_cache(maxsize=8)
+def look_readout(in_dim: int, out_dim: int) -> Tensor:
+    """The image read-out's fixed matrix (in_dim, out_dim): Gaussian, columns of norm ~1, always the same
+    draw. Fixed rather than learned so the tokens themselves must carry the target at unit gain: a learned
+    head could scale small features up, and leave the representation the action expert reads unchanged."""
+    g = torch.Generator().manual_seed(20261218)
+    return torch.randn(in_dim, out_dim, generator=g) / math.sqrt(in_dim)
 
 
 @dataclass
@@ -102,6 +113,7 @@ class Pi05Model(nn.Module):
     """
 
     activation_checkpointing: bool = False
+    last_look_loss: Tensor | None = None  # the last training batch's image read-out error (look_weight > 0)
 
     def __init__(self, config: Pi05Config) -> None:
         super().__init__()
@@ -212,15 +224,34 @@ class Pi05Model(nn.Module):
         )
         return outs[0], outs[1]
 
+    def look_loss(self, obs: Observation, prefix: Tensor, target: Tensor) -> Tensor:
+        """Per sample (B,): squared error of the fixed read-out (:func:`look_readout`) of each camera's mean
+        image token against ``target`` (B, k). ``prefix``: the embedded prefix (B, Lp, D), images first."""
+        slots = list(obs.images)
+        b, c = target.shape[0], len(slots)
+        n = self.config.vision.num_tokens  # tokens per image
+        img = prefix[:, : c * n].float().reshape(b, c, n, -1).mean(2)  # (B, C, D)
+        present = torch.stack([obs.image_masks[s] for s in slots], dim=1).float()  # (B, C)
+        feats = (img * present[..., None]).flatten(1)  # (B, C·D)
+        pred = feats @ look_readout(feats.shape[1], target.shape[1]).to(feats.device)  # (B, k)
+        return (pred - target.float()).square().mean(1)
+
     def compute_loss(
-        self, batch: ModelBatch, *, noise: Tensor | None = None, time: Tensor | None = None, noise_draws: int = 1
+        self,
+        batch: ModelBatch,
+        *,
+        noise: Tensor | None = None,
+        time: Tensor | None = None,
+        noise_draws: int = 1,
+        look_weight: float = 0.0,
     ) -> Tensor:
         """Flow-matching loss per sample (B,): mean squared error of the velocity over the robot's real
         action dims and the chunk's real steps only.
 
         x_tau = tau·eps + (1 - tau)·A, target u = eps - A. ``noise_draws`` = k > 1 encodes the prefix once and
         reuses it for k (eps, tau) draws of the chunk (the vision and VLM cost is paid once); then a given
-        ``noise`` is (B·k, H, 32) and ``time`` (B·k,), sample-major. Returns the mean over the draws.
+        ``noise`` is (B·k, H, 32) and ``time`` (B·k,), sample-major. Returns the mean over the draws, plus
+        ``look_weight`` × :meth:`look_loss` where the batch has a look target.
         """
         actions = batch.actions.float()
         b = actions.shape[0]
@@ -233,32 +264,49 @@ class Pi05Model(nn.Module):
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         u_t = noise - actions
-        if noise_draws == 1:
+        look = look_weight > 0 and batch.look_target is not None
+        prefix = None
+        if noise_draws == 1 and not look:
             v_t = self.predict_velocity(batch.obs, x_t, time)
-        else:
-            cache = self.encode_prefix(batch.obs)
-            cache = PrefixCache(
-                [(k.repeat_interleave(noise_draws, 0), v.repeat_interleave(noise_draws, 0)) for k, v in cache.kv],
-                cache.pad.repeat_interleave(noise_draws, 0),
-            )
+        else:  # the prefix once (its tokens also feed the read-out), then the expert per draw
+            prefix = self.embed_prefix(batch.obs)
+            cache = self.encode_prefix(batch.obs, prefix=prefix)
+            if noise_draws > 1:
+                cache = PrefixCache(
+                    [(k.repeat_interleave(noise_draws, 0), v.repeat_interleave(noise_draws, 0)) for k, v in cache.kv],
+                    cache.pad.repeat_interleave(noise_draws, 0),
+                )
             v_t = self.denoise(cache, x_t, time)
         err = (v_t - u_t).square()  # (B·draws, H, 32)
         mask = batch.action_dim_mask.bool()[:, None, :] & ~batch.action_is_pad.bool()[:, :, None]  # (B, H, 32)
         if noise_draws > 1:
             mask = mask.repeat_interleave(noise_draws, dim=0)
         per = (err * mask).sum(dim=(1, 2)) / mask.sum(dim=(1, 2)).clamp(min=1)
-        return per.view(b, noise_draws).mean(dim=1)
+        per = per.view(b, noise_draws).mean(dim=1)
+        if look:
+            assert prefix is not None and batch.look_target is not None
+            look_per = self.look_loss(batch.obs, prefix[0], batch.look_target)
+            self.last_look_loss = look_per.detach().mean()  # for the trainer's log (unweighted)
+            per = per + look_weight * look_per
+        return per
 
     def forward(
-        self, batch: ModelBatch, *, noise: Tensor | None = None, time: Tensor | None = None, noise_draws: int = 1
+        self,
+        batch: ModelBatch,
+        *,
+        noise: Tensor | None = None,
+        time: Tensor | None = None,
+        noise_draws: int = 1,
+        look_weight: float = 0.0,
     ) -> Tensor:
         """The training forward pass is the loss (so data-parallel wrappers see a plain ``forward``)."""
-        return self.compute_loss(batch, noise=noise, time=time, noise_draws=noise_draws)
+        return self.compute_loss(batch, noise=noise, time=time, noise_draws=noise_draws, look_weight=look_weight)
 
     # ------------------------------------------------------------------------------------------ inference
-    def encode_prefix(self, obs: Observation) -> PrefixCache:
-        """Run the VLM over images + prompt once; keep every layer's keys/values for the denoising steps."""
-        prefix, pad, ar = self.embed_prefix(obs)
+    def encode_prefix(self, obs: Observation, *, prefix: tuple[Tensor, Tensor, Tensor] | None = None) -> PrefixCache:
+        """Run the VLM over images + prompt once; keep every layer's keys/values for the denoising steps.
+        ``prefix``: :meth:`embed_prefix`'s output when the caller has it already."""
+        prefix, pad, ar = self.embed_prefix(obs) if prefix is None else prefix
         _, kv = run_streams(
             self.streams,
             [prefix, None],
