@@ -115,6 +115,21 @@ def test_a_cell_is_keyed_by_everything_that_determines_it(tmp_path: Path, monkey
     assert ablated.path(s, EvalSettings()) == cell.path(s, EvalSettings(noise_scale=1.0))  # the same evaluation
 
 
+def test_the_read_out_weight_keys_only_the_methods_that_train_with_it(tmp_path: Path) -> None:
+    from chorus.eval.methods import METHODS
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    heavier = dataclasses.replace(s, budget=Budget(look_weight=0.5))
+    without = dataclasses.replace(s, budget=Budget(look_weight=0.0))
+    for method in ("chorus", "wo_ws"):
+        cell = Cell("basket_lift", method, 0, Variant("standard"))
+        assert len({cell.path(x, EvalSettings()) for x in (s, heavier, without)}) == 3
+        assert "look_weight" not in METHODS[method].settings(without.budget)  # as keyed before the read-out
+    for method in ("no_images", "centralized_down", "diffusion"):
+        cell = Cell("basket_lift", method, 0, Variant("standard"))
+        assert cell.path(s, EvalSettings()) == cell.path(heavier, EvalSettings()), method
+
+
 # ------------------------------------------------------------------------------------------- harness
 @pytest.mark.timeout(1200)
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:

@@ -1,10 +1,10 @@
 """The methods the paper compares, each as three things: how it trains, how a trained checkpoint is
 served, and how the team is deployed against it.
 
-- ``chorus``: one LoRA policy on the pretrained tiny base, trained on every robot's tuples, one copy per
-  robot at deployment (decentralized, shared weights).
+- ``chorus``: one LoRA policy on the pretrained tiny base, trained on every robot's tuples (with the image
+  read-out, ``Budget.look_weight``), one copy per robot at deployment (decentralized, shared weights).
 - ``wo_ws`` (CHORUS w/o weight sharing, ``chorus.baselines.per_robot``): the same initialisation and
-  recipe, one LoRA policy per robot trained only on that robot's tuples; decentralized.
+  recipe (read-out included), one LoRA policy per robot trained only on that robot's tuples; decentralized.
 - ``centralized_down`` / ``centralized_up`` (``chorus.baselines.centralized``): one LoRA policy on the
   same base for the whole team, fed every robot's cameras and state, predicting the joint action at the
   slowest (downsample) or fastest (upsample) robot's rate; one controller gathers all observations.
@@ -36,6 +36,9 @@ class Budget:
     steps: int = 1200  # LoRA finetuning steps per policy
     base: str = "assets/pi05_tiny_base"
     diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
+    #: the image read-out's weight (``TrainConfig.look_weight``) for the methods that look through the tiny
+    #: VLA's cameras on a team's own data (CHORUS, w/o WS); chosen on tuning scenes (docs/experiments.md)
+    look_weight: float = 0.1
 
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
@@ -65,10 +68,18 @@ class Method:
     load: Loader = load_policy
     deployment: Deployment = DECENTRALIZED
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
+    looks: bool = False  # trains with the image read-out (Budget.look_weight)
+
+    def look_weight(self, budget: Budget) -> float:
+        return budget.look_weight if self.looks else 0.0
 
     def settings(self, budget: Budget) -> dict:
-        """What of the budget determines this method's models (part of their cache key)."""
-        return {"steps": self.steps(budget), "base": budget.base if self.name != "diffusion" else None}
+        """What of the budget determines this method's models (part of their cache key; the read-out's
+        weight only where it is used, so models trained before it existed keep their keys)."""
+        out = {"steps": self.steps(budget), "base": budget.base if self.name != "diffusion" else None}
+        if self.look_weight(budget) > 0:
+            out["look_weight"] = self.look_weight(budget)
+        return out
 
 
 def _train_shared(*, blind: bool) -> Trainer:
@@ -81,6 +92,8 @@ def _train_shared(*, blind: bool) -> Trainer:
 
         cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps,
                                  init=budget.base, seed=seed)  # fmt: skip
+        if not blind:
+            cfg = dataclasses.replace(cfg, look_weight=budget.look_weight)
         if blind:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, blind=True, augment_shift=0))
         run = train_to_completion(cfg)
@@ -95,7 +108,9 @@ train_chorus = _train_shared(blind=False)
 def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
     from chorus.baselines.per_robot import train_per_robot
 
-    return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed)
+    return train_per_robot(
+        task, data, out, steps=budget.steps, init=budget.base, seed=seed, look_weight=budget.look_weight
+    )
 
 
 def _train_centralized(rate: str) -> Trainer:
@@ -138,8 +153,8 @@ def _centralized_deployment() -> Deployment:
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("chorus", "CHORUS", train_chorus),
-        Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws),
+        Method("chorus", "CHORUS", train_chorus, looks=True),
+        Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws, looks=True),
         # the same recipe with every camera absent in training and serving: what the state and prompt alone give
         Method("no_images", "CHORUS (w/o images)", _train_shared(blind=True)),
         Method(

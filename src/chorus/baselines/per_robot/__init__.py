@@ -13,14 +13,22 @@ from chorus.training.trainer import train_to_completion
 
 
 def train_per_robot(
-    task: str, data: str | Path, runs_dir: str | Path, *, steps: int, init: str | Path = TINY_BASE, seed: int = 0
+    task: str,
+    data: str | Path,
+    runs_dir: str | Path,
+    *,
+    steps: int,
+    init: str | Path = TINY_BASE,
+    seed: int = 0,
+    look_weight: float = 0.0,
 ) -> dict[str, str]:
-    """One LoRA policy per robot of the team in ``data``; -> {robot: run directory}."""
+    """One LoRA policy per robot of the team in ``data``; -> {robot: run directory}. ``look_weight``: the
+    image read-out's weight (``TrainConfig.look_weight``)."""
     robots = TeamDataset(data, check_videos=False).robot_names
     out = {}
     for robot in robots:
         cfg = shortened_finetune(
             task, data=data, runs_dir=runs_dir, exp_name=robot, steps=steps, init=init, seed=seed, robots=(robot,)
-        )
+        ).replace(look_weight=look_weight)
         out[robot] = str(train_to_completion(cfg))  # a robot trained before an interruption is not retrained
     return out
