@@ -9,8 +9,9 @@ never a dependency of CHORUS (docs/data.md):
     python scripts/check_lerobot_compat.py --record OUT         # record two robots with LeRobot, then check them
 
 For every dataset: episode and frame counts, then for every frame the episode and frame index, state,
-action, task text and camera images, and the action chunk of ``--horizon`` steps with its padding flags
-(LeRobot's ``action_is_pad`` from ``delta_timestamps`` against CHORUS's tuples). Differences are counted
+the environment state where recorded, action, task text and camera images, and the action chunk of
+``--horizon`` steps with its padding flags (LeRobot's ``action_is_pad`` from ``delta_timestamps``
+against CHORUS's tuples). Differences are counted
 and the first few printed; the exit code is 1 when any was found (checks are plain comparisons, not
 ``assert``, so they hold under ``python -O``).
 """
@@ -66,6 +67,9 @@ def check_dataset(root: Path, name: str, *, horizon: int, video_backend: str, di
             where = f"{name} episode {e} frame {k}"
             diff.check(int(item["episode_index"]) == e and int(item["frame_index"]) == k, f"{where}: index")
             diff.check(np.allclose(item["observation.state"].numpy(), ep.state[k]), f"{where}: state")
+            if ep.env_state is not None:  # privileged simulator state, where the dataset records it
+                env = item.get("observation.environment_state")
+                diff.check(env is not None and np.allclose(env.numpy(), ep.env_state[k]), f"{where}: environment state")
             chunk, is_pad = action_chunk(ep, k, horizon)
             their_pad = item["action_is_pad"].numpy().astype(bool)
             diff.check(np.array_equal(their_pad, is_pad), f"{where}: action_is_pad {their_pad} vs {is_pad}")
