@@ -92,10 +92,10 @@ def _train_shared(*, blind: bool) -> Trainer:
 
         cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps,
                                  init=budget.base, seed=seed)  # fmt: skip
-        if not blind:
-            cfg = dataclasses.replace(cfg, look_weight=budget.look_weight)
-        if blind:
+        if blind:  # no cameras, so nothing to read out
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, blind=True, augment_shift=0))
+        else:
+            cfg = dataclasses.replace(cfg, look_weight=budget.look_weight)
         run = train_to_completion(cfg)
         return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
 
