@@ -53,3 +53,46 @@ def test_centralized_policy_runs_the_whole_team_from_one_client(tmp_path: Path) 
     cell = evaluate_cell(s, EvalSettings(episodes=1), get_experiment("q3"), cell, models)
     r = cell["episodes"][0]["robots"]
     assert list(r) == [TEAM_ROBOT] and r[TEAM_ROBOT]["requests"] > 0 and r[TEAM_ROBOT]["errors"] == 0
+
+
+def test_the_joined_team_carries_every_members_look_target(tmp_path: Path, capsys) -> None:
+    """Where every robot records its look target, the joined frames carry all of them (each member's latest
+    at or before the tick), a centralized copy written before that is written again, and the read-out
+    trains on the joined targets."""
+    import json
+
+    from chorus.baselines.centralized import centralized_data
+    from chorus.cli import main
+    from chorus.data.stats import NORM_STATS_NAME, save_stats
+    from chorus.data.synthetic import write_synthetic_team
+
+    looks = write_synthetic_team(tmp_path / "looks", episodes=3, seconds=1.0, image_size=16, look_targets=True)
+    plain = write_synthetic_team(tmp_path / "plain", episodes=3, seconds=1.0, image_size=16)
+    for root in (looks, plain):
+        save_stats(root / NORM_STATS_NAME, compute_team_stats(TeamDataset(root)))
+    old = looks.parent / f"{looks.name}-centralized-downsample"
+    write_centralized_team(plain, old)  # as written before the look targets were joined
+    assert TeamDataset(old).robots[0].dataset.env_state_names == []
+
+    out = centralized_data(looks, "downsample")
+    assert out == old
+    src, team = TeamDataset(looks), TeamDataset(out)
+    names = team.robots[0].dataset.env_state_names
+    assert names == [f"{r.name}.target_{a}" for r in src.robots for a in "xyz"]
+    view = CentralizedTeamDataset(src, compute_team_stats(src), CentralizedConfig(horizon=1))
+    for e in range(src.num_episodes):
+        joined = team.robots[0].dataset.episode(e).env_state
+        members = np.concatenate([src.robot(r.name).dataset.episode(e).env_state[0] for r in src.robots])
+        assert np.allclose(joined[0], members, atol=1e-6)  # the targets are constant within an episode
+        assert not np.allclose(joined[0, :3], joined[0, 3:])  # and each member's is its own
+        for k in (0, len(joined) - 1):
+            assert np.allclose(joined[k], np.concatenate(list(view.raw_tick(e, k)["env_state"].values())), atol=1e-6)
+    assert centralized_data(looks, "downsample") == out  # now reused as it is
+    assert TeamDataset(write_centralized_team(plain, tmp_path / "c")).robots[0].dataset.env_state_names == []
+
+    args = ["--data.path", str(out), "--data.no-synthetic", "--num-steps", "2", "--log-every", "1"]
+    code = main(["train", "debug", "--exp-name", "central", "--runs-dir", str(tmp_path / "runs"), *args,
+                 "--look-weight", "0.5"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    rows = [json.loads(x) for x in (tmp_path / "runs/debug/central/metrics.jsonl").read_text().splitlines()]
+    assert [np.isfinite(x["train/look_loss"]) for x in rows if "train/look_loss" in x] == [True, True]

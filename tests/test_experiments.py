@@ -121,13 +121,32 @@ def test_the_read_out_weight_keys_only_the_methods_that_train_with_it(tmp_path: 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
     heavier = dataclasses.replace(s, budget=Budget(look_weight=0.5))
     without = dataclasses.replace(s, budget=Budget(look_weight=0.0))
-    for method in ("chorus", "wo_ws"):
+    for method in ("chorus", "wo_ws", "centralized_down", "centralized_up"):
         cell = Cell("basket_lift", method, 0, Variant("standard"))
         assert len({cell.path(x, EvalSettings()) for x in (s, heavier, without)}) == 3
         assert "look_weight" not in METHODS[method].settings(without.budget)  # as keyed before the read-out
-    for method in ("no_images", "centralized_down", "diffusion"):
+    for method in ("no_images", "diffusion"):
         cell = Cell("basket_lift", method, 0, Variant("standard"))
         assert cell.path(s, EvalSettings()) == cell.path(heavier, EvalSettings()), method
+
+
+def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: Path, monkeypatch) -> None:
+    from chorus.eval import harness
+    from chorus.eval.methods import METHODS
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, budget=Budget(look_weight=0.3))
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task: tmp_path / "data")
+    seen = {}
+    for name in ("chorus", "no_images", "centralized_down", "diffusion"):
+
+        def train(task, data, out, seed, budget, name=name):
+            seen[name] = budget.look_weight
+            return {"r": "ckpt"}
+
+        monkeypatch.setitem(METHODS, name, dataclasses.replace(METHODS[name], train=train))
+        info = harness.ensure_models(s, "basket_lift", name, 0)
+        assert info["key"]["method_settings"].get("look_weight", 0.0) == seen[name]
+    assert seen == {"chorus": 0.3, "no_images": 0.0, "centralized_down": 0.3, "diffusion": 0.0}
 
 
 # ------------------------------------------------------------------------------------------- harness

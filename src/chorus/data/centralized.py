@@ -142,17 +142,28 @@ class CentralizedTeamDataset(torch.utils.data.Dataset):
     def raw_tick(self, e: int, k: int) -> dict[str, Any]:
         """Tick k of episode e before normalisation: every robot's latest state and camera frames at or
         before the tick (``state`` {robot: (state_dim,)}, ``images`` {robot: {camera: (H, W, 3)}}) and the
-        joint action chunk from the tick (``actions`` (H, sum of action dims), ``action_is_pad`` (H,))."""
+        joint action chunk from the tick (``actions`` (H, sum of action dims), ``action_is_pad`` (H,)).
+        Where every robot records ``observation.environment_state``, ``env_state`` {robot: (k,)} is its
+        latest at or before the tick (else None)."""
         t0, _ = self.windows[e]
         tick = np.array([t0 + k / self.rate])
         actions, is_pad = self.joint_actions(e, k)
-        states, images = {}, {}
+        states, images, env = {}, {}, {}
         for r in self.team.robots:
             ep = r.dataset.episode(e)
             f = int(np.floor(self._positions(e, tick, r.name)[0] + 1e-6))  # latest frame at or before the tick
             states[r.name] = ep.state[f]
             images[r.name] = self.frames.get(r, ep, f)
-        return {"time": float(tick[0]), "state": states, "images": images, "actions": actions, "action_is_pad": is_pad}
+            if ep.env_state is not None:
+                env[r.name] = ep.env_state[f]
+        return {
+            "time": float(tick[0]),
+            "state": states,
+            "images": images,
+            "env_state": env if len(env) == len(self.team.robots) else None,
+            "actions": actions,
+            "action_is_pad": is_pad,
+        }
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e, k = (int(v) for v in self._index[i])

@@ -98,13 +98,20 @@ def write_synthetic_team(
     seed: int = 0,
     task: str = "lift the object together",
     team: str = "toy_lift",
+    look_targets: bool = False,
 ) -> Path:
-    """Write a toy team dataset to ``root`` and return it. ``robots``: (name, embodiment key, role)."""
+    """Write a toy team dataset to ``root`` and return it. ``robots``: (name, embodiment key, role).
+    ``look_targets``: every frame also records its robot's handle relative to its base (x, y, z) as
+    ``observation.environment_state``, as ``chorus sim collect`` records a grasp target."""
     root = Path(root)
     rng = np.random.default_rng(seed)
     specs = [small_camera_spec(key, image_size) for _, key, _ in robots]
     writer = TeamWriter.create(
-        root, team=team, task=task, robots=[(n, s, role) for (n, _, role), s in zip(robots, specs, strict=True)]
+        root,
+        team=team,
+        task=task,
+        robots=[(n, s, role) for (n, _, role), s in zip(robots, specs, strict=True)],
+        env_state_names=["target_x", "target_y", "target_z"] if look_targets else None,
     )
     n = len(robots)
     for _ in range(episodes):
@@ -157,7 +164,8 @@ def write_synthetic_team(
                         images[cam.name] = _render(ee[:2], 0.5, cam.height, obj, lift, ees, grips, i)
                     else:
                         images[cam.name] = _render(base + 0.4 * (obj - base), 1.4, cam.height, obj, lift, ees, grips, i)
-                ep[name].add_frame(state=state, action=action, images=images)
+                target = np.array([*(plans[i].handle - base), 0.1]) if look_targets else None
+                ep[name].add_frame(state=state, action=action, images=images, env_state=target)
         writer.save_episode(ep, start_time=starts)
     writer.finalize()
     return root

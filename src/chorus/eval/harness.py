@@ -148,7 +148,9 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
     data = ensure_data(s, task)
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
-    robots = compute.run(get_method(method).train, task, data, out, seed, s.budget)
+    m = get_method(method)
+    budget = dataclasses.replace(s.budget, look_weight=m.look_weight(s.budget))  # what the key says it trains with
+    robots = compute.run(m.train, task, data, out, seed, budget)
     info = {"robots": robots, "train_s": time.perf_counter() - t0, "key": key, "data": str(data)}
     _write_json(done, info)
     return info

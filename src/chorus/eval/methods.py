@@ -7,7 +7,8 @@ served, and how the team is deployed against it.
   recipe (read-out included), one LoRA policy per robot trained only on that robot's tuples; decentralized.
 - ``centralized_down`` / ``centralized_up`` (``chorus.baselines.centralized``): one LoRA policy on the
   same base for the whole team, fed every robot's cameras and state, predicting the joint action at the
-  slowest (downsample) or fastest (upsample) robot's rate; one controller gathers all observations.
+  slowest (downsample) or fastest (upsample) robot's rate (with the read-out onto every member's look
+  target); one controller gathers all observations.
 - ``no_images`` (CHORUS w/o images): CHORUS's recipe with every camera absent in training and serving
   (``data.blind``), the ablation that says how much of a score the cameras carry.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
@@ -37,7 +38,7 @@ class Budget:
     base: str = "assets/pi05_tiny_base"
     diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
     #: the image read-out's weight (``TrainConfig.look_weight``) for the methods that look through the tiny
-    #: VLA's cameras on a team's own data (CHORUS, w/o WS); chosen on tuning scenes (docs/experiments.md)
+    #: VLA's cameras (CHORUS, w/o WS, the centralized ones); chosen on tuning scenes (docs/experiments.md)
     look_weight: float = 0.1
 
 
@@ -117,7 +118,8 @@ def _train_centralized(rate: str) -> Trainer:
     def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
         from chorus.baselines.centralized import TEAM_ROBOT, train_centralized
 
-        run = train_centralized(task, data, out, rate=rate, steps=budget.steps, init=budget.base, seed=seed)  # type: ignore[arg-type]
+        run = train_centralized(task, data, out, rate=rate, steps=budget.steps, init=budget.base, seed=seed,  # type: ignore[arg-type]
+                                look_weight=budget.look_weight)  # fmt: skip
         return {TEAM_ROBOT: str(run)}
 
     return trainer
@@ -162,12 +164,14 @@ METHODS: dict[str, Method] = {
             "VLA Centralized (downsample)",
             _train_centralized("downsample"),
             deployment=_centralized_deployment(),
+            looks=True,  # onto every member's look target, from every camera
         ),
         Method(
             "centralized_up",
             "VLA Centralized (upsample)",
             _train_centralized("upsample"),
             deployment=_centralized_deployment(),
+            looks=True,  # onto every member's look target, from every camera
         ),
         Method(
             "diffusion",

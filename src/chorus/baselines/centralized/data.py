@@ -3,9 +3,11 @@
 ``write_centralized_team`` resamples every episode onto one shared clock (``chorus.data.centralized``:
 the slowest robot's rate, or the fastest's) and records it as a one-robot team named ``team``: its state
 and action are all robots' vectors concatenated (dims named ``<robot>.<dim>``), its cameras all robots'
-cameras (``<robot>_<camera>``), its prompt names every robot. Everything downstream (norm stats, delta
-actions, the trainer, checkpoints, the server) then works on it unchanged; only deployment differs: the
-runtime gathers every robot's observation for each query (``chorus.baselines.centralized.deploy``).
+cameras (``<robot>_<camera>``), its prompt names every robot, and where every robot records
+``observation.environment_state`` (its look target) the joined frames carry them all
+(``<robot>.<entry>``). Everything downstream (norm stats, delta actions, the trainer, checkpoints, the
+server) then works on it unchanged; only deployment differs: the runtime gathers every robot's
+observation for each query (``chorus.baselines.centralized.deploy``).
 """
 
 from __future__ import annotations
@@ -53,6 +55,14 @@ def joint_spec(team: TeamDataset, rate: float, mode: RateMode) -> EmbodimentSpec
     )
 
 
+def joint_env_state_names(team: TeamDataset) -> list[str] | None:
+    """The joined team's ``observation.environment_state`` entries, ``<robot>.<entry>`` in robot order, where
+    every robot records one (a member's look target stays its own, in its own frame); else None."""
+    if not all(r.dataset.env_state_names for r in team.robots):
+        return None
+    return [f"{r.name}.{n}" for r in team.robots for n in r.dataset.env_state_names]
+
+
 def write_centralized_team(
     source: str | Path,
     out: str | Path,
@@ -76,7 +86,10 @@ def write_centralized_team(
     shutil.rmtree(tmp, ignore_errors=True)
     roles = "; ".join(f"{r.name} {r.entry.role}" for r in team.robots)
     robots = [(TEAM_ROBOT, spec, f"you control {roles}")]
-    writer = TeamWriter.create(tmp, team=f"{team.name}-centralized", task=team.manifest.task, robots=robots)
+    env_names = joint_env_state_names(team)
+    writer = TeamWriter.create(
+        tmp, team=f"{team.name}-centralized", task=team.manifest.task, robots=robots, env_state_names=env_names
+    )
     for e in view.episodes:
         _, n = view.windows[e]
         ep = writer.start_episode()
@@ -84,7 +97,10 @@ def write_centralized_team(
             raw = view.raw_tick(e, k)
             images = {camera_name(r, c): img for r, views in raw["images"].items() for c, img in views.items()}
             state = [raw["state"][r.name] for r in team.robots]
-            ep[TEAM_ROBOT].add_frame(state=np.concatenate(state), action=raw["actions"][0], images=images)
+            env = None if env_names is None else np.concatenate([raw["env_state"][r.name] for r in team.robots])
+            ep[TEAM_ROBOT].add_frame(
+                state=np.concatenate(state), action=raw["actions"][0], images=images, env_state=env
+            )
         writer.save_episode(ep, start_time={TEAM_ROBOT: 0.0})
         view.frames.clear()
         if progress is not None:

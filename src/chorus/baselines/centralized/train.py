@@ -17,12 +17,16 @@ def centralized_data(data: str | Path, rate: RateMode) -> Path:
     """The centralized view of the team at ``data`` (written once beside it, then reused)."""
     data = Path(data)
     out = data.parent / f"{data.name}-centralized-{rate}"
-    if (out / NORM_STATS_NAME).is_file():
-        return out
+    if (out / NORM_STATS_NAME).is_file() and _has_env_state(out) == _has_env_state(data):
+        return out  # an older copy without the members' look targets is written again
     with progress() as bar:
         job = bar.add_task(f"resampling {data.name} ({rate})", total=TeamDataset(data, check_videos=False).num_episodes)
         write_centralized_team(data, out, rate=rate, progress=lambda n: bar.advance(job, n))
     return out
+
+
+def _has_env_state(team: Path) -> bool:
+    return all(r.dataset.env_state_names for r in TeamDataset(team, check_videos=False).robots)
 
 
 def train_centralized(
@@ -34,12 +38,14 @@ def train_centralized(
     steps: int,
     init: str | Path = TINY_BASE,
     seed: int = 0,
+    look_weight: float = 0.0,
 ) -> Path:
-    """One LoRA policy for the whole team (the same base and schedule as CHORUS); -> its run directory."""
+    """One LoRA policy for the whole team (the same base and schedule as CHORUS); -> its run directory.
+    ``look_weight``: the image read-out (``TrainConfig.look_weight``) onto every member's look target."""
     from chorus.training.trainer import train_to_completion
 
     central = centralized_data(data, rate)
     cfg = shortened_finetune(task, data=central, runs_dir=runs_dir, exp_name=f"centralized-{rate}", steps=steps,
                              init=init, seed=seed)  # fmt: skip
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, robot_weights={}))  # one robot
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, robot_weights={}), look_weight=look_weight)
     return train_to_completion(cfg)
