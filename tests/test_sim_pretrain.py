@@ -11,6 +11,7 @@ from chorus.data.corpus import SoloCorpus, open_source
 from chorus.data.lerobot_v3 import LeRobotV3Dataset
 from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
 from chorus.errors import ChorusError
+from chorus.sim.collect import LOOK_TARGET_NAMES
 from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask, collect_pretrain
 from chorus.sim.tasks import TaskConfig
 from chorus.sim.team import SimTeam
@@ -57,6 +58,17 @@ def test_collect_pretrain_writes_one_dataset_per_embodiment(tmp_path: Path) -> N
     assert {p.split("Task: ")[1] for p in prompts} <= set(tasks) and len(prompts) == len(FAMILIES)
     train, val = split_source(corpus, 0.25)
     assert sorted(train["yam"] + val["yam"]) == list(range(len(FAMILIES))) and len(val["yam"]) == 1
+    # Every frame records what the robot has to find, in the frame of its own end-effector state.
+    assert ds.env_state_names == list(LOOK_TARGET_NAMES)
+    ee = slice(ds.state_names.index("ee_x"), ds.state_names.index("ee_z") + 1)
+    for i, family in enumerate(FAMILIES):
+        ep = ds.episode(i)
+        verb = {"reach": "reach", "pick_place": "pick up", "push": "push", "drawer": "open"}[family]
+        assert ep.env_state.shape == (ep.length, 3) and ep.task.startswith(verb)
+        gap = np.linalg.norm(ep.state[:, ee] - ep.env_state, axis=1)
+        assert gap.min() < 0.05 < gap[0], (family, gap.min(), gap[0])  # the hand gets there from afar
+    lifted = ds.episode(FAMILIES.index("pick_place")).env_state[:, 2]
+    assert lifted.max() - lifted[0] > 0.05  # the object's place, as it is carried
 
 
 def test_drawer_opens_only_when_pulled() -> None:

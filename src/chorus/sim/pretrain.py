@@ -7,7 +7,9 @@ rate on a desk unlike any team task's scene (no basket, book or tape; another de
 
 ``chorus sim collect-pretrain --episodes-per-task N --out DIR`` writes one LeRobot v3 dataset per
 embodiment (``DIR/<embodiment name>/``), one task text per episode, as a single-robot corpus
-(``DIR/corpus.json``, see :mod:`chorus.data.corpus`) with its norm stats.
+(``DIR/corpus.json``, see :mod:`chorus.data.corpus`) with its norm stats; every frame also records what
+the robot has to find (``observation.environment_state``, :meth:`SoloTask.look_target`), for the
+image read-out (``--look-weight``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from chorus.data.corpus import SoloCorpus, write_corpus_manifest
 from chorus.data.lerobot_v3 import LeRobotV3Writer
 from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
 from chorus.errors import ChorusError, did_you_mean, require_new_dir
+from chorus.sim.collect import LOOK_TARGET_NAMES
 from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, table_xml
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 from chorus.sim.teleop import Operator, off, random_style
@@ -167,6 +170,18 @@ class SoloTask(Task):
     def score(self) -> float:
         return 1.0 if self.outcome.get("done", False) else 0.0
 
+    def look_target(self, world: SimWorld, robot: str) -> np.ndarray:
+        """What the robot has to find, in its arm mount's frame (m, (3,)), as the team tasks' grasp targets:
+        the ball to reach, the object to pick or push (where it is now), the drawer's handle."""
+        if self.family == "reach":
+            p = self.layout.target
+        elif self.family in ("pick_place", "push"):
+            p = world.data.xpos[world.body_id("object")]
+        else:
+            p = world.data.geom_xpos[world.geom_id("drawer_handle")]
+        o, r = world.controllers[robot].base_frame(world.data)
+        return r.T @ (np.asarray(p, np.float64) - o)
+
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
         return {self.embodiment: _SoloScript(self, world, Operator(world, self.embodiment, random_style(rng), rng))}
 
@@ -262,7 +277,7 @@ def collect_pretrain(
         probe = SoloTask(e, families[0], TaskConfig(image_hw))
         spec = probe.robots()[0].spec
         entries.append((e, spec, probe.roles()[e]))
-        writer = LeRobotV3Writer.for_spec(out / e, spec)
+        writer = LeRobotV3Writer.for_spec(out / e, spec, env_state_names=list(LOOK_TARGET_NAMES))
         for f in families:
             kept = tried = 0
             while kept < episodes_per_task and tried < 2 * episodes_per_task + 3:

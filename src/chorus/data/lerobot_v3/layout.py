@@ -33,7 +33,7 @@ STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 #: LeRobot's key for privileged simulator state (as its simulation datasets use it): here, per frame, where
 #: the robot's hand has to go, in the frame its end-effector actions use. Training may read it out of the
-#: image tokens (``--aux.weight``); a policy never receives it.
+#: image tokens (``--look-weight``); a policy never receives it.
 ENV_STATE_KEY = "observation.environment_state"
 IMAGE_PREFIX = "observation.images."
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}

@@ -153,7 +153,7 @@ class Task(ABC):
         """What ``robot`` has to find in its cameras: its grasp target in its arm mount's frame (the frame of
         its end-effector actions), m, (3,); None for a task without grasp targets. Recorded as
         ``observation.environment_state`` (never sent to a policy); training can make the image tokens read
-        it out (``--aux.weight``)."""
+        it out (``--look-weight``)."""
         if robot not in self.grasp_events:
             return None
         o, r = world.controllers[robot].base_frame(world.data)
