@@ -130,6 +130,27 @@ def test_the_read_out_weight_keys_only_the_methods_that_train_with_it(tmp_path: 
         assert cell.path(s, EvalSettings()) == cell.path(heavier, EvalSettings()), method
 
 
+def test_a_base_with_other_weights_keys_its_models_apart(tmp_path: Path) -> None:
+    import shutil
+
+    from chorus.eval.methods import METHODS
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    cell = Cell("basket_lift", "chorus", 0, Variant("standard"))
+    assert "base_weights" not in METHODS["chorus"].settings(s.budget)  # the committed base: keys as before
+    copy = tmp_path / "assets/pi05_tiny_base"
+    shutil.copytree(s.budget.base, copy)
+    same = dataclasses.replace(s, budget=Budget(base=str(copy)))
+    assert "base_weights" not in METHODS["chorus"].settings(same.budget)
+    weights = copy / "model/model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))  # pretrained again, in place
+    other = METHODS["chorus"].settings(same.budget)
+    assert other["base"] == str(copy) and len(other["base_weights"]) == 16
+    assert cell.path(same, EvalSettings()) != cell.path(s, EvalSettings())
+    assert "base_weights" not in METHODS["diffusion"].settings(same.budget)  # trained from scratch
+
+
 def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: Path, monkeypatch) -> None:
     from chorus.eval import harness
     from chorus.eval.methods import METHODS

@@ -21,6 +21,8 @@ its ``deployment``; it never names a method.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,11 +78,40 @@ class Method:
 
     def settings(self, budget: Budget) -> dict:
         """What of the budget determines this method's models (part of their cache key; the read-out's
-        weight only where it is used, so models trained before it existed keep their keys)."""
-        out = {"steps": self.steps(budget), "base": budget.base if self.name != "diffusion" else None}
+        weight only where it is used, so models trained before it existed keep their keys). The base is
+        keyed by its path, and by its weights where they are not the committed base's: a base pretrained
+        again in place never reuses the models of the old one."""
+        base = budget.base if self.name != "diffusion" else None
+        out: dict = {"steps": self.steps(budget), "base": base}
+        weights = None if base is None else weights_digest(base)
+        if weights is not None and weights != TINY_BASE_WEIGHTS:
+            out["base_weights"] = weights
         if self.look_weight(budget) > 0:
             out["look_weight"] = self.look_weight(budget)
         return out
+
+
+#: the weights (``model/model.safetensors``, sha256, 16 hex) of the tiny base every model cached before
+#: weights were keyed was trained from; never to be changed: another base's models key apart by theirs
+TINY_BASE_WEIGHTS = "9a32ce2514f5cad7"
+
+
+@functools.lru_cache(maxsize=16)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def weights_digest(base: str | Path) -> str | None:
+    """sha256 (16 hex) of a checkpoint's ``model/model.safetensors``; None where there is none."""
+    f = Path(base) / "model" / "model.safetensors"
+    if not f.is_file():
+        return None
+    st = f.stat()
+    return _file_digest(str(f.resolve()), st.st_size, st.st_mtime_ns)
 
 
 def _train_shared(*, blind: bool) -> Trainer:
