@@ -25,7 +25,7 @@ from chorus.data.lerobot_v3 import LeRobotV3Writer
 from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
 from chorus.errors import ChorusError, did_you_mean, require_new_dir
 from chorus.sim.collect import LOOK_TARGET_NAMES
-from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, table_xml
+from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, in_arm_frame, table_xml
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 from chorus.sim.teleop import Operator, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
@@ -179,8 +179,7 @@ class SoloTask(Task):
             p = world.data.xpos[world.body_id("object")]
         else:
             p = world.data.geom_xpos[world.geom_id("drawer_handle")]
-        o, r = world.controllers[robot].base_frame(world.data)
-        return r.T @ (np.asarray(p, np.float64) - o)
+        return in_arm_frame(world, robot, p)
 
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
         return {self.embodiment: _SoloScript(self, world, Operator(world, self.embodiment, random_style(rng), rng))}

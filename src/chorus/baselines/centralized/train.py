@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from chorus.baselines.centralized.data import write_centralized_team
+from chorus.baselines.centralized.data import joint_env_state_names, write_centralized_team
 from chorus.console import progress
 from chorus.data.centralized import RateMode
 from chorus.data.stats import NORM_STATS_NAME
@@ -17,16 +17,18 @@ def centralized_data(data: str | Path, rate: RateMode) -> Path:
     """The centralized view of the team at ``data`` (written once beside it, then reused)."""
     data = Path(data)
     out = data.parent / f"{data.name}-centralized-{rate}"
-    if (out / NORM_STATS_NAME).is_file() and _has_env_state(out) == _has_env_state(data):
+    source = TeamDataset(data, check_videos=False)
+    if (out / NORM_STATS_NAME).is_file() and _looks(TeamDataset(out, check_videos=False)) == _looks(source):
         return out  # an older copy without the members' look targets is written again
     with progress() as bar:
-        job = bar.add_task(f"resampling {data.name} ({rate})", total=TeamDataset(data, check_videos=False).num_episodes)
+        job = bar.add_task(f"resampling {data.name} ({rate})", total=source.num_episodes)
         write_centralized_team(data, out, rate=rate, progress=lambda n: bar.advance(job, n))
     return out
 
 
-def _has_env_state(team: Path) -> bool:
-    return all(r.dataset.env_state_names for r in TeamDataset(team, check_videos=False).robots)
+def _looks(team: TeamDataset) -> bool:
+    """Whether every robot of ``team`` records its look target."""
+    return joint_env_state_names(team) is not None
 
 
 def train_centralized(

@@ -116,10 +116,9 @@ class LeRobotV3Dataset:
                 f"is '{info['codebase_version']}', only '{CODEBASE_VERSION}'"
                 " is supported (convert with LeRobot's v2.1 -> v3.0 script)",
             )
-        for key in (self.state_key, self.action_key, ENV_STATE_KEY):
+        optional = [ENV_STATE_KEY] if ENV_STATE_KEY in info["features"] else []
+        for key in (self.state_key, self.action_key, *optional):
             if key not in info["features"]:
-                if key == ENV_STATE_KEY:
-                    continue  # optional
                 raise DataError(path, f"features.{key}", "feature is missing")
             shape = info["features"][key].get("shape")
             if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] > 0):

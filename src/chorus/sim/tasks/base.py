@@ -82,6 +82,12 @@ class TaskConfig:
     perturb: str | None = None  # teammate perturbation (paper Q2): "left" | "right", tasks that support it
 
 
+def in_arm_frame(world: SimWorld, robot: str, point: np.ndarray) -> np.ndarray:
+    """A world point (m, (3,)) in ``robot``'s arm mount frame: the frame of its end-effector actions."""
+    o, r = world.controllers[robot].base_frame(world.data)
+    return r.T @ (np.asarray(point, np.float64) - o)
+
+
 class Task(ABC):
     """One collaborative task. Subclasses set ``name``, ``task_text``, ``horizon_s`` and implement the rest."""
 
@@ -156,8 +162,7 @@ class Task(ABC):
         it out (``--look-weight``)."""
         if robot not in self.grasp_events:
             return None
-        o, r = world.controllers[robot].base_frame(world.data)
-        return r.T @ (self.grasp_target(world, robot) - o)
+        return in_arm_frame(world, robot, self.grasp_target(world, robot))
 
     #: What each waiting robot waits for and what shows it (`chorus sim cues` audits them).
     cues: ClassVar[tuple[Cue, ...]] = ()
