@@ -15,7 +15,7 @@ from chorus.cli import main
 from chorus.eval import protocol
 from chorus.eval.harness import Cell, HarnessSettings, ensure_models, evaluate_cell, fill_cells, prune, read_cell
 from chorus.eval.methods import Budget, get_method
-from chorus.eval.protocol import Ahead, AtLeast, Outcome, Variant, digest, get_experiment
+from chorus.eval.protocol import Ahead, AtLeast, Outcome, SameBudget, Variant, digest, get_experiment
 from chorus.eval.report import write_index, write_report
 from chorus.eval.stats import mcnemar_p, paired_bootstrap, wilson
 from chorus.eval.table1 import measure
@@ -77,6 +77,23 @@ def test_goals_on_constructed_outcomes() -> None:
     # a mean over some of a goal's tasks is shown but decides nothing yet
     part = Ahead("chorus", "diffusion", ("t", "other"), 0.40).evaluate(out, label)
     assert part.met is None and part.measured == pytest.approx(0.6) and part.detail.startswith("so far t only")
+
+
+def test_the_same_budget_goal_compares_training_time_per_seed() -> None:
+    times = {("t", "diffusion"): {0: 500.0, 1: 560.0}, ("t", "chorus"): {0: 520.0, 1: 540.0},
+             ("u", "diffusion"): {0: 900.0}, ("u", "chorus"): {0: 500.0}}  # fmt: skip
+
+    def train_s(task: str, method: str) -> dict[int, float]:
+        return times.get((task, method), {})
+
+    g = SameBudget("diffusion", "chorus", ("t",)).evaluate_cost(train_s, str)
+    assert g.met and g.measured == pytest.approx(1060 / 1060) and g.low == pytest.approx(500 / 520)
+    assert g.high == pytest.approx(560 / 540)
+    off = SameBudget("diffusion", "chorus", ("t", "u")).evaluate_cost(train_s, str)
+    assert off.met is False and off.high == pytest.approx(1.8)  # one seed at 1.8x fails the goal
+    part = SameBudget("diffusion", "chorus", ("t", "v")).evaluate_cost(train_s, str)
+    assert part.met is None and part.detail.startswith("so far t only")
+    assert SameBudget("diffusion", "chorus", ("v",)).evaluate_cost(train_s, str).met is None
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -262,9 +279,13 @@ def test_cli_refuses_unknown_experiments_and_bad_filters(capsys, tmp_path: Path)
 
 @pytest.mark.timeout(1200)
 def test_the_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path: Path) -> None:
-    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", budget=Budget(diffusion_steps=2), demos=2)
+    s = HarnessSettings(tmp_path / "reports", tmp_path / "work", budget=Budget(diffusion_steps=4), demos=2)
     models = ensure_models(s, "basket_lift", "diffusion", 0)
     assert set(models["robots"]) == {"arx", "kinova"} and models["robots"]["arx"] != models["robots"]["kinova"]
+    for ckpt in models["robots"].values():  # the team's budget, split over its two robots
+        assert json.loads((Path(ckpt) / "diffusion.json").read_text())["train"]["steps"] == 2
+    assert get_method("diffusion").settings(s.budget)["steps_per"] == "team"
+    assert "steps_per" not in get_method("chorus").settings(s.budget)  # the VLA methods' keys are unchanged
     cell = evaluate_cell(
         s, TINY, get_experiment("q1"), Cell("basket_lift", "diffusion", 0, Variant("standard")), models
     )

@@ -37,7 +37,7 @@ class ExperimentCommand:
             if getattr(s, k) < 1:
                 raise ChorusError(f"--{k} must be at least 1")
         if s.budget.steps < 1 or s.budget.diffusion_steps < 1:
-            raise ChorusError("--budget.steps and --budget.diffusion-steps must be at least 1")
+            raise ChorusError("--steps and --diffusion-steps must be at least 1")
         if self.name == "prune":
             gone = prune(s, self.eval)
             console.print(f"ok: {len(gone)} superseded cells removed from {s.reports / 'cache'}")

@@ -38,7 +38,10 @@ class Budget:
 
     steps: int = 1200  # LoRA finetuning steps per policy
     base: str = "assets/pi05_tiny_base"
-    diffusion_steps: int = 1500  # from-scratch diffusion-policy steps per robot (cheaper steps, no pretraining)
+    #: from-scratch diffusion-policy steps per team, split evenly over its robots (trained one after
+    #: another): a team's diffusion policies then train for about the wall clock of one CHORUS policy
+    #: (q1's goal table checks it on every seed; docs/experiments.md has the per-step costs)
+    diffusion_steps: int = 1500
     #: the image read-out's weight (``TrainConfig.look_weight``) for the methods that look through the tiny
     #: VLA's cameras (CHORUS, w/o WS, the centralized ones); chosen on tuning scenes (docs/experiments.md)
     look_weight: float = 0.1
@@ -71,6 +74,7 @@ class Method:
     load: Loader = load_policy
     deployment: Deployment = DECENTRALIZED
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
+    steps_per: str = "policy"  # what the steps count: each policy's, or "team": split over its robots
     looks: bool = False  # trains with the image read-out (Budget.look_weight)
 
     def look_weight(self, budget: Budget) -> float:
@@ -83,6 +87,8 @@ class Method:
         again in place never reuses the models of the old one."""
         base = budget.base if self.name != "diffusion" else None
         out: dict = {"steps": self.steps(budget), "base": base}
+        if self.steps_per != "policy":
+            out["steps_per"] = self.steps_per
         weights = None if base is None else weights_digest(base)
         if weights is not None and weights != TINY_BASE_WEIGHTS:
             out["base_weights"] = weights
@@ -165,9 +171,10 @@ def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget
     execution_s = get_task(task).execution_s
     floor = get_preset(task).data.min_spread  # the same normalisation floor as the task's VLA policies
     out_ckpts = {}
-    for r in TeamDataset(data, check_videos=False).robots:
+    robots = TeamDataset(data, check_videos=False).robots
+    for r in robots:
         cfg = DiffusionTrainConfig(
-            steps=budget.diffusion_steps,
+            steps=max(1, budget.diffusion_steps // len(robots)),
             horizon=chunk_horizon(r.spec.control_hz, execution_s),
             seed=seed,
             min_spread=floor,
@@ -210,6 +217,7 @@ METHODS: dict[str, Method] = {
             train_diffusion_baseline,
             load=load_diffusion_policy,
             steps=lambda b: b.diffusion_steps,
+            steps_per="team",
         ),
     )
 }

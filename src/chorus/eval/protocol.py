@@ -274,7 +274,49 @@ class Smoother:
         return GoalResult(text, ratio, lo, hi, ratio <= self.factor, detail)
 
 
-Goal = AtLeast | Ahead | HoldsUp | Smoother
+TrainTimes = Callable[[str, str], dict[int, float]]  # (task, method) -> {training seed: seconds}
+
+
+@dataclass(frozen=True)
+class SameBudget:
+    """Method ``a``'s models took as long to train as ``b``'s: per (task, training seed) the ratio of
+    their training wall-clock (a team's models together, as the harness timed them) is within
+    ``tolerance`` of 1. Measured is the ratio of the totals, its interval the range of the per-seed
+    ratios."""
+
+    a: str
+    b: str
+    tasks: tuple[str, ...]
+    tolerance: float = 0.2
+    text: str = ""
+
+    def evaluate_cost(self, train_s: TrainTimes, label: Callable[[str], str]) -> GoalResult:
+        text = self.text or (
+            f"{label(self.a)} trained for the wall-clock time of {label(self.b)} (within ±{self.tolerance:.0%})"
+        )
+        ratios, ta_all, tb_all, done = [], 0.0, 0.0, []
+        for task in self.tasks:
+            ta, tb = train_s(task, self.a), train_s(task, self.b)
+            common = sorted(set(ta) & set(tb))
+            if common:
+                done.append(task)
+            for seed in common:
+                ratios.append(ta[seed] / max(tb[seed], 1e-9))
+                ta_all, tb_all = ta_all + ta[seed], tb_all + tb[seed]
+        if not ratios:
+            return GoalResult(text, float("nan"), float("nan"), float("nan"), None)
+        ratio = ta_all / max(tb_all, 1e-9)
+        detail = (
+            f"{ta_all / 60:.1f} min against {tb_all / 60:.1f} min over {len(ratios)} (task, seed) pairs; "
+            "the interval is the range of their ratios"
+        )
+        met = all(abs(r - 1.0) <= self.tolerance for r in ratios)
+        if len(done) < len(self.tasks):
+            return GoalResult(text, ratio, min(ratios), max(ratios), None, f"so far {', '.join(done)} only; {detail}")
+        return GoalResult(text, ratio, min(ratios), max(ratios), met, detail)
+
+
+Goal = AtLeast | Ahead | HoldsUp | Smoother | SameBudget
 
 
 @dataclass(frozen=True)
@@ -339,6 +381,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
+                SameBudget("diffusion", "chorus", Q1_TASKS),
                 Ahead(
                     "chorus",
                     "no_images",

@@ -65,6 +65,14 @@ class Results:
             for r in e["robots"].values()
         ]
 
+    def train_s(self, task: str, method: str) -> dict[int, float]:
+        """{training seed: seconds its models took to train}, from the cells that exist."""
+        return {
+            c.seed: float(j["train_s"])
+            for c, j in self.cells.items()
+            if (c.task, c.method) == (task, method) and j.get("train_s")
+        }
+
     def of(self, task: str, method: str) -> list[dict[str, Any]]:
         return [j for c, j in self.cells.items() if (c.task, c.method) == (task, method)]
 
@@ -89,10 +97,14 @@ def _label(method: str) -> str:
 
 
 def goals(exp: Experiment, res: Results) -> list[GoalResult]:
-    return [
-        g.evaluate_stats(res.robot_stats, _label) if hasattr(g, "evaluate_stats") else g.evaluate(res.outcomes, _label)
-        for g in exp.goals
-    ]
+    def one(g: Any) -> GoalResult:
+        if hasattr(g, "evaluate_stats"):
+            return g.evaluate_stats(res.robot_stats, _label)
+        if hasattr(g, "evaluate_cost"):
+            return g.evaluate_cost(res.train_s, _label)
+        return g.evaluate(res.outcomes, _label)
+
+    return [one(g) for g in exp.goals]
 
 
 def _goal_table(results: list[GoalResult]) -> list[str]:
@@ -139,7 +151,11 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "",
         f"- evaluation (`EvalSettings`, the library's defaults): {_settings_line(base)}",
         f"- training: LoRA on `{s.budget.base}`, {s.budget.steps} steps per VLA policy"
-        + (f", {s.budget.diffusion_steps} steps per diffusion policy" if "diffusion" in exp.methods else "")
+        + (
+            f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
+            if "diffusion" in exp.methods
+            else ""
+        )
         + f"; {s.seeds} training seeds (protocol: {SEEDS}); demonstrations "
         + ", ".join(f"{t} {demos_of(s, t)}" for t in exp.tasks),
         f"- command: `chorus experiment {exp.name}` (cached cells are reused; rerun to continue; evaluation "
