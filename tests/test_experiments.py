@@ -253,6 +253,25 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert set((s.reports / "cache").rglob("*.json")) == before - set(gone)
 
 
+def test_the_report_counts_events_per_training_seed() -> None:
+    from chorus.eval.report import Results, _outcome_lines
+
+    exp = get_experiment("q1")
+
+    def cell(seed: int, held: list[bool]) -> dict:
+        return {"episodes": [{"outcome": {"yam_held": h, "kinova_holds": False}} for h in held]}
+
+    res = Results.__new__(Results)  # the cells alone, as read from the cache
+    res.cells = {
+        Cell("handover", "chorus", 0, Variant("standard")): cell(0, [True] * 3 + [False]),
+        Cell("handover", "chorus", 1, Variant("standard")): cell(1, [False] * 4),
+        Cell("handover", "wo_ws", 0, Variant("standard")): cell(0, [True]),
+    }
+    lines = _outcome_lines(exp, res)
+    assert "- handover, CHORUS: kinova_holds 0/8 (0 + 0), yam_held 3/8 (3 + 0)" in lines  # one seed does it all
+    assert "- handover, CHORUS (w/o WS): kinova_holds 0/1, yam_held 1/1" in lines  # one seed: no split
+
+
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:
     rows = {r["robots"]: r for r in measure((2, 3))}
     for n, r in rows.items():

@@ -316,15 +316,29 @@ def _differences(exp: Experiment, res: Results) -> list[str]:
 
 def _outcome_lines(exp: Experiment, res: Results) -> list[str]:
     """How often each scored event happened, per (task, method): where the episodes failed."""
-    lines = ["Events per rollout (canonical cells; fraction of episodes in which each happened):", ""]
+    lines = [
+        "Events per rollout (canonical cells; in how many episodes each happened, and per training seed):",
+        "",
+    ]
     for task in exp.tasks:
         for m in exp.methods:
-            eps = [e for c, j in res.cells.items() if (c.task, c.method) == (task, m) and c.ablation is None
-                   for e in j["episodes"]]  # fmt: skip
+            by_seed: dict[int, list[dict[str, Any]]] = {}
+            for c, j in res.cells.items():
+                if (c.task, c.method) == (task, m) and c.ablation is None:
+                    by_seed.setdefault(c.seed, []).extend(j["episodes"])
+            eps = [e for seed in sorted(by_seed) for e in by_seed[seed]]
             if not eps:
                 continue
+
+            def count(k: str, episodes: list[dict[str, Any]]) -> int:
+                return sum(bool(e["outcome"].get(k)) for e in episodes)
+
             keys = sorted({k for e in eps for k in e["outcome"]})
-            frac = ", ".join(f"{k} {sum(bool(e['outcome'].get(k)) for e in eps)}/{len(eps)}" for k in keys)
+            frac = ", ".join(
+                f"{k} {count(k, eps)}/{len(eps)}"
+                + (f" ({' + '.join(str(count(k, by_seed[sd])) for sd in sorted(by_seed))})" if len(by_seed) > 1 else "")
+                for k in keys
+            )
             lines.append(f"- {task}, {_label(m)}: {frac}")
     return lines
 
