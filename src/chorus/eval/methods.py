@@ -26,6 +26,7 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.deployment import DECENTRALIZED, Deployment
@@ -74,7 +75,7 @@ class Method:
     load: Loader = load_policy
     deployment: Deployment = DECENTRALIZED
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
-    steps_per: str = "policy"  # what the steps count: each policy's, or "team": split over its robots
+    steps_per: Literal["policy", "team"] = "policy"  # what the steps count: each policy's, or a team's
     looks: bool = False  # trains with the image read-out (Budget.look_weight)
 
     def look_weight(self, budget: Budget) -> float:

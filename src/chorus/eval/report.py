@@ -314,6 +314,15 @@ def _differences(exp: Experiment, res: Results) -> list[str]:
     return lines if any_row else []
 
 
+def _count(event: str, episodes: list[dict[str, Any]]) -> int:
+    return sum(bool(e["outcome"].get(event)) for e in episodes)
+
+
+def _per_seed(event: str, seeds: list[list[dict[str, Any]]]) -> str:
+    """The event's count in each training seed's episodes, as ' (a + b)'; empty for a single seed."""
+    return f" ({' + '.join(str(_count(event, eps)) for eps in seeds)})" if len(seeds) > 1 else ""
+
+
 def _outcome_lines(exp: Experiment, res: Results) -> list[str]:
     """How often each scored event happened, per (task, method): where the episodes failed."""
     lines = [
@@ -326,19 +335,12 @@ def _outcome_lines(exp: Experiment, res: Results) -> list[str]:
             for c, j in res.cells.items():
                 if (c.task, c.method) == (task, m) and c.ablation is None:
                     by_seed.setdefault(c.seed, []).extend(j["episodes"])
-            eps = [e for seed in sorted(by_seed) for e in by_seed[seed]]
+            seeds = [by_seed[sd] for sd in sorted(by_seed)]
+            eps = [e for episodes in seeds for e in episodes]
             if not eps:
                 continue
-
-            def count(k: str, episodes: list[dict[str, Any]]) -> int:
-                return sum(bool(e["outcome"].get(k)) for e in episodes)
-
             keys = sorted({k for e in eps for k in e["outcome"]})
-            frac = ", ".join(
-                f"{k} {count(k, eps)}/{len(eps)}"
-                + (f" ({' + '.join(str(count(k, by_seed[sd])) for sd in sorted(by_seed))})" if len(by_seed) > 1 else "")
-                for k in keys
-            )
+            frac = ", ".join(f"{k} {_count(k, eps)}/{len(eps)}{_per_seed(k, seeds)}" for k in keys)
             lines.append(f"- {task}, {_label(m)}: {frac}")
     return lines
 
@@ -350,9 +352,9 @@ def _cost_table(exp: Experiment, res: Results, done: set[tuple[str, str]]) -> li
             if not exp.runs(task, m):
                 continue
             cs = res.of(task, m)
-            train = {j["seed"]: j.get("train_s") or 0.0 for j in cs}
             lines.append(
-                f"| {task} | {_label(m)} | {len(train)}/{res.s.seeds} | {sum(train.values()) / 60:.1f} | "
+                f"| {task} | {_label(m)} | {len({j['seed'] for j in cs})}/{res.s.seeds} | "
+                f"{sum(res.train_s(task, m).values()) / 60:.1f} | "
                 f"{sum(j.get('eval_s') or 0.0 for j in cs) / 60:.1f} |"
             )
     return lines
