@@ -270,6 +270,11 @@ def test_the_report_counts_events_per_training_seed() -> None:
     lines = _outcome_lines(exp, res)
     assert "- handover, CHORUS: kinova_holds 0/8 (0 + 0), yam_held 3/8 (3 + 0)" in lines  # one seed does it all
     assert "- handover, CHORUS (w/o WS): kinova_holds 0/1, yam_held 1/1" in lines  # one seed: no split
+    # an event that only the later cell records is counted over that cell's episodes, not as never seen
+    newer = {"episodes": [{"outcome": {"yam_held": True, "kinova_grasped": g}} for g in (True, False)]}
+    res.cells[Cell("handover", "chorus", 1, Variant("standard"))] = newer
+    lines = _outcome_lines(exp, res)
+    assert "- handover, CHORUS: kinova_grasped 1/2, kinova_holds 0/4, yam_held 5/6 (3 + 2)" in lines
 
 
 def test_table1_grows_context_for_centralized_and_parameters_without_sharing() -> None:

@@ -70,6 +70,7 @@ def test_handover_book_on_table_is_not_held() -> None:
     try:
         team.advance_to(0.5)
         assert team.task.outcome["yam_held"] is False and team.task.outcome["kinova_holds"] is False
+        assert team.task.outcome["kinova_grasped"] is False
         assert team.score() == 0.0
     finally:
         team.close()

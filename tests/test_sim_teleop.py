@@ -20,12 +20,18 @@ def _handle(team: SimTeam, robot: str) -> np.ndarray:
 
 @contextlib.contextmanager
 def _drive(
-    seed: int, horizon_s: float, task: str = "basket_lift", target: Callable[[SimTeam, str], np.ndarray] = _handle
+    seed: int,
+    horizon_s: float,
+    task: str = "basket_lift",
+    target: Callable[[SimTeam, str], np.ndarray] = _handle,
+    alter: Callable[[dict], None] | None = None,
 ) -> Iterator[tuple[SimTeam, dict[str, list[tuple[str, np.ndarray, np.ndarray]]]]]:
     """A scripted episode without cameras; per robot and tick: (phase, goal, ``target``: basket_lift's handle
-    position by default). The team is closed on exit."""
+    position by default). ``alter`` may change the scripts before the episode. The team is closed on exit."""
     team = SimTeam(get_task(task, TaskConfig((16, 16))), seed=seed)
     scripts = team.task.operators(team.world, team.rng)
+    if alter is not None:
+        alter(scripts)
     trace: dict[str, list] = {r: [] for r in scripts}
 
     def controller(robot: str):
@@ -152,6 +158,22 @@ def test_the_handover_kinova_reaches_roughly_aligns_and_rests_before_closing(see
         assert np.linalg.norm(tr[d][1][:2] - tr[d][2][:2]) < 0.005  # aligned: the descent starts right above
         assert set(phases[s:c]) == {"settle"} and abs((c - s) / 15.0 - script.DWELL) <= 1 / 15 + 1e-9
         assert team.task.outcome.get("kinova_holds")  # the YAM let go and the Kinova has the book
+        assert team.task.outcome.get("kinova_grasped")
+
+
+def test_the_handover_kinova_grasp_is_its_own_event_when_the_yam_never_lets_go() -> None:
+    """kinova_grasped splits the last step: the Kinova got hold of the lifted book, whether or not the YAM
+    released it (kinova_holds needs both)."""
+
+    def never_release(scripts: dict) -> None:
+        op = scripts["yam"].op
+        reacts = op.reacts
+        op.reacts = lambda event, happening, t, **kw: event != "kinova_holds" and reacts(event, happening, t, **kw)
+
+    with _drive(0, 18.0, "handover", _yam_grasp, alter=never_release) as (team, trace):
+        assert "release" not in {p for p, _, _ in trace["yam"]}
+        assert team.task.outcome["kinova_grasped"] and team.task.outcome["yam_holds"]
+        assert not team.task.outcome["kinova_holds"] and team.score() == 0.5
 
 
 def test_the_handover_yam_presents_the_book_at_varied_places_and_the_kinova_follows() -> None:

@@ -107,7 +107,7 @@ class Handover(Task):
         b = world.body_id("book")
         return float(np.linalg.norm(world.data.cvel[b][3:]))
 
-    grasp_events: ClassVar[dict[str, str]] = {"yam": "yam_held", "kinova": "kinova_holds"}
+    grasp_events: ClassVar[dict[str, str]] = {"yam": "yam_held", "kinova": "kinova_grasped"}
 
     def grasp_target(self, world: SimWorld, robot: str) -> np.ndarray:
         return self.grasp_point(world, robot)
@@ -165,6 +165,9 @@ class Handover(Task):
             float(np.linalg.norm(ee - self.grasp_point(world, "kinova"))) < REACH_TOL
         )
         o["yam_holds"] = yam and off_table
+        # the Kinova's half of the last step on its own (the YAM may still hold on): with kinova_holds,
+        # it says whether the Kinova's grasp or the YAM's release is missing
+        o["kinova_grasped"] = o.get("kinova_grasped", False) or (kin and off_table)
         o["kinova_holds"] = kin and off_table and not yam_touch
 
     def score(self) -> float:
