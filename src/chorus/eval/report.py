@@ -318,23 +318,17 @@ def _count(event: str, episodes: list[dict[str, Any]]) -> int:
     return sum(bool(e["outcome"].get(event)) for e in episodes)
 
 
-def _recorded(event: str, episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The episodes that record the event (a cell evaluated before a task tracked it does not: it is
-    left out of the event's count, not counted as never happening)."""
-    return [e for e in episodes if event in e["outcome"]]
-
-
 def _per_seed(event: str, seeds: list[list[dict[str, Any]]]) -> str:
     """The event's count in each training seed's episodes, as ' (a + b)'; empty for a single seed."""
     return f" ({' + '.join(str(_count(event, eps)) for eps in seeds)})" if len(seeds) > 1 else ""
 
 
 def _event(event: str, seeds: list[list[dict[str, Any]]]) -> str:
-    """'event n/m (a + b)' over the episodes that record it."""
-    seeds = [_recorded(event, eps) for eps in seeds]
-    seeds = [eps for eps in seeds if eps]
-    eps = [e for episodes in seeds for e in episodes]
-    return f"{event} {_count(event, eps)}/{len(eps)}{_per_seed(event, seeds)}"
+    """'event n/m (a + b)' over the episodes that record it (a cell evaluated before a task tracked the
+    event is left out of its count, not counted as never seeing it)."""
+    recorded = [r for r in ([e for e in eps if event in e["outcome"]] for eps in seeds) if r]
+    eps = [e for r in recorded for e in r]
+    return f"{event} {_count(event, eps)}/{len(eps)}{_per_seed(event, recorded)}"
 
 
 def _outcome_lines(exp: Experiment, res: Results) -> list[str]:

@@ -167,8 +167,9 @@ class Handover(Task):
         o["yam_holds"] = yam and off_table
         # the Kinova's half of the last step on its own (the YAM may still hold on): with kinova_holds,
         # it says whether the Kinova's grasp or the YAM's release is missing
-        o["kinova_grasped"] = o.get("kinova_grasped", False) or (kin and off_table)
-        o["kinova_holds"] = kin and off_table and not yam_touch
+        kin_lifted = kin and off_table
+        o["kinova_grasped"] = o.get("kinova_grasped", False) or kin_lifted
+        o["kinova_holds"] = kin_lifted and not yam_touch
 
     def score(self) -> float:
         o = self.outcome
