@@ -211,12 +211,35 @@ def test_train_to_completion_continues_a_stopped_run_and_skips_a_finished_one(tm
     assert not (run / "checkpoints" / "2" / "kept").exists() and (run / "checkpoints" / "4").is_dir()
 
 
-def test_lora_finetune_from_a_pretrained_checkpoint_keeps_the_base_frozen(tmp_path: Path) -> None:
+def lora_on_synthetic_team(tmp_path: Path, name: str, **changes):
+    """A 2-step pretrained debug base and a LoRA finetune config on a small synthetic team -> (base, config)."""
     base = train(debug(tmp_path, "base", num_steps=2), show_progress=False)
     team = write_synthetic_team(tmp_path / "team2", episodes=3, seconds=1.5, image_size=32, seed=5)
     assert run_stats(team) == 0
-    cfg = debug(tmp_path, "ft", num_steps=3, finetune="lora", init=str(base.run), save_every=3)
-    cfg = cfg.replace(data=cfg.data.__class__(path=str(team), image_hw=(32, 32), num_workers=0, val_fraction=0.34))
+    cfg = debug(tmp_path, name, finetune="lora", init=str(base.run), **changes)
+    return base, cfg.replace(
+        data=cfg.data.__class__(path=str(team), image_hw=(32, 32), num_workers=0, val_fraction=0.34)
+    )
+
+
+def test_a_seed_names_one_model_whatever_the_process_ran_before(tmp_path: Path) -> None:
+    # The LoRA matrices are initialised from torch's global generator; a harness trains one cell after
+    # another in one process, so a run must seed it itself, or its model depends on what ran before.
+    _, cfg = lora_on_synthetic_team(tmp_path, "a", num_steps=2, save_every=2)
+    states = []
+    for name, seed, disturb in (("a", 0, 1), ("b", 0, 2), ("c", 1, 1)):
+        torch.manual_seed(disturb)  # what other work left the global generator at
+        torch.rand(disturb * 7)
+        run = train(cfg.replace(exp_name=name, seed=seed), show_progress=False).run
+        states.append(trained_state(run, 2))
+    a, b, c = states
+    assert a.keys() == b.keys() and len(a) > 10
+    assert not [k for k in a if not torch.equal(a[k], b[k])]  # same seed: the same model, bit for bit
+    assert [k for k in a if not torch.equal(a[k], c[k])]  # another seed: another model
+
+
+def test_lora_finetune_from_a_pretrained_checkpoint_keeps_the_base_frozen(tmp_path: Path) -> None:
+    base, cfg = lora_on_synthetic_team(tmp_path, "ft", num_steps=3, save_every=3)
     res = train(cfg, show_progress=False)
     ckpt = res.checkpoint
     base_w = load_file(base.checkpoint / "model/model.safetensors")

@@ -67,7 +67,6 @@ def build_base(config: TrainConfig, device: torch.device) -> tuple[Pi05Model, Pa
     """The model training starts from -> (plain Pi05Model, directory holding its tokenizer file or None)."""
     wanted = get_model_config(config.model)
     if config.init is None:
-        torch.manual_seed(config.seed)
         return Pi05Model(wanted).to(device), None
     init = Path(config.init)
     if not init.exists():
@@ -275,6 +274,10 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
 
     # -------------------------------------------------------------------------------- model and data
     device = info.device
+    # What draws from torch's global generator (a fresh model, the LoRA matrices' initialisation) draws
+    # from this seed, not from wherever earlier work in the process left it; a resumed run then restores
+    # the generator's state from its checkpoint.
+    torch.manual_seed(cfg.seed)
     if cfg.resume and cfg.finetune == "lora" and (run / "base").is_dir():
         from chorus.models.weights import load_pretrained
 
