@@ -192,8 +192,8 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 4  # 2 methods x 2 sides x 1 seed
-    for method in ("chorus", "wo_ws"):
+    assert fill_cells(exp, s, TINY) == 6  # 3 methods x 2 sides x 1 seed
+    for method in ("chorus", "wo_ws", "chorus_floor"):
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
             assert cell is not None and len(cell["scores"]) == 1
@@ -212,6 +212,8 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
+    head = next(line for line in text.splitlines() if line.startswith("| | CHORUS"))
+    assert head.count("paper:") == 2 and "CHORUS (floor 0.01)" in head  # the paper has no floor trial
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     summary = json.loads((report.parent / "summary.json").read_text())
     assert [set(g) for g in summary] == [{"goal", "measured", "low", "high", "met"}] * 2
@@ -317,3 +319,29 @@ def test_the_diffusion_baseline_trains_per_robot_and_runs_decentralized(tmp_path
         assert r["requests"] > 0 and r["errors"] == 0, (name, r)  # each robot sent its 2-frame history
     assert get_method("diffusion").deployment.name == "decentralized"
     assert get_method("centralized_down").deployment.name == "centralized"
+
+
+def test_the_floor_trial_keys_and_trains_with_its_own_normalisation_floor(tmp_path: Path, monkeypatch) -> None:
+    from chorus.eval import harness
+    from chorus.eval.methods import FLOOR_TRIAL, METHODS
+    from chorus.training import trainer as trainer_mod
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    chorus, floor = (harness.models_key(s, "handover", m, 0) for m in ("chorus", "chorus_floor"))
+    assert floor["min_spread"] == FLOOR_TRIAL != chorus["min_spread"]
+    assert {k: v for k, v in floor.items() if k not in ("min_spread", "method")} == {
+        k: v for k, v in chorus.items() if k not in ("min_spread", "method")
+    }  # the same budget, data and seed: only the floor tells the two apart
+    seen = {}
+
+    def fake_train(cfg):
+        seen[cfg.data.min_spread] = cfg.look_weight
+        return tmp_path / "run"
+
+    monkeypatch.setattr(trainer_mod, "train_to_completion", fake_train)
+    monkeypatch.setattr("chorus.data.team.TeamDataset", lambda *a, **k: type("T", (), {"robot_names": ["yam"]})())
+    for name in ("chorus", "chorus_floor"):
+        assert METHODS[name].train("handover", tmp_path / "data", tmp_path / "out", 0, s.budget) == {
+            "yam": str(tmp_path / "run")
+        }
+    assert seen == {chorus["min_spread"]: s.budget.look_weight, FLOOR_TRIAL: s.budget.look_weight}

@@ -63,7 +63,9 @@ def demos_of(s: HarnessSettings, task: str) -> int:
 
 def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     m = get_method(method)
-    return model_key(task, method, seed, demos=demos_of(s, task), method_settings=m.settings(s.budget))
+    return model_key(
+        task, method, seed, demos=demos_of(s, task), method_settings=m.settings(s.budget), min_spread=m.min_spread
+    )
 
 
 @dataclass(frozen=True)

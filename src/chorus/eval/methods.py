@@ -11,6 +11,11 @@ served, and how the team is deployed against it.
   target); one controller gathers all observations.
 - ``no_images`` (CHORUS w/o images): CHORUS's recipe with every camera absent in training and serving
   (``data.blind``), the ablation that says how much of a score the cameras carry.
+- ``chorus_floor`` (CHORUS, normalisation floor 0.01): CHORUS's recipe with every state and action dim
+  whose spread in the demonstrations is below 0.01 (data units: 1 cm, 10 mrad) held constant instead of
+  scaled to unit size (``DataConfig.min_spread``; the recipe's floor is 1e-4). A scripted operator commands
+  one fixed wrist orientation, so the measured orientation and base odometry vary only by tracking jitter
+  (a few mrad, under a mm), which the 1e-4 floor blows up to unit size and a policy can key on.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -48,6 +53,10 @@ class Budget:
     look_weight: float = 0.1
 
 
+#: the normalisation floor ``chorus_floor`` trains with (data units), chosen on handover's tuning scenes
+#: (docs/experiments.md): above the jitter of a commanded-constant dim, below any motion a task makes
+FLOOR_TRIAL = 0.01
+
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
 
@@ -77,6 +86,9 @@ class Method:
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
     steps_per: Literal["policy", "team"] = "policy"  # what the steps count: each policy's, or a team's
     looks: bool = False  # trains with the image read-out (Budget.look_weight)
+    #: the normalisation floor this method trains with, where it is not the task preset's
+    #: (``DataConfig.min_spread``; part of its models' key through ``chorus.eval.protocol.model_key``)
+    min_spread: float | None = None
 
     def look_weight(self, budget: Budget) -> float:
         return budget.look_weight if self.looks else 0.0
@@ -121,7 +133,7 @@ def weights_digest(base: str | Path) -> str | None:
     return _file_digest(str(f.resolve()), st.st_size, st.st_mtime_ns)
 
 
-def _train_shared(*, blind: bool) -> Trainer:
+def _train_shared(*, blind: bool, min_spread: float | None = None) -> Trainer:
     def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
         import dataclasses
 
@@ -135,6 +147,8 @@ def _train_shared(*, blind: bool) -> Trainer:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, blind=True, augment_shift=0))
         else:
             cfg = dataclasses.replace(cfg, look_weight=budget.look_weight)
+        if min_spread is not None:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=min_spread))
         run = train_to_completion(cfg)
         return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
 
@@ -198,6 +212,14 @@ METHODS: dict[str, Method] = {
         Method("wo_ws", "CHORUS (w/o WS)", train_wo_ws, looks=True),
         # the same recipe with every camera absent in training and serving: what the state and prompt alone give
         Method("no_images", "CHORUS (w/o images)", _train_shared(blind=True)),
+        # the same recipe with the state's tracking jitter held constant instead of scaled to unit size
+        Method(
+            "chorus_floor",
+            "CHORUS (floor 0.01)",
+            _train_shared(blind=False, min_spread=FLOOR_TRIAL),
+            looks=True,
+            min_spread=FLOOR_TRIAL,
+        ),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

@@ -377,7 +377,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q1",
             "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
             Q1_TASKS,
-            ("chorus", "wo_ws", "diffusion", "no_images"),
+            ("chorus", "wo_ws", "diffusion", "no_images", "chorus_floor"),
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
@@ -397,7 +397,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws"),
+            ("chorus", "wo_ws", "chorus_floor"),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -484,8 +484,17 @@ def digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def model_key(task: str, method: str, seed: int, *, demos: int, method_settings: dict[str, Any]) -> dict[str, Any]:
-    """Everything that determines a trained model."""
+def model_key(
+    task: str,
+    method: str,
+    seed: int,
+    *,
+    demos: int,
+    method_settings: dict[str, Any],
+    min_spread: float | None = None,
+) -> dict[str, Any]:
+    """Everything that determines a trained model (``min_spread``: the method's normalisation floor where
+    it is not the task preset's)."""
     from chorus.sim.tasks import get_task
     from chorus.training.presets import get_preset
 
@@ -496,7 +505,7 @@ def model_key(task: str, method: str, seed: int, *, demos: int, method_settings:
         "demos": demos,
         "method": method,
         "method_settings": method_settings,
-        "min_spread": preset.min_spread,
+        "min_spread": preset.min_spread if min_spread is None else min_spread,
         "delta_groups": list(preset.delta_groups),
         "seed": seed,
         "train_version": TRAIN_VERSION,

@@ -267,18 +267,19 @@ def _boundary_table(exp: Experiment, res: Results) -> list[str]:
 def _perturbation_table(exp: Experiment, res: Results) -> list[str]:
     task = exp.tasks[0]
     paper = PAPER["q2"]
+    cited = [m for m in exp.methods if m in paper]  # the paper's numbers, where it has the method
     lines = ["| | " + " | ".join(_label(m) for m in exp.methods) + " | paper: "
-             + " | paper: ".join(_label(m) for m in exp.methods) + " |"]  # fmt: skip
-    lines.append("|---" * (2 * len(exp.methods) + 1) + "|")
+             + " | paper: ".join(_label(m) for m in cited) + " |"]  # fmt: skip
+    lines.append("|---" * (len(exp.methods) + len(cited) + 1) + "|")
     for v in exp.variants:
         row = [v.name.replace("perturb_", "").capitalize() + " perturb"]
         row += [_rate_text(res.outcomes(task, m, v.name)) for m in exp.methods]
-        row += [paper[m][v.name] for m in exp.methods]
+        row += [paper[m][v.name] for m in cited]
         lines.append("| " + " | ".join(row) + " |")
     total = ["Total"] + [
         _rate_text([o for v in exp.variants for o in res.outcomes(task, m, v.name)]) for m in exp.methods
     ]
-    total += [paper[m]["total"] for m in exp.methods]
+    total += [paper[m]["total"] for m in cited]
     lines.append("| " + " | ".join(total) + " |")
     lines += ["", "Recovered (success) = the Kinova (policy) holds the book and the scripted YAM let go."]
     return lines
