@@ -31,6 +31,11 @@ def test_wilson_intervals_are_honest_at_the_edges() -> None:
     lo, hi = wilson(15, 30)
     assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
     assert all(math.isnan(x) for x in wilson(0, 0))  # no rollouts, no interval
+    for n in range(1, 121):  # the rate lies inside its own interval, the edges included, at every size
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert lo <= k / n <= hi, (k, n, lo, hi)
+        assert wilson(0, n)[0] == 0.0 and wilson(n, n)[1] == 1.0
 
 
 def test_mcnemar_and_the_paired_bootstrap() -> None:
