@@ -398,7 +398,6 @@ def _chart(exp: Experiment, res: Results, out: Path) -> Path | None:
     for i, m in enumerate(exp.methods):
         rates = np.array([v[0] for v in data[m]])
         err = np.array([[v[0] - v[1] for v in data[m]], [v[2] - v[0] for v in data[m]]])  # (2, groups)
-        err = np.where(np.isnan(err), np.nan, np.clip(err, 0.0, None))  # matplotlib refuses a negative bar
         ax.bar(x + i * width, rates, width, yerr=err, capsize=3, label=_label(m))
         for j, v in enumerate(data[m]):
             if v[3] == 0:  # not evaluated yet: say so rather than draw what reads as a zero
