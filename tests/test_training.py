@@ -484,6 +484,42 @@ def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path
         check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_dropout=1.0)))
 
 
+def test_state_noise_jitters_the_real_state_dims_the_model_is_given(tmp_path: Path) -> None:
+    from chorus.models.config import get_model_config
+    from chorus.models.inputs import ModelInputs
+    from chorus.training.config import check_config
+    from chorus.training.trainer import _micro_inputs
+
+    real = torch.arange(32).expand(400, 32) < 11  # (400, 32): an 11-dim robot, padded to 32
+    state = torch.where(real, torch.linspace(-0.9, 0.9, 32).expand(400, 32), torch.zeros(400, 32))
+
+    def given(sigma: float, step: int, dropout: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        data = dataclasses.replace(get_preset("debug").data, state_noise=sigma, state_dropout=dropout)
+        cfg = debug(tmp_path, data=data, batch_size=400)
+        batch = {"state": state.clone(), "state_dim_mask": real.clone(), "images": {}}
+        seen = {}
+
+        class Spy(ModelInputs):
+            def __call__(self, b):  # what the model would be given
+                seen["state"], seen["mask"] = b["state"], b["state_dim_mask"]
+                raise StopIteration
+
+        with pytest.raises(StopIteration):
+            _micro_inputs(batch, Spy(get_model_config("pi05_dummy")), cfg, step, 0, 400, torch.device("cpu"))
+        return seen["state"], seen["mask"]
+
+    assert torch.equal(given(0.0, 3)[0], state)
+    jitter = given(0.05, 3)[0] - state  # (400, 32)
+    assert abs(float(jitter[real].std()) - 0.05) < 0.005 and abs(float(jitter[real].mean())) < 0.005
+    assert torch.equal(jitter[~real], torch.zeros_like(jitter[~real]))  # padding stays zero
+    assert torch.equal(given(0.05, 3)[0], state + jitter)  # the same step draws the same
+    assert not torch.equal(given(0.05, 4)[0], state + jitter)
+    noisy, mask = given(0.05, 3, dropout=0.3)  # a dropped state gets no noise where it is hidden anyway
+    assert torch.equal(noisy[~mask], state[~mask]) and not mask.all(dim=1).all()
+    with pytest.raises(ChorusError, match="state-noise"):
+        check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_noise=-0.1)))
+
+
 # ------------------------------------------------------------------------------------- image read-out
 def test_look_weight_trains_on_collected_look_targets_and_needs_them(tmp_path: Path, capsys) -> None:
     from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats

@@ -46,6 +46,10 @@ class DataConfig:
     #: each training tuple's state is left out of its prompt with this probability (the prompt then reads
     #: "State: ;"), so the policy cannot time every step from its own state alone; never at serving
     state_dropout: float = 0.0
+    #: Gaussian noise of this std, in normalised units (the ~[-1, 1] range the model sees), added to every
+    #: real state dim of each training tuple, so that a difference of a few state bins (a wrist's tracking
+    #: error against a demonstrator's exactly held pose) cannot mark a task's phase; never at serving
+    state_noise: float = 0.0
     #: train (and serve) with no camera at all: every image slot absent (the "without images" ablation);
     #: recorded in the checkpoint, so the served policy is as blind as it was trained
     blind: bool = False
@@ -167,6 +171,8 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError("data.val_fraction must be in [0, 1)")
     if not 0.0 <= config.data.state_dropout < 1.0:
         raise ChorusError(f"--data.state-dropout must be in [0, 1), got {config.data.state_dropout}")
+    if not 0.0 <= config.data.state_noise < 1.0:
+        raise ChorusError(f"--data.state-noise must be in [0, 1) (normalised units), got {config.data.state_noise}")
     if not config.data.min_spread > 0:
         raise ChorusError(f"--data.min-spread must be > 0 (data units; default 1e-4), got {config.data.min_spread}")
     if not config.look_weight >= 0:

@@ -37,7 +37,7 @@ from chorus.training.config import TrainConfig
 
 def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
     """An independent generator per (seed, step, stream): 0 data, 1 noise/time, 2 augmentation, 3 validation,
-    4 state dropout."""
+    4 state dropout, 5 state noise."""
     return torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, stream]).generate_state(1)[0]))
 
 

@@ -109,6 +109,10 @@ def _micro_inputs(
     if cfg.data.state_dropout > 0:
         drop = torch.rand(n, generator=step_generator(cfg.seed, step, 4)) < cfg.data.state_dropout  # (n,)
         batch = {**batch, "state_dim_mask": batch["state_dim_mask"] & ~drop[a:b, None]}  # (B, 32)
+    if cfg.data.state_noise > 0:
+        mask = batch["state_dim_mask"]  # (B, 32): padded (and dropped) dims stay as they are
+        jitter = torch.randn(n, mask.shape[-1], generator=step_generator(cfg.seed, step, 5))[a:b]  # (B, 32)
+        batch = {**batch, "state": batch["state"] + cfg.data.state_noise * jitter * mask}
     mb = inputs(batch).to(device)
     noise = torch.randn(
         n * k, model_cfg.action_horizon, model_cfg.action_dim, generator=step_generator(cfg.seed, step, 1)
