@@ -455,25 +455,32 @@ def test_a_blind_policy_is_trained_and_served_without_pixels(tmp_path: Path) -> 
         assert np.array_equal(a, b) == same
 
 
-def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path) -> None:
+def _given_to_model(cfg: TrainConfig, batch: dict, step: int) -> dict:
+    """The batch ``_micro_inputs`` hands the model at ``step`` (the whole batch as one micro-batch)."""
     from chorus.models.config import get_model_config
     from chorus.models.inputs import ModelInputs
-    from chorus.training.config import check_config
     from chorus.training.trainer import _micro_inputs
+
+    seen = {}
+
+    class Spy(ModelInputs):
+        def __call__(self, b):  # what the model would be given
+            seen.update(b)
+            raise StopIteration
+
+    n = len(batch["state_dim_mask"])
+    with pytest.raises(StopIteration):
+        _micro_inputs(batch, Spy(get_model_config("pi05_dummy")), cfg, step, 0, n, torch.device("cpu"))
+    return seen
+
+
+def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path) -> None:
+    from chorus.training.config import check_config
 
     def masks(p: float, step: int) -> torch.Tensor:
         cfg = debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, state_dropout=p), batch_size=400)
         batch = {"state_dim_mask": torch.ones(400, 32, dtype=torch.bool), "images": {}}
-        seen = {}
-
-        class Spy(ModelInputs):
-            def __call__(self, b):  # what the model would be given
-                seen["mask"] = b["state_dim_mask"]
-                raise StopIteration
-
-        with pytest.raises(StopIteration):
-            _micro_inputs(batch, Spy(get_model_config("pi05_dummy")), cfg, step, 0, 400, torch.device("cpu"))
-        return seen["mask"]
+        return _given_to_model(cfg, batch, step)["state_dim_mask"]
 
     assert masks(0.0, 3).all()
     dropped = ~masks(0.3, 3).any(dim=1)  # (400,) whole prompts lose their state, never some dims
@@ -485,10 +492,7 @@ def test_state_dropout_leaves_the_state_out_of_a_share_of_prompts(tmp_path: Path
 
 
 def test_state_noise_jitters_the_real_state_dims_the_model_is_given(tmp_path: Path) -> None:
-    from chorus.models.config import get_model_config
-    from chorus.models.inputs import ModelInputs
     from chorus.training.config import check_config
-    from chorus.training.trainer import _micro_inputs
 
     real = torch.arange(32).expand(400, 32) < 11  # (400, 32): an 11-dim robot, padded to 32
     state = torch.where(real, torch.linspace(-0.9, 0.9, 32).expand(400, 32), torch.zeros(400, 32))
@@ -496,17 +500,8 @@ def test_state_noise_jitters_the_real_state_dims_the_model_is_given(tmp_path: Pa
     def given(sigma: float, step: int, dropout: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         data = dataclasses.replace(get_preset("debug").data, state_noise=sigma, state_dropout=dropout)
         cfg = debug(tmp_path, data=data, batch_size=400)
-        batch = {"state": state.clone(), "state_dim_mask": real.clone(), "images": {}}
-        seen = {}
-
-        class Spy(ModelInputs):
-            def __call__(self, b):  # what the model would be given
-                seen["state"], seen["mask"] = b["state"], b["state_dim_mask"]
-                raise StopIteration
-
-        with pytest.raises(StopIteration):
-            _micro_inputs(batch, Spy(get_model_config("pi05_dummy")), cfg, step, 0, 400, torch.device("cpu"))
-        return seen["state"], seen["mask"]
+        seen = _given_to_model(cfg, {"state": state.clone(), "state_dim_mask": real.clone(), "images": {}}, step)
+        return seen["state"], seen["state_dim_mask"]
 
     assert torch.equal(given(0.0, 3)[0], state)
     jitter = given(0.05, 3)[0] - state  # (400, 32)
