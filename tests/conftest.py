@@ -82,3 +82,19 @@ def dummy_model():
     from chorus.models import Pi05Model, get_model_config
 
     return randomize_(Pi05Model(get_model_config("pi05_dummy"))).eval()
+
+
+@pytest.fixture(scope="module")
+def checkpoint_sim(tmp_path_factory) -> Path:
+    """A tiny checkpoint trained on two simulated basket-lift demos (32 px)."""
+    from chorus.cli import main
+    from chorus.sim.collect import collect
+
+    root = tmp_path_factory.mktemp("simckpt")
+    team = root / "team"
+    collect("basket_lift", 2, team, image_hw=(32, 32))
+    assert main(["data", "stats", str(team)]) == 0
+    args = ["train", "debug", "--exp-name", "r", "--runs-dir", root / "runs", "--data.no-synthetic",
+            "--data.path", team, "--num-steps", "2"]  # fmt: skip
+    assert main([str(a) for a in args]) == 0
+    return root / "runs/debug/r"

@@ -223,6 +223,8 @@ def test_the_normalisation_floor_travels_with_the_diffusion_checkpoint(team_with
     state_norm, action_norm = DiffusionRobots([ckpt]).norms["kinova"]
     assert np.all(state_norm.scale == 1.0) and np.all(action_norm.scale == 1.0)
     assert not np.all(default.scale == 1.0)  # the default scales some of the kinova's dims
+    # the training statistics are kept too: `chorus eval gripper` resets a state group to their mean
+    assert np.array_equal(DiffusionRobots([ckpt]).stats["kinova"].state.mean, stats.state.mean)
     del meta["train"]["min_spread"]  # a checkpoint from before the floor was recorded
     (ckpt / META).write_text(json.dumps(meta))
     state_norm, _ = DiffusionRobots([ckpt]).norms["kinova"]

@@ -418,19 +418,7 @@ def test_an_openpi_style_query_with_a_prompt_is_answered_for_that_task(server, c
 
 
 # -------------------------------------------------------------------------------------------- rollouts
-@pytest.fixture(scope="module")
-def checkpoint_sim(tmp_path_factory) -> Path:
-    """A tiny checkpoint trained on two simulated basket-lift demos (32 px)."""
-    from chorus.sim.collect import collect
-
-    root = tmp_path_factory.mktemp("simckpt")
-    team = root / "team"
-    collect("basket_lift", 2, team, image_hw=(32, 32))
-    assert main(["data", "stats", str(team)]) == 0
-    args = ["train", "debug", "--exp-name", "r", "--runs-dir", root / "runs", "--data.no-synthetic",
-            "--data.path", team, "--num-steps", "2"]  # fmt: skip
-    assert main([str(a) for a in args]) == 0
-    return root / "runs/debug/r"
+# (checkpoint_sim: tests/conftest.py)
 
 
 def test_decentralized_rollout_end_to_end(tmp_path: Path, capsys, checkpoint_sim: Path) -> None:

@@ -1,4 +1,5 @@
-"""`chorus eval grasps | probe`: what a trained policy does with its hands, and what its plans depend on."""
+"""`chorus eval grasps | probe | gripper`: what a trained policy does with its hands, what its plans depend
+on, and what decides its gripper."""
 
 from __future__ import annotations
 
@@ -63,14 +64,53 @@ class EvalProbe:
             console.print(line, markup=False, highlight=False)
 
 
+@dataclass(frozen=True)
+class EvalGripper:
+    """What decides one robot's gripper: roll the policy out, record every query the robot makes, and ask
+    each again with one thing changed (each state group set to its training mean, every camera blanked).
+    Per side of the gripper (closed, open), how many of the decisions to move it to the other side within
+    the executed part of a chunk each change stops, and how many it starts (chorus.eval.gripper)."""
+
+    checkpoint: tyro.conf.Positional[str]  # a checkpoint/run directory, or a harness models.json
+    task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
+    robot: tyro.conf.Positional[str]  # one of the task's robots, driven by the policy
+    settings: Annotated[EvalSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=EvalSettings)
+    closed_above: float = 0.5  # a gripper reading (0 open .. 1 closed) at or above this counts as closed
+    out: Path | None = None  # also write the counts as JSON
+
+    def run(self) -> None:
+        from chorus.console import progress
+        from chorus.eval.gripper import gripper_probe, write_json
+        from chorus.sim.tasks import get_task
+
+        get_task(self.task)
+        with progress() as bar:
+            jobs: dict[str, int] = {}
+
+            def tell(stage: str, done: int, total: int) -> None:
+                if stage not in jobs:
+                    jobs[stage] = bar.add_task(f"{self.robot}: {stage}", total=total)
+                bar.update(jobs[stage], completed=done)
+
+            report = gripper_probe(
+                self.checkpoint, self.task, self.robot, self.settings, closed_above=self.closed_above, progress=tell
+            )
+        for line in report.lines():
+            console.print(line, markup=False, highlight=False)
+        if self.out is not None:
+            write_json(report, self.out)
+
+
 EvalCommand = (
-    Annotated[EvalGrasps, tyro.conf.subcommand("grasps")] | Annotated[EvalProbe, tyro.conf.subcommand("probe")]
+    Annotated[EvalGrasps, tyro.conf.subcommand("grasps")]
+    | Annotated[EvalProbe, tyro.conf.subcommand("probe")]
+    | Annotated[EvalGripper, tyro.conf.subcommand("gripper")]
 )
 
 
 @dataclass(frozen=True)
 class Eval:
-    """Probes of trained policies: grasps, probe."""
+    """Probes of trained policies: grasps, probe, gripper."""
 
     cmd: EvalCommand
 

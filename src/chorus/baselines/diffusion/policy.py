@@ -44,12 +44,14 @@ class DiffusionRobots:
         self.models: dict[str, DiffusionPolicy] = {}
         self.robots: dict[str, RobotCard] = {}
         self.norms: dict[str, tuple[Normalizer, Normalizer]] = {}
+        self.stats: dict[str, Any] = {}  # robot -> its training statistics (what probes reset a state to)
         for p in paths:
             model, card, stats, meta = load_diffusion(p)
             if card.name in self.robots:
                 raise ChorusError(f"two diffusion checkpoints for robot '{card.name}'")
             self.models[card.name] = model.to(device)
             self.robots[card.name] = card
+            self.stats[card.name] = stats
             # trained through the shared pipeline's quantile normalisation, with the floor it recorded
             # (checkpoints from before it was recorded were all trained with the default)
             floor = float(meta.get("train", {}).get("min_spread", MIN_SCALE))
