@@ -129,6 +129,7 @@ def test_eval_gripper_records_every_query_of_a_rollout_and_replays_it(
     n = sum(s["queries"] for s in rep["sides"])
     assert n == rep["requests"] > 2 and lines[0].startswith(f"kinova: {n} queries recorded of {n} sent")
     assert all(s["agree"] == s["queries"] for s in rep["sides"])
+    assert len(rep["readings"]) == 10 and sum(rep["readings"]) == n
     assert set(rep["changes"]) == {"base", "ee_pos", "ee_rot", "gripper", CAMERAS}
     rows = [ln.split("  stops")[0].strip() for ln in lines if "  stops " in ln]
     labels = [f"{g} at its training mean" for g in ("base", "ee_pos", "ee_rot", "gripper")] + ["every camera blanked"]

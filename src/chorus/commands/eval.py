@@ -75,7 +75,10 @@ class EvalGripper:
     task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
     robot: tyro.conf.Positional[str]  # one of the task's robots, driven by the policy
     settings: Annotated[EvalSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=EvalSettings)
-    closed_above: float = 0.5  # a gripper reading (0 open .. 1 closed) at or above this counts as closed
+    #: a gripper reading (0 open .. 1 closed) at or above this counts as closed; it belongs in the gap
+    #: between the robot's open and holding readings, which the report's reading counts show (the YAM
+    #: holds a tape case or a book at 0.4-0.55, basket_lift's half-open approach reads 0.3-0.4)
+    closed_above: float = 0.5
     out: Path | None = None  # also write the counts as JSON
 
     def run(self) -> None:

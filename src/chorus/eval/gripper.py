@@ -59,6 +59,10 @@ class GripperReport:
     sides: list[Side]
     scores: list[float] = field(default_factory=list)
     requests: int = 0  # the robot's queries as its clients counted them (every one of them is recorded)
+    #: the queries' gripper readings in tenths of the range ([0, 0.1), ..., [0.9, 1]): where the closed
+    #: side starts is the robot's and the object's (a YAM reads 0.4-0.55 on a tape case or a book, a
+    #: half-open approach 0.3-0.4), so --closed-above belongs in the gap between the modes
+    readings: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -70,6 +74,8 @@ class GripperReport:
             f"(success {sum(1 for s in self.scores if s >= 1.0)}/{self.episodes}); a decision is read from "
             f"the first {self.window_s:.2f} s of each chunk, the gripper's side from the dead band {self.open_below}"
         ]
+        if self.readings:
+            out.append("gripper readings of the queries, by tenths of the range: " + " ".join(map(str, self.readings)))
         width = max(len(self._label(c)) for c in self.changes)
         for s in self.sides:
             verb = "plan an opening" if s.side == "closed" else "plan a close"
@@ -264,8 +270,11 @@ def gripper_probe(
                 progress=lambda k: tell("queries", k, len(rec.recorded)),
             )
         )  # fmt: skip
+    s_grip, _ = gripper_dims(spec, robot)
+    last = [float(np.asarray(o["state"], np.float32).reshape(-1, spec.state_dim)[-1, s_grip]) for o, _ in rec.recorded]
+    readings = np.histogram(np.clip(last, 0.0, 1.0), bins=10, range=(0.0, 1.0))[0].tolist()
     return GripperReport(robot, settings.episodes, window / spec.control_hz, closed_above, open_below, dims_of(spec),
-                         sides, scores, requests)  # fmt: skip
+                         sides, scores, requests, readings)  # fmt: skip
 
 
 def write_json(report: GripperReport, path: Path) -> None:
