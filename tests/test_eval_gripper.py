@@ -109,7 +109,6 @@ def test_recording_keeps_copies_of_one_robots_queries_only() -> None:
         Recording(Two(), "arx")
 
 
-@pytest.mark.slow
 def test_eval_gripper_records_every_query_of_a_rollout_and_replays_it(
     checkpoint_sim: Path, monkeypatch, capsys, tmp_path: Path
 ) -> None:
@@ -138,3 +137,31 @@ def test_eval_gripper_records_every_query_of_a_rollout_and_replays_it(
     assert "has no robot 'yam'" in capsys.readouterr().err
     assert main(["eval", "gripper", str(checkpoint_sim), "basket_lift", "kinova", "--closed-above", "2"]) == 2
     assert "--closed-above" in capsys.readouterr().err
+
+
+def test_eval_gripper_asks_a_diffusion_policy_with_its_state_history(checkpoint_sim: Path, tmp_path: Path) -> None:
+    """A diffusion policy's queries stack two observations; the probe records and asks them again, and
+    resets the state group on both (its training statistics travel with the checkpoint)."""
+    from chorus.baselines.diffusion.train import DiffusionTrainConfig, train_diffusion
+    from chorus.eval import gripper
+    from chorus.eval.gripper import gripper_probe
+    from chorus.runtime.settings import EvalSettings
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    team = checkpoint_sim.parents[2] / "team"  # the fixture's two basket-lift demos (32 px)
+    cfg = DiffusionTrainConfig(steps=1, batch_size=2, image_size=16, horizon=16, warmup_steps=1)
+    ckpt = train_diffusion(team, "kinova", tmp_path / "kinova", cfg)
+    shapes: set[tuple[int, ...]] = set()
+
+    def spy(infer, robot, spec, mean, recorded, **kw):
+        shapes.update(np.shape(o["state"]) for o, _ in recorded)
+        return attribute(infer, robot, spec, mean, recorded, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(BasketLift, "horizon_s", 4.0)
+        mp.setattr(gripper, "attribute", spy)
+        rep = gripper_probe(ckpt, "basket_lift", "kinova", EvalSettings(episodes=1, seed=7, scripted=("arx",)))
+    assert shapes == {(2, SPEC.state_dim)}  # every query carried the last two states
+    n = sum(s.queries for s in rep.sides)
+    assert n == rep.requests > 1 and all(s.agree == s.queries for s in rep.sides)
+    assert set(rep.changes) == {"base", "ee_pos", "ee_rot", "gripper", CAMERAS}
