@@ -96,14 +96,19 @@ class GripperReport:
         return "every camera blanked" if change == CAMERAS else f"{change} at its training mean"
 
 
-def changes_of(spec: Any, state_mean: np.ndarray) -> dict[str, Callable[[dict], dict]]:
-    """``{change: f(obs) -> obs}``: one per state group of ``spec`` (its dims set to ``state_mean``), and
-    the cameras blanked. Observations may stack a history on a leading axis."""
+def state_groups(spec: Any) -> dict[str, list[int]]:
+    """``{group: indices of its state dims}``, in the state's order."""
     groups: dict[str, list[int]] = {}
     for i, d in enumerate(spec.state):
         groups.setdefault(d.group, []).append(i)
+    return groups
+
+
+def changes_of(spec: Any, state_mean: np.ndarray) -> dict[str, Callable[[dict], dict]]:
+    """``{change: f(obs) -> obs}``: one per state group of ``spec`` (its dims set to ``state_mean``), and
+    the cameras blanked. Observations may stack a history on a leading axis."""
     out: dict[str, Callable[[dict], dict]] = {}
-    for g, idx in groups.items():
+    for g, idx in state_groups(spec).items():
 
         def reset(obs: dict, idx=idx) -> dict:
             state = np.array(obs["state"], np.float32, copy=True)
@@ -117,19 +122,23 @@ def changes_of(spec: Any, state_mean: np.ndarray) -> dict[str, Callable[[dict], 
 
 
 def dims_of(spec: Any) -> dict[str, list[str]]:
-    groups: dict[str, list[str]] = {}
-    for d in spec.state:
-        groups.setdefault(d.group, []).append(d.name)
+    """``{change: the state dims it resets}`` (none for the cameras)."""
+    groups = {g: [spec.state[i].name for i in idx] for g, idx in state_groups(spec).items()}
     return {**groups, **({CAMERAS: []} if spec.cameras else {})}
 
 
 def gripper_dims(spec: Any, robot: str) -> tuple[int, int]:
     """(state index, action index) of ``robot``'s first gripper dim."""
-    s = [i for i, d in enumerate(spec.state) if d.group == "gripper"]
-    a = [i for i, d in enumerate(spec.action) if d.group == "gripper"]
-    if not s or not a:
+    s = state_groups(spec).get("gripper", [])
+    a = np.flatnonzero(spec.gripper_action_mask)
+    if not s or not len(a):
         raise ChorusError(f"robot '{robot}' has no gripper in its {'state' if not s else 'actions'}")
-    return s[0], a[0]
+    return s[0], int(a[0])
+
+
+def gripper_reading(obs: Mapping[str, Any], spec: Any, grip: int) -> float:
+    """The gripper reading of a query's newest state (a query may stack a history on a leading axis)."""
+    return float(np.asarray(obs["state"], np.float32).reshape(-1, spec.state_dim)[-1, grip])
 
 
 def flips(chunk: np.ndarray, closed: bool, grip: int, window: int, open_below: float) -> bool:
@@ -162,8 +171,7 @@ def attribute(
         return np.asarray(infer(robot, obs))
 
     for k, (obs, served) in enumerate(recorded):
-        reading = float(np.asarray(obs["state"], np.float32).reshape(-1, spec.state_dim)[-1, s_grip])
-        closed = reading >= closed_above
+        closed = gripper_reading(obs, spec, s_grip) >= closed_above
         side = sides["closed" if closed else "open"]
         side.queries += 1
         base = flips(ask(obs, k), closed, a_grip, window, open_below)
@@ -214,7 +222,6 @@ def gripper_probe(
     """Roll ``checkpoint`` out on ``settings``' scenes, record ``robot``'s queries, and ask them again (see
     the module's docstring). ``progress(stage, done, total)``: after each episode ("rollouts") and each
     query asked again ("queries")."""
-    tell = progress or (lambda *_: None)
     from chorus_client import execution_chunk
 
     from chorus import compute
@@ -224,27 +231,33 @@ def gripper_probe(
     from chorus.runtime.rollout import run_rollout
     from chorus.sim.tasks import get_task
 
+    tell = progress or (lambda *_: None)
     task = get_task(task_name)
     names = [p.name for p in task.robots()]
     if robot not in names:
         raise ChorusError(f"task '{task_name}' has no robot '{robot}' (robots: {names})")
     if robot in settings.scripted:
-        raise ChorusError(f"'{robot}' is scripted in these settings: nothing of it is asked of the policy")
+        raise ChorusError(f"'{robot}' is scripted in these settings, so no policy is asked: drop it from --scripted")
     if not 0.0 < closed_above <= 1.0:
         raise ChorusError(f"--closed-above is a gripper reading in (0, 1], got {closed_above}")
     ckpts = checkpoints_of(checkpoint, [robot])
     path = ckpts.get(robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
     method = method_of_checkpoint(path)
     if method.deployment.name != DECENTRALIZED.name:
-        raise ChorusError(f"{path} is a centralized policy: its queries carry the whole team, not one robot's own view")
-    holder: dict[str, Recording] = {}
+        raise ChorusError(
+            f"{path} is a centralized policy: its queries carry the whole team, not one robot's own view; "
+            "probe a decentralized one (CHORUS, w/o WS, diffusion)"
+        )
+    recording: list[Recording] = []  # the one of the checkpoint that serves the robot
 
     def load(p: str) -> Any:
         policy = method.load(p, noise_scale=settings.noise_scale)
-        if str(p) == str(path):  # the checkpoint that serves the robot
-            holder[robot] = Recording(policy, robot)
-            return holder[robot]
-        return policy
+        if str(p) != str(path):
+            return policy
+        if robot in policy.robots and robot not in getattr(policy, "stats", {}):
+            raise ChorusError(f"{path} keeps no training statistics for '{robot}' to reset its state to")
+        recording.append(Recording(policy, robot))
+        return recording[0]
 
     scores, requests = [], 0
     with serve_checkpoints(ckpts, load) as connect:
@@ -255,11 +268,9 @@ def gripper_probe(
             scores.append(rep.score)
             requests += int(rep.robots[robot]["requests"])
             tell("rollouts", i + 1, settings.episodes)
-        rec = holder[robot]
+        rec = recording[0]
         spec = rec.policy.robots[robot].spec
-        stats = getattr(rec.policy, "stats", {}).get(robot)
-        if stats is None:
-            raise ChorusError(f"{path} keeps no training statistics for '{robot}' to reset its state to")
+        stats = rec.policy.stats[robot]
         window_s = settings.execution_s or task.execution_s
         window = execution_chunk(spec.control_hz, window_s)
         open_below = settings.gripper_open_below or 0.5
@@ -271,7 +282,7 @@ def gripper_probe(
             )
         )  # fmt: skip
     s_grip, _ = gripper_dims(spec, robot)
-    last = [float(np.asarray(o["state"], np.float32).reshape(-1, spec.state_dim)[-1, s_grip]) for o, _ in rec.recorded]
+    last = [gripper_reading(o, spec, s_grip) for o, _ in rec.recorded]
     readings = np.histogram(np.clip(last, 0.0, 1.0), bins=10, range=(0.0, 1.0))[0].tolist()
     return GripperReport(robot, settings.episodes, window / spec.control_hz, closed_above, open_below, dims_of(spec),
                          sides, scores, requests, readings)  # fmt: skip
