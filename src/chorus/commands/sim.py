@@ -50,12 +50,18 @@ class SimCollect:
     #: ROBOT=FRACTION: in that fraction of episodes the robot's stream stops early (the paper's
     #: three-robot data: ``--short-streams kinova=0.47`` leaves the Kinova 18 whole streams of 34)
     short_streams: tuple[str, ...] = ()
+    #: m, std per axis: DART-style noise injection while reaching: each hand is sent off its operator's
+    #: path by a slowly varying offset and the operator's own command is recorded, so the demonstrations
+    #: show the way back from a policy's own reach error (0: none; docs/sim.md)
+    reach_noise: float = 0.0
 
     def run(self) -> None:
         from chorus.sim.collect import check_short_streams, collect
         from chorus.sim.tasks import get_task
+        from chorus.sim.team import check_reach_noise
 
         hw = _hw(self.image_size)
+        check_reach_noise(self.reach_noise)
         task = get_task(self.task)  # a bad name fails before the progress bar starts
         short = check_short_streams(_parse_fractions(self.short_streams), [p.name for p in task.robots()])
         if self.episodes < 1:
@@ -76,6 +82,7 @@ class SimCollect:
                 seed=self.seed,
                 image_hw=hw,
                 short_streams=short,
+                reach_noise=self.reach_noise,
                 progress=update,
             )
         wall = time.perf_counter() - t0

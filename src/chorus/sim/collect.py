@@ -22,7 +22,7 @@ import numpy as np
 from chorus.data.team import TeamWriter
 from chorus.errors import ChorusError, require_new_dir
 from chorus.sim.tasks import TaskConfig, get_task
-from chorus.sim.team import EpisodeResult, Recording, SimTeam, run_episode, scripted_controllers
+from chorus.sim.team import EpisodeResult, Recording, SimTeam, check_reach_noise, run_episode, scripted_controllers
 
 VISIBILITY_EVERY = 5  # check the collection rule on every 5th control tick of each robot
 #: observation.environment_state's entries in collected teams: Task.look_target
@@ -45,14 +45,16 @@ class CollectReport:
         return self.kept / self.attempts if self.attempts else 0.0
 
 
-def simulate(task_name: str, seed: int, image_hw: tuple[int, int], distractors: bool = False) -> EpisodeResult:
+def simulate(
+    task_name: str, seed: int, image_hw: tuple[int, int], distractors: bool = False, reach_noise: float = 0.0
+) -> EpisodeResult:
     """One scripted episode with recording (runs in a worker process)."""
     task = get_task(task_name, TaskConfig(image_hw, distractors))
     team = SimTeam(task, seed=seed)
     try:
         return run_episode(
             team,
-            scripted_controllers(team),
+            scripted_controllers(team, reach_noise=reach_noise),
             record=True,
             check_visibility_every=VISIBILITY_EVERY,
             stop_after_success_s=task.record_tail_s,
@@ -61,12 +63,15 @@ def simulate(task_name: str, seed: int, image_hw: tuple[int, int], distractors: 
         team.close()
 
 
-def _simulate_star(args: tuple[str, int, tuple[int, int]]) -> EpisodeResult:
-    return simulate(*args)
+def _simulate_star(args: tuple[str, int, tuple[int, int], float]) -> EpisodeResult:
+    task, seed, hw, noise = args
+    return simulate(task, seed, hw, reach_noise=noise)
 
 
-def _results(task: str, seeds: Iterator[int], image_hw: tuple[int, int], workers: int) -> Iterator[EpisodeResult]:
-    jobs = ((task, s, image_hw) for s in seeds)
+def _results(
+    task: str, seeds: Iterator[int], image_hw: tuple[int, int], workers: int, reach_noise: float = 0.0
+) -> Iterator[EpisodeResult]:
+    jobs = ((task, s, image_hw, reach_noise) for s in seeds)
     if workers <= 1:
         yield from map(_simulate_star, jobs)
         return
@@ -85,14 +90,18 @@ def collect(
     image_hw: tuple[int, int] = (64, 64),
     max_attempts: int | None = None,
     short_streams: Mapping[str, float] | None = None,
+    reach_noise: float = 0.0,
     progress=None,
 ) -> CollectReport:
     """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset.
 
     ``short_streams`` = {robot: fraction}: in round(fraction x episodes) of the kept episodes (chosen from
-    ``seed``), the robot's recording stops early, as when part of a robot's data is lost."""
+    ``seed``), the robot's recording stops early, as when part of a robot's data is lost. ``reach_noise``
+    (m): DART-style noise on the operators' reaches, their own commands recorded
+    (:func:`chorus.sim.team.scripted_controllers`)."""
     if episodes < 1:
         raise ChorusError("episodes must be at least 1")
+    check_reach_noise(reach_noise)
     task = get_task(task_name, TaskConfig(image_hw))
     short = check_short_streams(short_streams or {}, [p.name for p in task.robots()])
     out = Path(out)
@@ -109,7 +118,7 @@ def collect(
     report = CollectReport(task_name, out, shortened={r: [] for r in short})
     limit = max_attempts or max(episodes + 5, int(episodes * 1.5))
     vis_sum = {p.name: 0.0 for p in placements}
-    results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers)
+    results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers, reach_noise)
     try:
         _record(results, writer, report, vis_sum, episodes, progress, _Shortener(short, seed, episodes))
     finally:
@@ -190,6 +199,7 @@ def collect_with_stats(
     workers: int = 1,
     seed: int = 0,
     short_streams: Mapping[str, float] | None = None,
+    reach_noise: float = 0.0,
 ) -> CollectReport:
     """``collect`` with a progress bar, then the team's per-robot norm stats (ready to train on)."""
     from chorus.console import progress
@@ -205,6 +215,7 @@ def collect_with_stats(
             workers=workers,
             seed=seed,
             short_streams=short_streams,
+            reach_noise=reach_noise,
             progress=lambda r: bar.update(
                 job, completed=r.kept, description=f"collecting {task_name} ({r.attempts} tried)"
             ),

@@ -16,6 +16,7 @@ through ``SimTeam.advance_to``, so a runtime can drive each robot at its own rat
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -26,6 +27,7 @@ import numpy as np
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.sim.tasks.base import Task
+from chorus.sim.teleop import Operator, ReachNoise
 from chorus.sim.world import RobotPlacement, SimWorld, scene_xml
 
 TRACK_DT = 0.02  # s between the task's outcome checks
@@ -191,13 +193,17 @@ def run_episode(
         for name in names:
             h = team.handles[name]
             obs = h.observe() if record or not getattr(controllers[name], "privileged", False) else {"time": t}
-            action = np.asarray(controllers[name](t, obs), np.float64)
+            ctl = controllers[name]
+            action = np.asarray(ctl(t, obs), np.float64)
             h.act(action)
             if record:
+                # a controller that sent the hand off its own command (reach noise) records its own command
+                label = ctl.label() if hasattr(ctl, "label") else None
+                recorded = team.world.current_action(name) if label is None else team.world.as_recorded(name, label)
                 r = recs[name]
                 r.times.append(t)
                 r.states.append(obs["state"])
-                r.actions.append(team.world.current_action(name).astype(np.float32))
+                r.actions.append(recorded.astype(np.float32))
                 r.images.append(obs["images"])
                 look = team.task.look_target(team.world, name)
                 if look is not None:
@@ -220,18 +226,51 @@ def run_episode(
     return EpisodeResult(team.seed, team.score(), dict(team.task.outcome), recs, visibility, horizon)
 
 
-def scripted_controllers(team: SimTeam) -> dict[str, Controller]:
-    """The task's scripted operators as controllers (they read privileged state, not the observation)."""
+#: the most reach noise a demonstration may carry (m, per axis): beyond it the offset is as large as the
+#: objects a hand reaches for, and a script's grasp is no longer what is demonstrated
+MAX_REACH_NOISE = 0.05
+
+
+def check_reach_noise(std: float) -> float:
+    if not 0.0 <= std <= MAX_REACH_NOISE:
+        raise ChorusError(
+            f"reach noise {std} m: give 0 (none) up to {MAX_REACH_NOISE} m, the std per axis of the offset the "
+            "hand is sent off its operator's path while reaching (about a policy's own reach error, 1-2 cm)"
+        )
+    return float(std)
+
+
+def scripted_controllers(team: SimTeam, *, reach_noise: float = 0.0) -> dict[str, Controller]:
+    """The task's scripted operators as controllers (they read privileged state, not the observation).
+
+    ``reach_noise`` > 0 (m, std per axis): while reaching, each operator's hand is sent off its own path by a
+    slowly varying offset and the operator's own command is what gets recorded (DART-style noise injection,
+    :class:`chorus.sim.teleop.ReachNoise`); a script names its reach phases in ``NOISY_PHASES``. The noise
+    draws from its own generator, seeded from the episode's seed and the robot's name, so the scene and
+    every other draw of the episode stay those of the same seed without noise."""
+    check_reach_noise(reach_noise)
     ops = team.task.operators(team.world, team.rng)
 
-    def wrap(op: object) -> Controller:
+    def wrap(name: str, script: object) -> Controller:
+        op = getattr(script, "op", None)
+        if reach_noise > 0:
+            if not isinstance(op, Operator):
+                raise ChorusError(
+                    f"task '{team.task.name}': the script of '{name}' has no operator to add reach noise to"
+                )
+            rng = np.random.default_rng([team.seed, zlib.crc32(name.encode())])
+            op.noise = ReachNoise(reach_noise, rng)
+            op.noisy_phases = tuple(getattr(script, "NOISY_PHASES", op.noisy_phases))
+
         def act(t: float, _obs: dict[str, object]) -> np.ndarray:
-            return op.action(t)  # type: ignore[attr-defined]
+            return script.action(t)  # type: ignore[attr-defined]
 
         act.privileged = True  # type: ignore[attr-defined]
+        if isinstance(op, Operator):
+            act.label = lambda: op.label  # type: ignore[attr-defined]
         return act
 
     missing = set(team.handles) - set(ops)
     if missing:
         raise ChorusError(f"task '{team.task.name}' has no scripted operator for {sorted(missing)}")
-    return {n: wrap(ops[n]) for n in team.handles}
+    return {n: wrap(n, ops[n]) for n in team.handles}

@@ -22,6 +22,33 @@ from chorus.sim.world import SimWorld
 DOWN_Y = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 
+@dataclass
+class ReachNoise:
+    """DART-style noise injection (Laskey et al., 2017) while an operator records: the hand is sent to the
+    operator's own command plus a slowly varying offset (an Ornstein-Uhlenbeck process, ``std`` m per axis
+    at rest, correlation time ``tau`` s), in the phases of a reach only, while the recording keeps the
+    operator's own command. The demonstrations then show the hand off the operator's path and the command
+    that brings it back: the states a policy's own reach error leads it into, labelled with the way back.
+    The offset fades out over the last ``FADE`` m of each motion, so the hand still arrives where the
+    script checks it (``Operator.at_goal``), and is zero outside the reach phases."""
+
+    std: float
+    rng: np.random.Generator
+    tau: float = 1.0
+    offset: np.ndarray = field(default_factory=partial(np.zeros, 3))
+
+    FADE = 0.03  # m
+
+    def step(self, dt: float, active: bool) -> np.ndarray:
+        """Advance the offset by ``dt`` s and return it (world frame, m); zero, and reset, when inactive."""
+        if not active:
+            self.offset = np.zeros(3)
+        elif dt > 0:
+            a = min(dt / self.tau, 1.0)
+            self.offset = self.offset * (1.0 - a) + self.std * np.sqrt(2.0 * a) * self.rng.normal(0.0, 1.0, 3)
+        return self.offset
+
+
 def off(x: float, y: float, z: float) -> np.ndarray:
     """A world-frame offset (m) to add to a position."""
     return np.array([x, y, z], np.float64)
@@ -85,6 +112,12 @@ class Operator:
     _offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _last_t: float | None = None
     _seen: dict[str, float] = field(default_factory=dict)
+    #: while recording with reach noise (``scripted_controllers(..., reach_noise=)``): the noise, and the
+    #: phases it acts in (a script's ``NOISY_PHASES``)
+    noise: ReachNoise | None = None
+    noisy_phases: tuple[str, ...] = ("approach",)
+    #: this tick's own command where the hand was sent elsewhere (reach noise); None when they agree
+    label: np.ndarray | None = None
 
     def reacts(self, event: str, happening: bool, t: float, *, felt: bool = False) -> bool:
         """Whether the operator acts on ``event`` now: it was seen happening (``happening`` on this or an
@@ -127,8 +160,10 @@ class Operator:
         return float(np.linalg.norm(self._pos - self.goal)) < 2e-3 and float(np.linalg.norm(ee - self.goal)) < tol
 
     def action(self, t: float) -> np.ndarray:
-        """The command for this control tick, in the robot's own action layout."""
+        """The command for this control tick, in the robot's own action layout: where the hand is sent.
+        With reach noise that may differ from the operator's own command, which is then ``self.label``."""
         c = self.world.controllers[self.robot]
+        self.label = None
         if self.hold_local:
             if self._local is None:
                 self._local = c.ee_local(self.world.data)
@@ -150,9 +185,16 @@ class Operator:
         max_move = self.style.speed * max(dt, 0.0)
         self._pos = target.copy() if dist <= max_move else self._pos + step * (max_move / dist)
         o, r = c.base_frame(self.world.data)
-        pos_local = r.T @ (self._pos - o)
         rot_local = r.T @ self.rot
-        return self.world.codecs[self.robot].encode(self.base, pos_local, rot_local, self.grip)
+        own = self.world.codecs[self.robot].encode(self.base, r.T @ (self._pos - o), rot_local, self.grip)
+        if self.noise is None:
+            return own
+        fade = float(np.clip(np.linalg.norm(self.goal - self._pos) / ReachNoise.FADE, 0.0, 1.0))
+        shift = self.noise.step(dt, self.phase in self.noisy_phases) * fade
+        if not shift.any():
+            return own
+        self.label = own
+        return self.world.codecs[self.robot].encode(self.base, r.T @ (self._pos + shift - o), rot_local, self.grip)
 
 
 #: The phases of carrying an object by two handles, in order (teammates compare how far each got).

@@ -169,6 +169,14 @@ class SimWorld:
         with self.lock:
             self.targets[name] = self.codecs[name].decode(a, self.controllers[name].base_pose(self.data))
 
+    def as_recorded(self, name: str, action: np.ndarray) -> np.ndarray:
+        """``action`` as :meth:`current_action` would read it back once set (clipped, through the robot's
+        codec), without setting it: how a command the robot was not sent is recorded."""
+        a = self.robots[name].spec.clip_action(np.asarray(action, np.float64))
+        with self.lock:
+            base, pos, rot, grip = self.codecs[name].decode(a, self.controllers[name].base_pose(self.data))
+        return self.codecs[name].encode(base, pos, rot, grip)
+
     def state(self, name: str) -> np.ndarray:
         """The robot's measured state in its spec's layout (base odometry, ee pose in its mount frame, gripper)."""
         c = self.controllers[name]

@@ -196,6 +196,7 @@ class _YamScript(GraspScript):
 
     OPEN_TO = 0.0  # wide open: the book is 3.4 cm thick, the YAM opens to 7 cm
     REACH_ERROR = 0.03
+    NOISY_PHASES = ("approach", "lift", "present")  # reach noise: its reach, and carrying the book out
     DWELL = 0.6
     DESCEND_SPEED = 0.08
 
