@@ -350,3 +350,29 @@ def test_the_floor_trial_keys_and_trains_with_its_own_normalisation_floor(tmp_pa
             "yam": str(tmp_path / "run")
         }
     assert seen == {chorus["min_spread"]: s.budget.look_weight, FLOOR_TRIAL: s.budget.look_weight}
+
+
+def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp_path: Path, monkeypatch) -> None:
+    from chorus.errors import ChorusError
+    from chorus.eval import harness
+
+    plain = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    noisy = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, reach_noise=0.015)
+    a, b = (harness.models_key(s, "handover", "chorus", 0) for s in (plain, noisy))
+    assert "reach_noise" not in a  # every model cached before the setting existed keeps its key
+    assert b.pop("reach_noise") == 0.015 and a == b  # otherwise the same model
+    calls = []
+
+    def fake_collect(task, episodes, root, **kw):
+        calls.append((Path(root).name, kw["reach_noise"]))
+        Path(root).mkdir(parents=True)
+        (Path(root) / "norm_stats.json").write_text("{}")
+
+    monkeypatch.setattr("chorus.sim.collect.collect_with_stats", fake_collect)
+    roots = [harness.ensure_data(s, "handover") for s in (plain, noisy, noisy)]
+    assert roots[0] != roots[1] == roots[2] and roots[1].name.endswith("-noise0.015")
+    assert calls == [(roots[0].name, 0.0), (roots[1].name, 0.015)]  # the second noisy call reuses the data
+    with pytest.raises(ChorusError, match="reach noise"):
+        harness.fill_cells(
+            get_experiment("q2"), HarnessSettings(tmp_path / "r", tmp_path / "w", reach_noise=-1), EvalSettings()
+        )

@@ -54,6 +54,9 @@ class HarnessSettings:
     ablations: bool = True  # also evaluate each question's ablations (same models and scenes)
     tasks: tuple[str, ...] = ()  # fill only these tasks' cells (default: all of the experiment's)
     methods: tuple[str, ...] = ()  # fill only these methods' cells (default: all)
+    #: m: collect the demonstrations with DART-style reach noise (``chorus sim collect --reach-noise``);
+    #: 0, the protocol's, keeps every cached model's key. Its data, models and cells key apart.
+    reach_noise: float = 0.0
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -64,7 +67,13 @@ def demos_of(s: HarnessSettings, task: str) -> int:
 def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     m = get_method(method)
     return model_key(
-        task, method, seed, demos=demos_of(s, task), method_settings=m.settings(s.budget), min_spread=m.min_spread
+        task,
+        method,
+        seed,
+        demos=demos_of(s, task),
+        method_settings=m.settings(s.budget),
+        min_spread=m.min_spread,
+        reach_noise=s.reach_noise,
     )
 
 
@@ -131,12 +140,21 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
     from chorus.sim.collect import collect_with_stats
     from chorus.sim.tasks import get_task
 
-    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}"
+    noise = f"-noise{s.reach_noise:g}" if s.reach_noise > 0 else ""
+    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{noise}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again
         shutil.rmtree(root)
-    collect_with_stats(task, demos_of(s, task), root, workers=s.workers, seed=0, short_streams=SHORT_STREAMS.get(task))
+    collect_with_stats(
+        task,
+        demos_of(s, task),
+        root,
+        workers=s.workers,
+        seed=0,
+        short_streams=SHORT_STREAMS.get(task),
+        reach_noise=s.reach_noise,
+    )
     return root
 
 
@@ -214,6 +232,9 @@ def fill_cells(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> int:
         bad = sorted(set(chosen) - set(have))
         if bad:
             raise ChorusError(f"{exp.name} has no {kind} {bad} (its {kind}s: {', '.join(have)})")
+    from chorus.sim.team import check_reach_noise
+
+    check_reach_noise(s.reach_noise)
     t0, filled = time.perf_counter(), 0
     for cell in experiment_cells(exp, s):
         if read_cell(s, base, cell) is not None:

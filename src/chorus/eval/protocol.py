@@ -492,14 +492,16 @@ def model_key(
     demos: int,
     method_settings: dict[str, Any],
     min_spread: float | None = None,
+    reach_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Everything that determines a trained model (``min_spread``: the method's normalisation floor where
-    it is not the task preset's)."""
+    it is not the task preset's; ``reach_noise``: the demonstrations' DART-style noise, m, keyed only where
+    it is used so that every model cached without it keeps its key)."""
     from chorus.sim.tasks import get_task
     from chorus.training.presets import get_preset
 
     preset = get_preset(task).data
-    return {
+    key = {
         "task": task,
         "revision": get_task(task).revision,
         "demos": demos,
@@ -510,6 +512,9 @@ def model_key(
         "seed": seed,
         "train_version": TRAIN_VERSION,
     }
+    if reach_noise > 0:
+        key["reach_noise"] = reach_noise
+    return key
 
 
 def cell_key(model: dict[str, Any], settings: EvalSettings) -> dict[str, Any]:
