@@ -1,5 +1,5 @@
-"""`chorus eval grasps | probe | gripper`: what a trained policy does with its hands, what its plans depend
-on, and what decides its gripper."""
+"""`chorus eval grasps | probe | gripper | teacher`: what a trained policy does with its hands, what its
+plans depend on, what decides its gripper, and whether it plans where its demonstrations went."""
 
 from __future__ import annotations
 
@@ -104,16 +104,56 @@ class EvalGripper:
             write_json(report, self.out)
 
 
+@dataclass(frozen=True)
+class EvalTeacher:
+    """Teacher-forced: on each demonstration's own observations a few ticks before its gripper closes,
+    where does the policy plan its hand at that close, against where the demonstration went — across
+    episodes, per axis (gain, correlation, error), with the cameras and with every camera blanked
+    (chorus.eval.teacher). Tells an underfit from a closed-loop failure."""
+
+    checkpoint: tyro.conf.Positional[str]  # a checkpoint/run directory, or a harness models.json
+    data: tyro.conf.Positional[Path]  # a team dataset with the robot's demonstrations (e.g. the training data)
+    robot: tyro.conf.Positional[str]  # one of the dataset's robots, served by the policy
+    before: tuple[int, ...] = (6, 18, 30, 45)  # ticks of the robot ahead of the demonstrated close
+    closed_above: float = 0.5  # a demonstrated gripper command at or above this is a close
+    device: str = "cpu"
+    out: Path | None = None  # also write the fits as JSON
+
+    def run(self) -> None:
+        from chorus.console import progress
+        from chorus.eval.probes import checkpoints_of
+        from chorus.eval.teacher import teacher_probe, write_json
+        from chorus.policy import Policy
+
+        ckpts = checkpoints_of(self.checkpoint, [self.robot])
+        path = ckpts.get(self.robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
+        policy = Policy.load(path, device=self.device)
+        with progress() as bar:
+            job = bar.add_task(f"{self.robot}: demonstrations", total=None)
+
+            def tell(done: int, total: int) -> None:
+                bar.update(job, completed=done, total=total)
+
+            report = teacher_probe(
+                policy, self.data, self.robot, before=self.before, closed_above=self.closed_above, progress=tell
+            )
+        for line in report.lines():
+            console.print(line, markup=False, highlight=False)
+        if self.out is not None:
+            write_json(report, self.out)
+
+
 EvalCommand = (
     Annotated[EvalGrasps, tyro.conf.subcommand("grasps")]
     | Annotated[EvalProbe, tyro.conf.subcommand("probe")]
     | Annotated[EvalGripper, tyro.conf.subcommand("gripper")]
+    | Annotated[EvalTeacher, tyro.conf.subcommand("teacher")]
 )
 
 
 @dataclass(frozen=True)
 class Eval:
-    """Probes of trained policies: grasps, probe, gripper."""
+    """Probes of trained policies: grasps, probe, gripper, teacher."""
 
     cmd: EvalCommand
 

@@ -201,6 +201,13 @@ class TeamTupleDataset(torch.utils.data.Dataset):
         r = names.index(robot)
         return np.flatnonzero((self._index[:, 0] == r) & (self._index[:, 2] == frame))
 
+    def tuple_index(self, robot: str, episode: int, frame: int) -> int:
+        """The index of ``robot``'s tuple that starts at ``frame`` of ``episode``."""
+        hits = [int(i) for i in self.at_frame(robot, frame) if self._index[i, 1] == episode]
+        if not hits:
+            raise ChorusError(f"robot '{robot}' has no tuple at frame {frame} of episode {episode} in this dataset")
+        return hits[0]
+
     def locate(self, i: int) -> tuple[TeamRobot, Episode, int]:
         r, e, k = (int(v) for v in self._index[i])
         robot = self.team.robots[r]
