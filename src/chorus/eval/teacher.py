@@ -122,7 +122,10 @@ def teacher_probe(
     from chorus.data.tuples import TeamTupleDataset, TupleConfig
 
     if robot not in policy.robots:
-        raise ChorusError(f"this policy serves {sorted(policy.robots)}, not '{robot}'")
+        raise ChorusError(
+            f"this policy serves {sorted(policy.robots)}, not '{robot}': name one of those, or give the checkpoint "
+            f"that serves '{robot}'"
+        )
     if not 0.0 < closed_above <= 1.0:
         raise ChorusError(f"--closed-above is a gripper command in (0, 1], got {closed_above}")
     horizon = policy.horizon
@@ -149,6 +152,7 @@ def teacher_probe(
     )  # the tuples as the policy's training cut them
     tuples = TeamTupleDataset(team, policy.stats, config)
     source = team.robot(robot)
+    pipe = policy.pipelines[robot]
     episodes = team.episodes_of(robot)
     planned: dict[int, dict[str, list[np.ndarray]]] = {b: {"sees": [], "blind": [], "shown": []} for b in before}
     plan_close: dict[int, list[int | None]] = {b: [] for b in before}
@@ -156,29 +160,25 @@ def teacher_probe(
     for n, e in enumerate(episodes):
         ep = source.dataset.episode(e)
         close = first_close(ep.action[:, grip[0]], closed_above)
-        if close is None:
-            without += 1
-        else:
-            offsets = [b for b in before if close - b >= 0]
-            items, states = [], []
-            for b in offsets:
-                it = tuples[tuples.tuple_index(robot, e, close - b)]
-                item = {k: it[k] for k in ITEM_KEYS}
-                dark = {**item, "images": {s: torch.zeros_like(v) for s, v in item["images"].items()}}
-                items += [item, dark]
-                states += [ep.state[close - b]] * 2
-            if items:
-                torch.manual_seed(0)
-                chunks = policy.sample(items)
-                pipe = policy.pipelines[robot]
-                for j, b in enumerate(offsets):
-                    state = np.asarray(states[2 * j], np.float64)
-                    sees, blind = (pipe.outputs(chunks[2 * j + v], state) for v in (0, 1))  # (H, action_dim) each
-                    planned[b]["sees"].append(sees[b, hand])
-                    planned[b]["blind"].append(blind[b, hand])
-                    planned[b]["shown"].append(ep.action[close, hand])
-                    shut = np.flatnonzero(sees[:, grip[0]] >= closed_above)
-                    plan_close[b].append(int(shut[0]) if len(shut) else None)
+        offsets = [] if close is None else [b for b in before if close - b >= 0]
+        without += close is None
+        items = []
+        for b in offsets:
+            it = tuples[tuples.tuple_index(robot, e, close - b)]
+            item = {k: it[k] for k in ITEM_KEYS}
+            dark = {**item, "images": {s: torch.zeros_like(v) for s, v in item["images"].items()}}
+            items += [item, dark]
+        if items:
+            torch.manual_seed(0)
+            chunks = policy.sample(items)  # (2 * len(offsets), H, 32): each offset as seen, then blanked
+            for j, b in enumerate(offsets):
+                state = ep.state[close - b].astype(np.float64)
+                sees, blind = (pipe.outputs(chunks[2 * j + v], state) for v in (0, 1))  # (H, action_dim) each
+                planned[b]["sees"].append(sees[b, hand])
+                planned[b]["blind"].append(blind[b, hand])
+                planned[b]["shown"].append(ep.action[close, hand])
+                shut = np.flatnonzero(sees[:, grip[0]] >= closed_above)
+                plan_close[b].append(int(shut[0]) if len(shut) else None)
         if progress is not None:
             progress(n + 1, len(episodes))
     rows = []
