@@ -178,7 +178,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
     from chorus.eval.methods import METHODS
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, budget=Budget(look_weight=0.3))
-    monkeypatch.setattr(harness, "ensure_data", lambda s, task: tmp_path / "data")
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None: tmp_path / "data")
     seen = {}
     for name in ("chorus", "no_images", "centralized_down", "diffusion"):
 
@@ -197,8 +197,8 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 6  # 3 methods x 2 sides x 1 seed
-    for method in ("chorus", "wo_ws", "chorus_floor"):
+    assert fill_cells(exp, s, TINY) == 10  # 5 methods x 2 sides x 1 seed
+    for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
             assert cell is not None and len(cell["scores"]) == 1
@@ -213,12 +213,20 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     per_robot, shared = models("wo_ws"), models("chorus")
     assert per_robot["yam"] != per_robot["kinova"]  # one policy per robot without weight sharing
     assert shared["yam"] == shared["kinova"]
+    # The reach-noise trial trains the same recipes on its own, noisy demonstrations.
+    trial = ensure_models(s, "handover", "chorus_rn", 0)
+    assert Path(trial["data"]).name.endswith("-noise0.015")
+    assert "-noise" not in ensure_models(s, "handover", "chorus", 0)["data"]
+    assert trial["robots"]["yam"] == trial["robots"]["kinova"] != shared["yam"]
+    assert models("wo_ws_rn")["yam"] != models("wo_ws_rn")["kinova"]
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
     head = next(line for line in text.splitlines() if line.startswith("| | CHORUS"))
     assert head.count("paper:") == 2 and "CHORUS (floor 0.01)" in head  # the paper has no floor trial
+    assert "| handover | CHORUS (reach noise) | CHORUS (w/o WS, reach noise) | " in text  # the trial's own pair
+    assert "| handover | CHORUS | CHORUS (reach noise) | " in text
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     summary = json.loads((report.parent / "summary.json").read_text())
     assert [set(g) for g in summary] == [{"goal", "measured", "low", "high", "met"}] * 2
@@ -372,6 +380,12 @@ def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp
     roots = [harness.ensure_data(s, "handover") for s in (plain, noisy, noisy)]
     assert roots[0] != roots[1] == roots[2] and roots[1].name.endswith("-noise0.015")
     assert calls == [(roots[0].name, 0.0), (roots[1].name, 0.015)]  # the second noisy call reuses the data
+    # The reach-noise methods are CHORUS and w/o WS on the noisy data: the same models as the harness's
+    # --reach-noise at their value, each keyed by the recipe it trains as.
+    for trial, recipe in (("chorus_rn", "chorus"), ("wo_ws_rn", "wo_ws")):
+        assert harness.models_key(plain, "handover", trial, 0) == harness.models_key(noisy, "handover", recipe, 0)
+        assert harness.models_key(noisy, "handover", trial, 0) == harness.models_key(noisy, "handover", recipe, 0)
+    assert harness.models_key(plain, "handover", "wo_ws", 0) != harness.models_key(plain, "handover", "chorus", 0)
     with pytest.raises(ChorusError, match="reach noise"):
         harness.fill_cells(
             get_experiment("q2"), HarnessSettings(tmp_path / "r", tmp_path / "w", reach_noise=-1), EvalSettings()

@@ -64,16 +64,21 @@ def demos_of(s: HarnessSettings, task: str) -> int:
     return s.demos or DEMOS[task]
 
 
+def reach_noise_of(s: HarnessSettings, method: str) -> float:
+    """The reach noise a method's demonstrations are collected with: its own, else the harness's."""
+    return get_method(method).reach_noise or s.reach_noise
+
+
 def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     m = get_method(method)
     return model_key(
         task,
-        method,
+        m.recipe,  # a method that trains as another on other data shares its models where the data agree
         seed,
         demos=demos_of(s, task),
         method_settings=m.settings(s.budget),
         min_spread=m.min_spread,
-        reach_noise=s.reach_noise,
+        reach_noise=reach_noise_of(s, method),
     )
 
 
@@ -135,12 +140,14 @@ def experiment_cells(exp: Experiment, s: HarnessSettings, *, selected: bool = Tr
 
 
 # -------------------------------------------------------------------------------------------- stages
-def ensure_data(s: HarnessSettings, task: str) -> Path:
+def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None) -> Path:
+    """A task's demonstrations (``reach_noise``: m, default the harness's), collected once."""
     from chorus.data.stats import NORM_STATS_NAME
     from chorus.sim.collect import collect_with_stats
     from chorus.sim.tasks import get_task
 
-    noise = f"-noise{s.reach_noise:g}" if s.reach_noise > 0 else ""
+    reach_noise = s.reach_noise if reach_noise is None else reach_noise
+    noise = f"-noise{reach_noise:g}" if reach_noise > 0 else ""
     root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{noise}"
     if (root / NORM_STATS_NAME).is_file():
         return root
@@ -153,7 +160,7 @@ def ensure_data(s: HarnessSettings, task: str) -> Path:
         workers=s.workers,
         seed=0,
         short_streams=SHORT_STREAMS.get(task),
-        reach_noise=s.reach_noise,
+        reach_noise=reach_noise,
     )
     return root
 
@@ -165,7 +172,7 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())
-    data = ensure_data(s, task)
+    data = ensure_data(s, task, reach_noise_of(s, method))
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
     m = get_method(method)

@@ -16,6 +16,11 @@ served, and how the team is deployed against it.
   scaled to unit size (``DataConfig.min_spread``; the recipe's floor is 1e-4). A scripted operator commands
   one fixed wrist orientation, so the measured orientation and base odometry vary only by tracking jitter
   (a few mrad, under a mm), which the 1e-4 floor blows up to unit size and a policy can key on.
+- ``chorus_rn`` / ``wo_ws_rn`` (reach noise): CHORUS's and w/o WS's recipes on demonstrations collected
+  with DART-style reach noise (``chorus sim collect --reach-noise``, ``REACH_NOISE_TRIAL``): the operators'
+  hands are sent off their paths while they reach and the datasets record their own commands, so the
+  demonstrations show the way back from a reach error. They train exactly as the method they are named
+  after (``trains_as``): with the harness's ``--reach-noise`` at the same value they share its models.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -56,6 +61,9 @@ class Budget:
 #: the normalisation floor ``chorus_floor`` trains with (data units), chosen on handover's tuning scenes
 #: (docs/experiments.md): above the jitter of a commanded-constant dim, below any motion a task makes
 FLOOR_TRIAL = 0.01
+#: the reach noise (m, std per axis) ``chorus_rn`` and ``wo_ws_rn`` collect their demonstrations with,
+#: chosen on handover's tuning scenes (docs/experiments.md): a third of the Kinova's first-close error there
+REACH_NOISE_TRIAL = 0.015
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
@@ -89,6 +97,15 @@ class Method:
     #: the normalisation floor this method trains with, where it is not the task preset's
     #: (``DataConfig.min_spread``; part of its models' key through ``chorus.eval.protocol.model_key``)
     min_spread: float | None = None
+    #: m: this method's demonstrations are collected with DART-style reach noise (0: the harness's setting)
+    reach_noise: float = 0.0
+    #: the method whose recipe it trains with, where it is another's on other data (its models' key names it)
+    trains_as: str | None = None
+
+    @property
+    def recipe(self) -> str:
+        """The name its models are keyed by: its own, or the method it trains as."""
+        return self.trains_as or self.name
 
     def look_weight(self, budget: Budget) -> float:
         return budget.look_weight if self.looks else 0.0
@@ -98,7 +115,7 @@ class Method:
         weight only where it is used, so models trained before it existed keep their keys). The base is
         keyed by its path, and by its weights where they are not the committed base's: a base pretrained
         again in place never reuses the models of the old one."""
-        base = budget.base if self.name != "diffusion" else None
+        base = budget.base if self.recipe != "diffusion" else None
         out: dict = {"steps": self.steps(budget), "base": base}
         if self.steps_per != "policy":
             out["steps_per"] = self.steps_per
@@ -219,6 +236,23 @@ METHODS: dict[str, Method] = {
             _train_shared(blind=False, min_spread=FLOOR_TRIAL),
             looks=True,
             min_spread=FLOOR_TRIAL,
+        ),
+        # the same recipes on demonstrations with reach noise: do they show the way back from a reach error?
+        Method(
+            "chorus_rn",
+            "CHORUS (reach noise)",
+            train_chorus,
+            looks=True,
+            reach_noise=REACH_NOISE_TRIAL,
+            trains_as="chorus",
+        ),
+        Method(
+            "wo_ws_rn",
+            "CHORUS (w/o WS, reach noise)",
+            train_wo_ws,
+            looks=True,
+            reach_noise=REACH_NOISE_TRIAL,
+            trains_as="wo_ws",
         ),
         Method(
             "centralized_down",

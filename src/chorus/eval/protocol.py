@@ -329,6 +329,9 @@ class Experiment:
     only: dict[str, tuple[str, ...]] = field(default_factory=dict)  # method -> the tasks it runs on (default all)
     goals: tuple[Goal, ...] = ()
     ablations: tuple[Ablation, ...] = ()
+    #: paired comparisons (a, b) reported as a minus b beside CHORUS minus every method: a question's
+    #: claim read again between two of its trial methods (never a goal)
+    pairs: tuple[tuple[str, str], ...] = ()
 
     def runs(self, task: str, method: str) -> bool:
         return task in self.only.get(method, self.tasks)
@@ -397,7 +400,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws", "chorus_floor"),
+            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn"),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -416,6 +419,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "CHORUS recovers more often than CHORUS (w/o WS)",
                 ),
             ),
+            pairs=(("chorus_rn", "wo_ws_rn"),),  # the weight-sharing claim on reach-noise demonstrations
         ),
         Experiment(
             "q3",

@@ -286,20 +286,22 @@ def _perturbation_table(exp: Experiment, res: Results) -> list[str]:
 
 
 def _differences(exp: Experiment, res: Results) -> list[str]:
-    """Every method against CHORUS on each task: paired over (variant, seed, scene)."""
+    """Every method against CHORUS on each task, then the experiment's own pairs: paired over (variant,
+    seed, scene)."""
     lines = [
-        "Paired differences in success (CHORUS minus the method, same seeds and scenes):",
+        "Paired differences in success (the first method minus the second, same seeds and scenes):",
         "",
-        "| task | against | difference [95 %] | only CHORUS / only it | McNemar p |",
-        "|---|---|---|---|---|",
+        "| task | method | against | difference [95 %] | only the first / only the second | McNemar p |",
+        "|---|---|---|---|---|---|",
     ]
+    pairs = [("chorus", m) for m in exp.methods if m != "chorus"] + list(exp.pairs)
     any_row = False
     for task in exp.tasks:
-        for m in exp.methods:
-            if m == "chorus" or not exp.runs(task, m):
+        for first, second in pairs:
+            if not (exp.runs(task, first) and exp.runs(task, second)):
                 continue
-            pa = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, "chorus", v.name)}
-            pb = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, m, v.name)}
+            pa = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, first, v.name)}
+            pb = {(v.name, o.seed, o.scene): o for v in exp.variants for o in res.outcomes(task, second, v.name)}
             common = sorted(set(pa) & set(pb))
             if not common:
                 continue
@@ -309,7 +311,8 @@ def _differences(exp: Experiment, res: Results) -> list[str]:
             b = sum(1 for x, y in zip(sa, sb, strict=True) if x and not y)
             c = sum(1 for x, y in zip(sa, sb, strict=True) if y and not x)
             lines.append(
-                f"| {task} | {_label(m)} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {b} / {c} | {mcnemar_p(b, c):.3g} |"
+                f"| {task} | {_label(first)} | {_label(second)} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {b} / {c} | "
+                f"{mcnemar_p(b, c):.3g} |"
             )
             any_row = True
     return lines if any_row else []
