@@ -363,6 +363,7 @@ def test_the_floor_trial_keys_and_trains_with_its_own_normalisation_floor(tmp_pa
 def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp_path: Path, monkeypatch) -> None:
     from chorus.errors import ChorusError
     from chorus.eval import harness
+    from chorus.eval.methods import METHODS
 
     plain = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
     noisy = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, reach_noise=0.015)
@@ -386,6 +387,17 @@ def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp
         assert harness.models_key(plain, "handover", trial, 0) == harness.models_key(noisy, "handover", recipe, 0)
         assert harness.models_key(noisy, "handover", trial, 0) == harness.models_key(noisy, "handover", recipe, 0)
     assert harness.models_key(plain, "handover", "wo_ws", 0) != harness.models_key(plain, "handover", "chorus", 0)
+    trained = []
+
+    def fake_train(task, data, out, seed, budget):
+        trained.append((Path(data).name, Path(out)))
+        return {"yam": str(out)}
+
+    for name in ("chorus", "chorus_rn"):
+        monkeypatch.setitem(METHODS, name, dataclasses.replace(METHODS[name], train=fake_train))
+    first = harness.ensure_models(noisy, "handover", "chorus", 0)
+    assert harness.ensure_models(plain, "handover", "chorus_rn", 0) == first  # read back, not trained again
+    assert len(trained) == 1 and trained[0][0].endswith("-noise0.015") and "chorus" in trained[0][1].parts
     with pytest.raises(ChorusError, match="reach noise"):
         harness.fill_cells(
             get_experiment("q2"), HarnessSettings(tmp_path / "r", tmp_path / "w", reach_noise=-1), EvalSettings()

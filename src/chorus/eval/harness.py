@@ -3,7 +3,7 @@
 For each experiment: collect (or reuse) each task's scripted demonstrations, train (or reuse) every
 (task, method, seed) model, evaluate every cell (a model under one setting of the evaluation), and cache
 each cell as JSON the moment it exists. An interrupted run, rerun with the same command, skips what is
-cached; later sessions continue it. Models live under ``<work>/models/<task>/<method>/<model hash>/``
+cached; later sessions continue it. Models live under ``<work>/models/<task>/<the method's recipe>/<model hash>/``
 (large, not committed); cells under ``<reports>/cache/<task>/<method>/<cell hash>.json`` (small,
 committed with the reports), each holding the key it was hashed from (``chorus.eval.protocol``).
 """
@@ -168,14 +168,14 @@ def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None)
 def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
     """{robots: {robot: checkpoint}, train_s, key}: trained once, then read from ``models.json``."""
     key = models_key(s, task, method, seed)
-    out = s.work / "models" / task / method / digest(key)
+    m = get_method(method)
+    out = s.work / "models" / task / m.recipe / digest(key)  # where the method it trains as keeps them
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())
     data = ensure_data(s, task, reach_noise_of(s, method))
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
-    m = get_method(method)
     budget = dataclasses.replace(s.budget, look_weight=m.look_weight(s.budget))  # what the key says it trains with
     robots = compute.run(m.train, task, data, out, seed, budget)
     info = {"robots": robots, "train_s": time.perf_counter() - t0, "key": key, "data": str(data)}
