@@ -197,7 +197,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 10  # 5 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 12  # 6 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -219,13 +219,16 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert "-noise" not in ensure_models(s, "handover", "chorus", 0)["data"]
     assert trial["robots"]["yam"] == trial["robots"]["kinova"] != shared["yam"]
     assert models("wo_ws_rn")["yam"] != models("wo_ws_rn")["kinova"]
+    eq = ensure_models(s, "handover", "chorus_rn_eq", 0)
+    assert eq["data"] == trial["data"] and eq["robots"]["yam"] == eq["robots"]["kinova"] != trial["robots"]["yam"]
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
     assert "| Left perturb |" in text and "8/10" in text and "3/10" in text  # ours beside the paper's
     head = next(line for line in text.splitlines() if line.startswith("| | CHORUS"))
     assert head.count("paper:") == 2 and "CHORUS (floor 0.01)" in head  # the paper has no floor trial
-    assert "| handover | CHORUS (reach noise) | CHORUS (w/o WS, reach noise) | " in text  # the trial's own pair
+    assert "| handover | CHORUS (reach noise) | CHORUS (w/o WS, reach noise) | " in text  # the trial's own pairs
+    assert "| handover | CHORUS (reach noise, w/o WS's exposure) | CHORUS (reach noise) | " in text
     assert "| handover | CHORUS | CHORUS (reach noise) | " in text
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     summary = json.loads((report.parent / "summary.json").read_text())
@@ -314,6 +317,42 @@ def test_cli_refuses_unknown_experiments_and_bad_filters(capsys, tmp_path: Path)
     assert "--episodes must be at least 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["experiment"])
+
+
+def test_the_exposure_trial_gives_each_robot_of_one_shared_policy_what_wo_ws_gives_its_own(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.synthetic import write_synthetic_team
+    from chorus.data.team import TeamDataset
+    from chorus.training.data import build_data
+
+    root = write_synthetic_team(tmp_path / "team", episodes=4, seconds=1.0)  # kinova at half the yam's rate
+    save_stats(root / NORM_STATS_NAME, compute_team_stats(TeamDataset(root)))
+    seen = []
+
+    def fake_run(cfg):
+        seen.append(cfg)
+        return tmp_path / "run"
+
+    monkeypatch.setattr("chorus.training.trainer.train_to_completion", fake_run)
+    budget = Budget(steps=10)
+    shares = {}
+    for name in ("chorus_rn", "chorus_rn_eq"):
+        robots = get_method(name).train("handover", root, tmp_path / name, 0, budget)
+        assert robots == {"kinova": str(tmp_path / "run"), "yam": str(tmp_path / "run")}  # one shared policy
+        cfg = dataclasses.replace(seen[-1], look_weight=0.0)  # the synthetic team records no look target
+        shares[name] = build_data(cfg, root, horizon=4).sampler.shares()
+    canonical, eq = seen
+    assert canonical.num_steps == 10 and eq.num_steps == 20  # the budget's steps for each of the two robots
+    assert eq.optim.decay_steps == 20 and eq.save_every == 5  # the schedule follows the steps
+    assert shares["chorus_rn"]["kinova"] == pytest.approx(1 / 3, abs=0.05)  # per tuple: the YAM has twice
+    assert shares["chorus_rn_eq"] == {"kinova": 0.5, "yam": 0.5}
+    # so the shared Kinova gets 20 x 0.5 = 10 steps' batches, as w/o WS's Kinova policy does
+    settings = get_method("chorus_rn_eq").settings(budget)
+    assert settings["steps"] == 10 and settings["steps_per"] == "robot" and settings["weighting"] == "balanced"
+    assert "weighting" not in get_method("chorus_rn").settings(budget)  # the other keys are unchanged
+    assert get_method("chorus_rn_eq").recipe == "chorus_rn_eq"  # its own models, on the reach-noise data
 
 
 @pytest.mark.timeout(1200)

@@ -21,6 +21,11 @@ served, and how the team is deployed against it.
   hands are sent off their paths while they reach and the datasets record their own commands, so the
   demonstrations show the way back from a reach error. They train exactly as the method they are named
   after (``trains_as``): with the harness's ``--reach-noise`` at the same value they share its models.
+- ``chorus_rn_eq`` (reach noise, w/o WS's exposure): CHORUS's recipe on the same reach-noise demonstrations,
+  given per robot what w/o WS gives each of its policies: every robot equally likely in a batch
+  (``weighting="balanced"``) and the steps multiplied by the team's size (``steps_per="robot"``). Handover
+  samples per tuple and the YAM records at twice the Kinova's rate, so CHORUS's 1200 steps give the Kinova
+  a third of their batches; w/o WS's Kinova gets 1200 batches of its own. This trial tells the two apart.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -92,7 +97,9 @@ class Method:
     load: Loader = load_policy
     deployment: Deployment = DECENTRALIZED
     steps: Callable[[Budget], int] = lambda b: b.steps  # training steps of this method's budget
-    steps_per: Literal["policy", "team"] = "policy"  # what the steps count: each policy's, or a team's
+    #: what the steps count: each policy's, a team's (split over its robots), or each robot's share of one
+    #: shared policy's (which then trains the steps times the team's size, every robot equally likely)
+    steps_per: Literal["policy", "team", "robot"] = "policy"
     looks: bool = False  # trains with the image read-out (Budget.look_weight)
     #: the normalisation floor this method trains with, where it is not the task preset's
     #: (``DataConfig.min_spread``; part of its models' key through ``chorus.eval.protocol.model_key``)
@@ -101,6 +108,8 @@ class Method:
     reach_noise: float = 0.0
     #: the method whose recipe it trains with, where it is another's on other data (its models' key names it)
     trains_as: str | None = None
+    #: the robot sampler's weighting, where it is not the task preset's (``DataConfig.weighting``)
+    weighting: str | None = None
 
     @property
     def recipe(self) -> str:
@@ -124,6 +133,8 @@ class Method:
             out["base_weights"] = weights
         if self.look_weight(budget) > 0:
             out["look_weight"] = self.look_weight(budget)
+        if self.weighting is not None:
+            out["weighting"] = self.weighting
         return out
 
 
@@ -150,7 +161,13 @@ def weights_digest(base: str | Path) -> str | None:
     return _file_digest(str(f.resolve()), st.st_size, st.st_mtime_ns)
 
 
-def _train_shared(*, blind: bool, min_spread: float | None = None) -> Trainer:
+def _train_shared(
+    *, blind: bool, min_spread: float | None = None, weighting: str | None = None, steps_per_robot: bool = False
+) -> Trainer:
+    """One policy on every robot's tuples (``weighting``: the sampler's, instead of the preset's;
+    ``steps_per_robot``: the budget's steps count each robot's share, so the policy trains them times the
+    team's size)."""
+
     def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
         import dataclasses
 
@@ -158,8 +175,12 @@ def _train_shared(*, blind: bool, min_spread: float | None = None) -> Trainer:
         from chorus.training.presets import shortened_finetune
         from chorus.training.trainer import train_to_completion
 
-        cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=budget.steps,
+        robots = TeamDataset(data, check_videos=False).robot_names
+        steps = budget.steps * len(robots) if steps_per_robot else budget.steps
+        cfg = shortened_finetune(task, data=data, runs_dir=out, exp_name="team", steps=steps,
                                  init=budget.base, seed=seed)  # fmt: skip
+        if weighting is not None:  # instead of the preset's per-robot weights, not on top of them
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, weighting=weighting, robot_weights={}))
         if blind:  # no cameras, so nothing to read out
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, blind=True, augment_shift=0))
         else:
@@ -167,7 +188,7 @@ def _train_shared(*, blind: bool, min_spread: float | None = None) -> Trainer:
         if min_spread is not None:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=min_spread))
         run = train_to_completion(cfg)
-        return dict.fromkeys(TeamDataset(data, check_videos=False).robot_names, str(run))
+        return dict.fromkeys(robots, str(run))
 
     return trainer
 
@@ -253,6 +274,16 @@ METHODS: dict[str, Method] = {
             looks=True,
             reach_noise=REACH_NOISE_TRIAL,
             trains_as="wo_ws",
+        ),
+        # CHORUS on them with the exposure per robot that w/o WS gives: is the gap weight sharing or batches?
+        Method(
+            "chorus_rn_eq",
+            "CHORUS (reach noise, w/o WS's exposure)",
+            _train_shared(blind=False, weighting="balanced", steps_per_robot=True),
+            looks=True,
+            reach_noise=REACH_NOISE_TRIAL,
+            steps_per="robot",
+            weighting="balanced",
         ),
         Method(
             "centralized_down",

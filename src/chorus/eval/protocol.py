@@ -400,7 +400,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn"),
+            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq"),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -419,7 +419,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "CHORUS recovers more often than CHORUS (w/o WS)",
                 ),
             ),
-            pairs=(("chorus_rn", "wo_ws_rn"),),  # the weight-sharing claim on reach-noise demonstrations
+            # the weight-sharing claim on reach-noise demonstrations, then with the Kinova's exposure matched
+            pairs=(("chorus_rn", "wo_ws_rn"), ("chorus_rn_eq", "wo_ws_rn"), ("chorus_rn_eq", "chorus_rn")),
         ),
         Experiment(
             "q3",
