@@ -237,6 +237,22 @@ def train_diffusion_baseline(task: str, data: Path, out: Path, seed: int, budget
     return out_ckpts
 
 
+def _shared_trial(
+    name: str,
+    label: str,
+    *,
+    min_spread: float | None = None,
+    weighting: str | None = None,
+    steps_per: Literal["policy", "robot"] = "policy",
+    reach_noise: float = 0.0,
+) -> Method:
+    """CHORUS's recipe (read-out included) with one change, stated once: the same values make its models'
+    key (``Method.settings``) and the training it runs, so the two cannot drift apart."""
+    train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting, steps_per_robot=steps_per == "robot")
+    return Method(name, label, train, looks=True, min_spread=min_spread, reach_noise=reach_noise,
+                  steps_per=steps_per, weighting=weighting)  # fmt: skip
+
+
 def _centralized_deployment() -> Deployment:
     from chorus.baselines.centralized.deploy import CENTRALIZED
 
@@ -251,13 +267,7 @@ METHODS: dict[str, Method] = {
         # the same recipe with every camera absent in training and serving: what the state and prompt alone give
         Method("no_images", "CHORUS (w/o images)", _train_shared(blind=True)),
         # the same recipe with the state's tracking jitter held constant instead of scaled to unit size
-        Method(
-            "chorus_floor",
-            "CHORUS (floor 0.01)",
-            _train_shared(blind=False, min_spread=FLOOR_TRIAL),
-            looks=True,
-            min_spread=FLOOR_TRIAL,
-        ),
+        _shared_trial("chorus_floor", "CHORUS (floor 0.01)", min_spread=FLOOR_TRIAL),
         # the same recipes on demonstrations with reach noise: do they show the way back from a reach error?
         Method(
             "chorus_rn",
@@ -276,14 +286,12 @@ METHODS: dict[str, Method] = {
             trains_as="wo_ws",
         ),
         # CHORUS on them with the exposure per robot that w/o WS gives: is the gap weight sharing or batches?
-        Method(
+        _shared_trial(
             "chorus_rn_eq",
             "CHORUS (reach noise, w/o WS's exposure)",
-            _train_shared(blind=False, weighting="balanced", steps_per_robot=True),
-            looks=True,
             reach_noise=REACH_NOISE_TRIAL,
-            steps_per="robot",
             weighting="balanced",
+            steps_per="robot",
         ),
         Method(
             "centralized_down",
