@@ -54,3 +54,19 @@ def test_a_camera_reading_policy_moves_with_blank_cameras_and_the_scene() -> Non
 def test_probe_refuses_an_unknown_robot() -> None:
     with pytest.raises(ChorusError, match="knows no robot 'yam'"):
         probe(_Reads("state"), "basket_lift", "yam")
+
+
+def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
+    """A hand that closes 10 cm on the +x side of a target that moved away in -x reads as +100 mm (and
+    |x| 100), not only as a distance; a robot that never closed reads nan rather than a number."""
+    from chorus.eval.probes import GraspReport, RobotGrasps
+
+    offsets = ([0.10, -0.02, 0.001], [0.09, 0.03, 0.0], [0.11, -0.01, 0.0])  # m, hand - target
+    closes = [(t, np.array(o)) for t, o in zip((9.0, 9.5, 10.0), offsets, strict=True)]
+    robots = {"kinova": RobotGrasps("kinova_grasped", 1, closes), "yam": RobotGrasps("yam_held")}
+    report = GraspReport(3, robots, [0.5, 0, 0], [])
+    kinova, yam, success = report.lines()
+    assert "first close at 9.5 s" in kinova and "x +100 (|x| 100)" in kinova and "y -10 (|y| 20)" in kinova
+    assert "kinova_grasped 1/3" in kinova and "over 3 closes" in kinova
+    assert "x +nan" in yam and "over 0 closes" in yam
+    assert success == "success 0/3; mean half-credit score 0.17"

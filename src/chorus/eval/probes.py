@@ -64,8 +64,10 @@ class GraspReport:
             t = np.median([t for t, _ in r.closes]) if r.closes else float("nan")
             out.append(
                 f"{name}: {r.event} {r.grasped}/{self.episodes}; first close at {t:.1f} s (median), hand - target "
-                f"|x| {np.median(np.abs(offs[:, 0])):.0f}, |y| {np.median(np.abs(offs[:, 1])):.0f}, "
-                f"z {np.median(offs[:, 2]):+.0f} mm (median over {len(r.closes)} closes)"
+                f"x {np.median(offs[:, 0]):+.0f} (|x| {np.median(np.abs(offs[:, 0])):.0f}), "
+                f"y {np.median(offs[:, 1]):+.0f} (|y| {np.median(np.abs(offs[:, 1])):.0f}), "
+                f"z {np.median(offs[:, 2]):+.0f} mm (medians over {len(r.closes)} closes; the sign says which "
+                "side of the target the hand closed on, world axes)"
             )
         full = sum(1 for s in self.scores if s >= 1.0)
         out.append(f"success {full}/{self.episodes}; mean half-credit score {np.mean(self.scores):.2f}")
