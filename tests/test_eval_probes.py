@@ -70,3 +70,18 @@ def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
     assert "kinova_grasped 1/3" in kinova and "over 3 closes" in kinova
     assert "x +nan" in yam and "over 0 closes" in yam
     assert success == "success 0/3; mean half-credit score 0.17"
+
+
+def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
+    """A close 2 s before its cue, one 0.5 s after it and one in an episode whose cue never came: two of
+    the three came before the cue, and the median lead is taken over the two episodes that had both."""
+    from chorus.eval.probes import GraspReport, RobotGrasps
+
+    closes = [(t, np.zeros(3)) for t in (7.0, 12.0, 8.0)]
+    kinova = RobotGrasps("kinova_grasped", 1, closes, cue="book_presented", cue_leads=[-2.0, 0.5, None])
+    lines = GraspReport(3, {"kinova": kinova}, [0.0, 1.0, 0.0], []).lines()
+    assert lines[1] == (
+        "kinova: first close before its cue book_presented in 2 of 3 closes (1 where the cue never came); "
+        "close - cue -0.8 s (median over the 2 with both)"
+    )
+    assert RobotGrasps("kinova_grasped", 0, closes).cue_line("kinova") is None  # no cue asked for, no line

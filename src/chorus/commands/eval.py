@@ -23,14 +23,18 @@ class EvalGrasps:
     task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
     settings: Annotated[EvalSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=EvalSettings)
     trace: bool = False  # also print the first episode every 0.5 s
+    #: ROBOT EVENT: one of the task's cues (`chorus sim cues`); also count the robot's first closes that
+    #: came before that event (e.g. handover: kinova book_presented)
+    close_cue: tuple[str, str] | None = None
 
     def run(self) -> None:
         from chorus.eval.probes import grasps
         from chorus.sim.tasks import get_task
 
         get_task(self.task)  # a typo fails before anything loads
-        for line in grasps(self.checkpoint, self.task, self.settings, trace=self.trace).lines():
-            console.print(line, markup=False, highlight=False)
+        report = grasps(self.checkpoint, self.task, self.settings, trace=self.trace, close_cue=self.close_cue)
+        for line in report.lines():  # one line each, unwrapped: the counts are read and grepped by line
+            console.print(line, markup=False, highlight=False, soft_wrap=True)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from chorus.errors import ChorusError
+from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.settings import EvalSettings
 
 CLOSED = 0.75  # a gripper command above this (0 open .. 1 closed) counts as "closing"
@@ -48,6 +48,23 @@ class RobotGrasps:
     event: str
     grasped: int = 0
     closes: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, hand - target m) of first closes
+    #: the cue this robot's first close should wait for (``--close-cue``), and per first close the time
+    #: from the cue to the close (s; negative: it closed first; None: the cue never came in that episode)
+    cue: str | None = None
+    cue_leads: list[float | None] = field(default_factory=list)
+
+    def cue_line(self, name: str) -> str | None:
+        if self.cue is None:
+            return None
+        n = len(self.cue_leads)
+        never = sum(lead is None for lead in self.cue_leads)
+        early = [lead for lead in self.cue_leads if lead is not None and lead < 0]
+        timed = [lead for lead in self.cue_leads if lead is not None]
+        median = f"{np.median(timed):+.1f} s" if timed else "n/a"
+        return (
+            f"{name}: first close before its cue {self.cue} in {len(early) + never} of {n} closes "
+            f"({never} where the cue never came); close - cue {median} (median over the {len(timed)} with both)"
+        )
 
 
 @dataclass
@@ -62,20 +79,47 @@ class GraspReport:
         for name, r in self.robots.items():
             offs = np.array([o for _, o in r.closes]) * 1000 if r.closes else np.full((1, 3), np.nan)
             t = np.median([t for t, _ in r.closes]) if r.closes else float("nan")
+            cue = r.cue_line(name)
             out.append(
                 f"{name}: {r.event} {r.grasped}/{self.episodes}; first close at {t:.1f} s (median), hand - target "
                 f"x {np.median(offs[:, 0]):+.0f} (|x| {np.median(np.abs(offs[:, 0])):.0f}), "
                 f"y {np.median(offs[:, 1]):+.0f} (|y| {np.median(np.abs(offs[:, 1])):.0f}), "
-                f"z {np.median(offs[:, 2]):+.0f} mm (medians over {len(r.closes)} closes; the sign says which "
-                "side of the target the hand closed on, world axes)"
+                f"z {np.median(offs[:, 2]):+.0f} mm (medians over {len(r.closes)} closes; sign: the side of the "
+                "target, world axes)"
             )
+            if cue is not None:
+                out.append(cue)
         full = sum(1 for s in self.scores if s >= 1.0)
         out.append(f"success {full}/{self.episodes}; mean half-credit score {np.mean(self.scores):.2f}")
         return out + self.trace
 
 
-def grasps(checkpoint: str | Path, task_name: str, settings: EvalSettings, *, trace: bool = False) -> GraspReport:
-    """Roll ``checkpoint`` out on ``settings``' scenes and log every robot's hand against its grasp target."""
+def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> None:
+    """``(robot, event)`` must be one of the task's cues (``Task.cues``) for a robot the policy drives."""
+    from chorus.sim.tasks import get_task
+
+    robot, event = close_cue
+    if robot not in robots:
+        raise ChorusError(f"--close-cue: '{robot}' is not a robot the policy drives here ({', '.join(robots)})")
+    events = [c.event for c in get_task(task_name).cues if c.robot == robot]
+    if event not in events:
+        raise ChorusError(
+            f"--close-cue: task '{task_name}' declares no cue '{event}' for {robot}"
+            f"{did_you_mean(event, events)}; its cues for {robot}: {', '.join(events) or 'none'}"
+        )
+
+
+def grasps(
+    checkpoint: str | Path,
+    task_name: str,
+    settings: EvalSettings,
+    *,
+    trace: bool = False,
+    close_cue: tuple[str, str] | None = None,
+) -> GraspReport:
+    """Roll ``checkpoint`` out on ``settings``' scenes and log every robot's hand against its grasp target;
+    with ``close_cue`` (robot, event), also when that robot's first close came against its cue's event
+    (``Task.cue_event``, read from the world: did it wait for what it should wait for?)."""
     from chorus.eval.methods import method_of_checkpoint
     from chorus.runtime.evaluate import serve_checkpoints
     from chorus.runtime.rollout import run_rollout
@@ -85,9 +129,13 @@ def grasps(checkpoint: str | Path, task_name: str, settings: EvalSettings, *, tr
     if not task0.grasp_events:
         raise ChorusError(f"task '{task_name}' declares no grasp events")
     robots = [r for r in task0.grasp_events if r not in settings.scripted]
+    if close_cue is not None:
+        check_close_cue(task_name, robots, close_cue)
     ckpts = checkpoints_of(checkpoint, robots)
     method = method_of_checkpoint(next(iter(ckpts.values())) if isinstance(ckpts, dict) else ckpts)
     report = GraspReport(settings.episodes, {r: RobotGrasps(task0.grasp_events[r]) for r in robots}, [], [])
+    if close_cue is not None:
+        report.robots[close_cue[0]].cue = close_cue[1]
 
     def load(path: str):
         return method.load(path, noise_scale=settings.noise_scale)
@@ -95,9 +143,12 @@ def grasps(checkpoint: str | Path, task_name: str, settings: EvalSettings, *, tr
     with serve_checkpoints(ckpts, load) as connect:
         for i, (seed, distractors) in enumerate(settings.scenes()):
             log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray]]] = {r: [] for r in robots}
+            cue_at: list[float] = []  # when the close cue's event first held in this episode
 
-            def sink(team, _views, t, log=log) -> None:
+            def sink(team, _views, t, log=log, cue_at=cue_at) -> None:
                 w, task = team.world, team.task
+                if close_cue is not None and not cue_at and task.cue_event(w, close_cue[1]):
+                    cue_at.append(t)
                 for r in robots:
                     ee, _ = w.controllers[r].ee_world(w.data)
                     grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
@@ -116,6 +167,8 @@ def grasps(checkpoint: str | Path, task_name: str, settings: EvalSettings, *, tr
                 close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
                 if close is not None:
                     g.closes.append(close)
+                    if g.cue is not None:
+                        g.cue_leads.append(close[0] - cue_at[0] if cue_at else None)
     return report
 
 
