@@ -85,3 +85,15 @@ def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
         "close - cue -0.8 s (median over the 2 with both)"
     )
     assert RobotGrasps("kinova_grasped", 0, closes).cue_line("kinova") is None  # no cue asked for, no line
+
+
+def test_close_cue_is_checked_against_the_tasks_cues_and_brings_its_prerequisite() -> None:
+    """A cue that counts only after another (basket_lift's put-down after the carry) is timed from that
+    one on; a cue without one is timed from the start; a robot the policy does not drive is refused."""
+    from chorus.errors import ChorusError
+    from chorus.eval.probes import check_close_cue
+
+    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "basket_down")) == "basket_over_mat"
+    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "arx_holds")) is None
+    with pytest.raises(ChorusError, match="'arx' is not a robot the policy drives here"):
+        check_close_cue("basket_lift", ["kinova"], ("arx", "kinova_holds"))

@@ -94,8 +94,9 @@ class GraspReport:
         return out + self.trace
 
 
-def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> None:
-    """``(robot, event)`` must be one of the task's cues (``Task.cues``) for a robot the policy drives."""
+def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> str | None:
+    """``(robot, event)`` must be one of the task's cues (``Task.cues``) for a robot the policy drives;
+    returns the event it counts only after (``Cue.after``), if any."""
     from chorus.sim.tasks import get_task
 
     robot, event = close_cue
@@ -107,6 +108,7 @@ def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str
             f"--close-cue: task '{task_name}' declares no cue '{event}' for {robot}"
             f"{did_you_mean(event, events)}; its cues for {robot}: {', '.join(events) or 'none'}"
         )
+    return next(c.after for c in get_task(task_name).cues if c.robot == robot and c.event == event)
 
 
 def grasps(
@@ -129,8 +131,7 @@ def grasps(
     if not task0.grasp_events:
         raise ChorusError(f"task '{task_name}' declares no grasp events")
     robots = [r for r in task0.grasp_events if r not in settings.scripted]
-    if close_cue is not None:
-        check_close_cue(task_name, robots, close_cue)
+    cue_after = check_close_cue(task_name, robots, close_cue) if close_cue is not None else None
     ckpts = checkpoints_of(checkpoint, robots)
     method = method_of_checkpoint(next(iter(ckpts.values())) if isinstance(ckpts, dict) else ckpts)
     report = GraspReport(settings.episodes, {r: RobotGrasps(task0.grasp_events[r]) for r in robots}, [], [])
@@ -144,11 +145,15 @@ def grasps(
         for i, (seed, distractors) in enumerate(settings.scenes()):
             log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray]]] = {r: [] for r in robots}
             cue_at: list[float] = []  # when the close cue's event first held in this episode
+            after_seen: list[bool] = [cue_after is None]  # its prerequisite event (Cue.after) has held
 
-            def sink(team, _views, t, log=log, cue_at=cue_at) -> None:
+            def sink(team, _views, t, log=log, cue_at=cue_at, after_seen=after_seen) -> None:
                 w, task = team.world, team.task
-                if close_cue is not None and not cue_at and task.cue_event(w, close_cue[1]):
-                    cue_at.append(t)
+                if close_cue is not None and not cue_at:
+                    if not after_seen[0] and task.cue_event(w, cue_after):
+                        after_seen[0] = True
+                    if after_seen[0] and task.cue_event(w, close_cue[1]):
+                        cue_at.append(t)
                 for r in robots:
                     ee, _ = w.controllers[r].ee_world(w.data)
                     grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
