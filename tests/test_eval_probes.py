@@ -93,7 +93,34 @@ def test_close_cue_is_checked_against_the_tasks_cues_and_brings_its_prerequisite
     from chorus.errors import ChorusError
     from chorus.eval.probes import check_close_cue
 
-    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "basket_down")) == "basket_over_mat"
-    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "arx_holds")) is None
+    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "basket_down")).after == "basket_over_mat"
+    assert check_close_cue("basket_lift", ["arx", "kinova"], ("kinova", "arx_holds")).after is None
     with pytest.raises(ChorusError, match="'arx' is not a robot the policy drives here"):
         check_close_cue("basket_lift", ["kinova"], ("arx", "kinova_holds"))
+
+
+def test_cue_watch_fires_each_cue_once_and_a_put_down_only_after_its_carry() -> None:
+    """An event that already holds before its prerequisite does not fire; it fires on the first tick it
+    holds after the prerequisite has, and only once."""
+    from chorus.sim.cue import Cue, CueWatch
+
+    down = Cue("kinova", "basket_down", (), after="basket_over_mat")
+    up = Cue("kinova", "basket_up", ())
+
+    class Events:  # which events hold at the current tick
+        def __init__(self) -> None:
+            self.now: set[str] = set()
+
+        def cue_event(self, _world, event: str) -> bool:
+            return event in self.now
+
+    task, watch = Events(), CueWatch([down, up])
+    for t, now in (
+        (0.0, {"basket_down"}),
+        (1.0, {"basket_up", "basket_over_mat"}),
+        (2.0, {"basket_down", "basket_up"}),
+    ):
+        task.now = now
+        fired = watch.update(task, None, t)
+        assert fired == {0.0: [], 1.0: [up], 2.0: [down]}[t]
+    assert watch.fired == {up: 1.0, down: 2.0}

@@ -24,6 +24,7 @@ import torch
 
 from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.settings import EvalSettings
+from chorus.sim.cue import Cue, CueWatch
 
 CLOSED = 0.75  # a gripper command above this (0 open .. 1 closed) counts as "closing"
 
@@ -94,21 +95,20 @@ class GraspReport:
         return out + self.trace
 
 
-def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> str | None:
-    """``(robot, event)`` must be one of the task's cues (``Task.cues``) for a robot the policy drives;
-    returns the event it counts only after (``Cue.after``), if any."""
+def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> Cue:
+    """The task's cue (``Task.cues``) ``(robot, event)`` names, for a robot the policy drives."""
     from chorus.sim.tasks import get_task
 
     robot, event = close_cue
     if robot not in robots:
         raise ChorusError(f"--close-cue: '{robot}' is not a robot the policy drives here ({', '.join(robots)})")
-    events = [c.event for c in get_task(task_name).cues if c.robot == robot]
-    if event not in events:
+    own = {c.event: c for c in get_task(task_name).cues if c.robot == robot}
+    if event not in own:
         raise ChorusError(
             f"--close-cue: task '{task_name}' declares no cue '{event}' for {robot}"
-            f"{did_you_mean(event, events)}; its cues for {robot}: {', '.join(events) or 'none'}"
+            f"{did_you_mean(event, list(own))}; its cues for {robot}: {', '.join(own) or 'none'}"
         )
-    return next(c.after for c in get_task(task_name).cues if c.robot == robot and c.event == event)
+    return own[event]
 
 
 def grasps(
@@ -131,12 +131,12 @@ def grasps(
     if not task0.grasp_events:
         raise ChorusError(f"task '{task_name}' declares no grasp events")
     robots = [r for r in task0.grasp_events if r not in settings.scripted]
-    cue_after = check_close_cue(task_name, robots, close_cue) if close_cue is not None else None
+    cue = check_close_cue(task_name, robots, close_cue) if close_cue is not None else None
     ckpts = checkpoints_of(checkpoint, robots)
     method = method_of_checkpoint(next(iter(ckpts.values())) if isinstance(ckpts, dict) else ckpts)
     report = GraspReport(settings.episodes, {r: RobotGrasps(task0.grasp_events[r]) for r in robots}, [], [])
-    if close_cue is not None:
-        report.robots[close_cue[0]].cue = close_cue[1]
+    if cue is not None:
+        report.robots[cue.robot].cue = cue.event
 
     def load(path: str):
         return method.load(path, noise_scale=settings.noise_scale)
@@ -144,16 +144,11 @@ def grasps(
     with serve_checkpoints(ckpts, load) as connect:
         for i, (seed, distractors) in enumerate(settings.scenes()):
             log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray]]] = {r: [] for r in robots}
-            cue_at: list[float] = []  # when the close cue's event first held in this episode
-            after_seen: list[bool] = [cue_after is None]  # its prerequisite event (Cue.after) has held
+            watch = CueWatch([cue] if cue is not None else [])  # when the close cue fires in this episode
 
-            def sink(team, _views, t, log=log, cue_at=cue_at, after_seen=after_seen) -> None:
+            def sink(team, _views, t, log=log, watch=watch) -> None:
                 w, task = team.world, team.task
-                if close_cue is not None and not cue_at:
-                    if not after_seen[0] and task.cue_event(w, cue_after):
-                        after_seen[0] = True
-                    if after_seen[0] and task.cue_event(w, close_cue[1]):
-                        cue_at.append(t)
+                watch.update(task, w, t)
                 for r in robots:
                     ee, _ = w.controllers[r].ee_world(w.data)
                     grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
@@ -173,7 +168,8 @@ def grasps(
                 if close is not None:
                     g.closes.append(close)
                     if g.cue is not None:
-                        g.cue_leads.append(close[0] - cue_at[0] if cue_at else None)
+                        fired = watch.fired.get(cue)
+                        g.cue_leads.append(None if fired is None else close[0] - fired)
     return report
 
 

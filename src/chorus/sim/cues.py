@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from chorus.errors import ChorusError
-from chorus.sim.cue import Cue
+from chorus.sim.cue import Cue, CueWatch
 
 MIN_PATCHES = 2  # a cue must change at least this many patches in one of the waiting robot's cameras
 COLOUR_STEP = 12  # a colour change above this (of 255, any channel) counts
@@ -183,24 +183,16 @@ def audit(
             joints = {c: _qpos_of(w.model, bodies[c]) for c in cues}
             history: deque[tuple[float, np.ndarray]] = deque(maxlen=round(lead_s / SAMPLE_EVERY_S) + 4)
             fired: dict[Cue, CueResult] = {}
-            armed = {c.after for c in cues if c.after is not None}
-            happened: set[str] = set()
+            watch = CueWatch(cues)
 
             def on_tick(
                 t: float, tm, s=s, w=w, cams=cams, geoms=geoms, joints=joints, history=history, fired=fired,
-                armed=armed, happened=happened,
+                watch=watch,
             ) -> None:  # fmt: skip
                 if not history or t - history[-1][0] >= SAMPLE_EVERY_S - 1e-9:
                     with w.lock:
                         history.append((t, w.data.qpos.copy()))
-                for e in armed:
-                    if e not in happened and tm.task.cue_event(w, e):
-                        happened.add(e)
-                for cue in cues:
-                    if cue in fired or (cue.after is not None and cue.after not in happened):
-                        continue
-                    if not tm.task.cue_event(w, cue.event):
-                        continue
+                for cue in watch.update(tm.task, w, t):
                     past = [q for tq, q in history if tq <= t - lead_s + 1e-9]
                     qpos = past[-1] if past else history[0][1]
                     # both renders from positions recomputed from qpos (after a step, the live data's poses
