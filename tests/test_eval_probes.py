@@ -1,13 +1,15 @@
 """`chorus eval probe` on policies whose dependence is known: one that plans from its state only, one
-that plans from its cameras only. The probe must tell them apart."""
+that plans from its cameras only (the probe must tell them apart); and `chorus eval grasps`' report."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from chorus.cli import main
 from chorus.errors import ChorusError
 from chorus.eval.probes import probe
 from chorus.sim.tasks import get_task
@@ -124,3 +126,59 @@ def test_cue_watch_fires_each_cue_once_and_a_put_down_only_after_its_carry() -> 
         fired = watch.update(task, None, t)
         assert fired == {0.0: [], 1.0: [up], 2.0: [down]}[t]
     assert watch.fired == {up: 1.0, down: 2.0}
+
+
+def test_eval_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: Path, monkeypatch, capsys) -> None:
+    """`chorus eval grasps`: one line per robot with its grasp event (the task's own) out of the episodes,
+    the success line, and a trace whose every row has each robot's hand offset, gripper command and base
+    travel; a bad setting is a one-line error."""
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
+    args = ["eval", "grasps", str(checkpoint_sim), "basket_lift", "--episodes", "1", "--seed", "7", "--trace"]
+    assert main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("t (s)"))
+    assert "[base dx dy]" in lines[head]
+    rows = [ln for ln in lines[head + 1 :] if ln[:5].strip().replace(".", "").isdigit()]
+    assert len(rows) == 4  # 0, 0.5, 1.0, 1.5 s (the last tick is before 2 s)
+    assert all(ln.count("[") == 2 for ln in rows)  # a base column per robot
+    assert rows[0].count("[  +0   +0]") == 2  # no robot has moved at the first tick
+    assert any(ln.startswith(f"arx: {BasketLift.grasp_events['arx']} ") and "/1;" in ln for ln in lines)
+    assert any(ln.startswith(f"kinova: {BasketLift.grasp_events['kinova']} ") for ln in lines)
+    assert any(ln.startswith("success ") and "/1;" in ln for ln in lines)
+    assert main(["eval", "grasps", str(checkpoint_sim), "basket_lift", "--gripper-open-below", "1.5"]) == 2
+    assert "fraction in [0, 1)" in capsys.readouterr().err
+
+
+def test_eval_grasps_times_first_closes_against_a_declared_cue(checkpoint_sim: Path, monkeypatch, capsys) -> None:
+    """`--close-cue ROBOT EVENT`: the robot's line is followed by how many of its first closes came before
+    that cue's event, read from the world each tick; a cue the task does not declare for that robot, or a
+    robot the policy does not drive, is a one-line error naming the ones it has."""
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
+    ckpt = str(checkpoint_sim)
+    args = [
+        "eval",
+        "grasps",
+        ckpt,
+        "basket_lift",
+        "--episodes",
+        "1",
+        "--seed",
+        "7",
+        "--close-cue",
+        "kinova",
+        "arx_holds",
+    ]
+    assert main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    i = next(i for i, ln in enumerate(lines) if ln.startswith("kinova: "))
+    assert lines[i + 1].startswith("kinova: first close before its cue arx_holds in ")
+    assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for
+    assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "kinova", "arx_hold"]) == 2
+    err = capsys.readouterr().err
+    assert "declares no cue 'arx_hold' for kinova" in err and "arx_holds" in err
+    assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "yam", "arx_holds"]) == 2
+    assert "'yam' is not a robot the policy drives here (arx, kinova)" in capsys.readouterr().err
