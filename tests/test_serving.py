@@ -563,3 +563,32 @@ def test_rollout_with_real_time_chunking_and_a_late_start(checkpoint_sim: Path, 
     for name, s in rep.robots.items():
         assert s["errors"] == 0 and s["chunks"] >= 2 and len(s["switch_jump"]) == s["chunks"] - 1, (name, s)
     assert first["arx"] < 0.2 and first["kinova"] >= 1.5 - 1e-6, first
+
+
+def test_a_late_scripted_teammate_holds_until_its_start(checkpoint_sim: Path, monkeypatch) -> None:
+    """``start_delay_s`` holds a scripted robot too (a teammate held back, for the perturbation protocol):
+    its operator sends nothing before the delay, then drives it, while the policy's robot starts at once."""
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks.basket_lift import BasketLift
+    from chorus.sim.team import RobotHandle
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 3.0)
+    sent: dict[str, list[tuple[float, np.ndarray]]] = {"arx": [], "kinova": []}
+    act = RobotHandle.act
+
+    def recording(self, action) -> None:
+        sent[self.name].append((self.now(), np.array(action, copy=True)))
+        act(self, action)
+
+    monkeypatch.setattr(RobotHandle, "act", recording)
+    srv = PolicyServer(Policy.load(checkpoint_sim), port=0)
+    port = srv.start_in_thread()
+    try:
+        settings = EvalSettings(scripted=("arx",), start_delay_s={"arx": 1.5})
+        rep = run_rollout("basket_lift", lambda r: PolicyClient("127.0.0.1", port, robot=r), settings, seed=5)
+    finally:
+        srv.stop()
+    assert set(rep.robots) == {"kinova"} and rep.robots["kinova"]["errors"] == 0
+    assert sent["kinova"][0][0] < 0.2 and sent["arx"][0][0] >= 1.5 - 1e-6, (sent["kinova"][0][0], sent["arx"][0][0])
+    arx = np.stack([a for _, a in sent["arx"]])
+    assert np.abs(arx - arx[0]).max() > 1e-3  # the operator drives it once it starts

@@ -243,7 +243,8 @@ def run_rollout(
                     continue  # a team controller's tick: its robots act at their own ticks
                 h = team.handles[name]
                 if name in s.scripted:
-                    h.act(operators[name].action(t))  # type: ignore[attr-defined]
+                    if t >= s.start_delay_s.get(name, 0.0) - 1e-9:  # a late scripted teammate holds until then
+                        h.act(operators[name].action(t))  # type: ignore[attr-defined]
                 elif driver[name].last is not None:
                     h.act(driver[name].last[driver[name].slices[name]])
             if not s.realtime:

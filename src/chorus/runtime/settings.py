@@ -81,8 +81,8 @@ class EvalSettings:
     scripted: tuple[str, ...] = ()  # robots driven by the task's scripted operator (the perturbation protocol)
     #: how a new chunk joins the running one: none, blend (over blend_s), rtc (real-time chunking)
     stitch: Literal["none", "blend", "rtc"] = "none"
-    #: robot -> seconds after the episode's start at which it starts (its controller holds until then;
-    #: a controller that gathers several robots starts with the last of them)
+    #: robot -> seconds after the episode's start at which it starts (its controller, or its scripted
+    #: operator, holds until then; a controller that gathers several robots starts with the last of them)
     start_delay_s: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
