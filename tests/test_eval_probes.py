@@ -76,15 +76,19 @@ def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
 
 def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
     """A close 2 s before its cue, one 0.5 s after it and one in an episode whose cue never came: two of
-    the three came before the cue, and the median lead is taken over the two episodes that had both."""
+    the three came before the cue, and the median lead is taken over the two episodes that had both; when
+    the cue came is a median over every episode it came in, closed or not (a held-back teammate's cue
+    moves it)."""
     from chorus.eval.probes import GraspReport, RobotGrasps
 
     closes = [(t, np.zeros(3)) for t in (7.0, 12.0, 8.0)]
-    kinova = RobotGrasps("kinova_grasped", 1, closes, cue="book_presented", cue_leads=[-2.0, 0.5, None])
-    lines = GraspReport(3, {"kinova": kinova}, [0.0, 1.0, 0.0], []).lines()
+    came = [9.0, 11.5, None, 13.0]  # a fourth episode: the cue came (13 s), the robot never closed
+    kinova = RobotGrasps("kinova_grasped", 1, closes, cue="book_presented", cue_leads=[-2.0, 0.5, None], cue_times=came)
+    lines = GraspReport(4, {"kinova": kinova}, [0.0, 1.0, 0.0, 0.0], []).lines()
     assert lines[1] == (
         "kinova: first close before its cue book_presented in 2 of 3 closes (1 where the cue never came); "
-        "close - cue -0.8 s (median over the 2 with both)"
+        "close - cue -0.8 s (median over the 2 with both); the cue came at 11.5 s (median over the 3 of 4 "
+        "episodes where it came)"
     )
     assert RobotGrasps("kinova_grasped", 0, closes).cue_line("kinova") is None  # no cue asked for, no line
 
@@ -176,6 +180,7 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(checkpoint_sim: P
     lines = capsys.readouterr().out.splitlines()
     i = next(i for i, ln in enumerate(lines) if ln.startswith("kinova: "))
     assert lines[i + 1].startswith("kinova: first close before its cue arx_holds in ")
+    assert lines[i + 1].endswith(" of 1 episodes where it came)")  # the cue's time is read in every episode
     assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for
     assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "kinova", "arx_hold"]) == 2
     err = capsys.readouterr().err

@@ -53,6 +53,7 @@ class RobotGrasps:
     #: from the cue to the close (s; negative: it closed first; None: the cue never came in that episode)
     cue: str | None = None
     cue_leads: list[float | None] = field(default_factory=list)
+    cue_times: list[float | None] = field(default_factory=list)  # per episode, when the cue fired (s)
 
     def cue_line(self, name: str) -> str | None:
         if self.cue is None:
@@ -62,9 +63,12 @@ class RobotGrasps:
         early = [lead for lead in self.cue_leads if lead is not None and lead < 0]
         timed = [lead for lead in self.cue_leads if lead is not None]
         median = f"{np.median(timed):+.1f} s" if timed else "n/a"
+        came = [t for t in self.cue_times if t is not None]
+        at = f"{np.median(came):.1f} s" if came else "n/a"
         return (
             f"{name}: first close before its cue {self.cue} in {len(early) + never} of {n} closes "
-            f"({never} where the cue never came); close - cue {median} (median over the {len(timed)} with both)"
+            f"({never} where the cue never came); close - cue {median} (median over the {len(timed)} with both); "
+            f"the cue came at {at} (median over the {len(came)} of {len(self.cue_times)} episodes where it came)"
         )
 
 
@@ -164,6 +168,8 @@ def grasps(
             for r in robots:
                 g = report.robots[r]
                 g.grasped += bool(rep.outcome.get(g.event))
+                if g.cue is not None:
+                    g.cue_times.append(watch.fired.get(cue))
                 close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
                 if close is not None:
                     g.closes.append(close)
