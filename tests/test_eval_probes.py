@@ -155,10 +155,15 @@ def test_eval_grasps_reports_closes_and_traces_hands_and_bases(checkpoint_sim: P
     assert "fraction in [0, 1)" in capsys.readouterr().err
 
 
-def test_eval_grasps_times_first_closes_against_a_declared_cue(checkpoint_sim: Path, monkeypatch, capsys) -> None:
+def test_eval_grasps_times_first_closes_against_a_declared_cue(
+    checkpoint_sim: Path, monkeypatch, capsys, tmp_path: Path
+) -> None:
     """`--close-cue ROBOT EVENT`: the robot's line is followed by how many of its first closes came before
-    that cue's event, read from the world each tick; a cue the task does not declare for that robot, or a
-    robot the policy does not drive, is a one-line error naming the ones it has."""
+    that cue's event, read from the world each tick, and `--out` has every episode's first close and cue
+    time, agreeing with the lines; a cue the task does not declare for that robot, or a robot the policy
+    does not drive, is a one-line error naming the ones it has."""
+    import json
+
     from chorus.sim.tasks.basket_lift import BasketLift
 
     monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
@@ -169,18 +174,30 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(checkpoint_sim: P
         ckpt,
         "basket_lift",
         "--episodes",
-        "1",
+        "2",
         "--seed",
         "7",
         "--close-cue",
         "kinova",
         "arx_holds",
+        "--distractor-share",
+        "0",
+        "--out",
+        str(tmp_path / "g.json"),
     ]
     assert main(args) == 0
     lines = capsys.readouterr().out.splitlines()
     i = next(i for i, ln in enumerate(lines) if ln.startswith("kinova: "))
     assert lines[i + 1].startswith("kinova: first close before its cue arx_holds in ")
-    assert lines[i + 1].endswith(" of 1 episodes where it came)")  # the cue's time is read in every episode
+    assert lines[i + 1].endswith(" of 2 episodes where it came)")  # the cue's time is read in every episode
+    got = json.loads((tmp_path / "g.json").read_text())
+    rows = got["robots"]["kinova"]["episodes"]
+    assert [r["scene"] for r in rows] == [7, 8] and len(got["scores"]) == 2
+    assert got["robots"]["kinova"]["cue"] == "arx_holds" and got["robots"]["arx"]["cue"] is None
+    closes = [r["first_close_s"] for r in rows if r["first_close_s"] is not None]
+    assert f"over {len(closes)} closes" in lines[i]
+    assert sum(r["grasped"] for r in rows) == got["robots"]["kinova"]["grasped"]
+    assert all((r["first_close_s"] is None) == (r["hand_minus_target_mm"] is None) for r in rows)
     assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for
     assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "kinova", "arx_hold"]) == 2
     err = capsys.readouterr().err

@@ -26,8 +26,11 @@ class EvalGrasps:
     #: ROBOT EVENT: one of the task's cues (`chorus sim cues`); also count the robot's first closes that
     #: came before that event (e.g. handover: kinova book_presented)
     close_cue: tuple[str, str] | None = None
+    out: Path | None = None  # also write every episode's first close and cue time here (JSON)
 
     def run(self) -> None:
+        import json
+
         from chorus.eval.probes import grasps
         from chorus.sim.tasks import get_task
 
@@ -35,6 +38,10 @@ class EvalGrasps:
         report = grasps(self.checkpoint, self.task, self.settings, trace=self.trace, close_cue=self.close_cue)
         for line in report.lines():  # one line each, unwrapped: the counts are read and grepped by line
             console.print(line, markup=False, highlight=False, soft_wrap=True)
+        if self.out is not None:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.out.write_text(json.dumps(report.to_json(), indent=1) + "\n")
+            console.print(f"wrote {self.out}", markup=False, highlight=False)
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,12 @@ class RobotGrasps:
     cue: str | None = None
     cue_leads: list[float | None] = field(default_factory=list)
     cue_times: list[float | None] = field(default_factory=list)  # per episode, when the cue fired (s)
+    #: per episode, for the JSON (``--out``): scene, grasped, first close (s) and hand - target there (mm),
+    #: when the cue fired (s); None where it did not happen
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"event": self.event, "grasped": self.grasped, "cue": self.cue, "episodes": self.rows}
 
     def cue_line(self, name: str) -> str | None:
         if self.cue is None:
@@ -97,6 +103,13 @@ class GraspReport:
         full = sum(1 for s in self.scores if s >= 1.0)
         out.append(f"success {full}/{self.episodes}; mean half-credit score {np.mean(self.scores):.2f}")
         return out + self.trace
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "scores": self.scores,
+            "robots": {name: r.to_json() for name, r in self.robots.items()},
+        }
 
 
 def check_close_cue(task_name: str, robots: list[str], close_cue: tuple[str, str]) -> Cue:
@@ -168,13 +181,21 @@ def grasps(
             for r in robots:
                 g = report.robots[r]
                 g.grasped += bool(rep.outcome.get(g.event))
+                fired = watch.fired.get(cue) if g.cue is not None else None
                 if g.cue is not None:
-                    g.cue_times.append(watch.fired.get(cue))
+                    g.cue_times.append(fired)
                 close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
+                g.rows.append({
+                    "scene": seed,
+                    "distractors": distractors,
+                    "grasped": bool(rep.outcome.get(g.event)),
+                    "first_close_s": None if close is None else round(float(close[0]), 4),
+                    "hand_minus_target_mm": None if close is None else [round(float(v) * 1000, 1) for v in close[1]],
+                    "cue_s": None if fired is None else round(float(fired), 4),
+                })  # fmt: skip
                 if close is not None:
                     g.closes.append(close)
                     if g.cue is not None:
-                        fired = watch.fired.get(cue)
                         g.cue_leads.append(None if fired is None else close[0] - fired)
     return report
 
