@@ -204,3 +204,84 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(
     assert "declares no cue 'arx_hold' for kinova" in err and "arx_holds" in err
     assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "yam", "arx_holds"]) == 2
     assert "'yam' is not a robot the policy drives here (arx, kinova)" in capsys.readouterr().err
+
+
+def test_paired_slope_tells_a_robot_that_waits_from_one_that_keeps_its_time() -> None:
+    """Closes that come 2 s after the cue whatever it does move with it (slope 1), closes at a fixed time
+    do not (0), a close that moves half as far reads 0.5; a scene seen in one run carries nothing, and a
+    cue that never moved gives NaN rather than a number."""
+    from chorus.eval.holdback import paired_slope, slope_interval
+
+    cues = [(9.0, 12.0, 15.0), (8.0, 11.0, 14.0), (10.0, 13.0, 16.0)]
+    waits = [[(q, q + 2.0 + 0.1 * i) for q in c] for i, c in enumerate(cues)]
+    fixed = [[(q, 9.5 + i) for q in c] for i, c in enumerate(cues)]
+    half = [[(q, 0.5 * q + i) for q in c] for i, c in enumerate(cues)]
+    assert paired_slope(waits) == pytest.approx(1.0) and paired_slope(fixed) == pytest.approx(0.0)
+    assert paired_slope([*half, [(9.0, 30.0)]]) == pytest.approx(0.5)  # the one-run scene is left out
+    assert np.isnan(paired_slope([[(9.0, 10.0), (9.0, 12.0)]]))
+    lo, hi = slope_interval(half)
+    assert lo == pytest.approx(0.5) and hi == pytest.approx(0.5)  # every resample has the same slope
+
+
+def test_hold_back_report_lines_from_constructed_runs() -> None:
+    """One line per delay with the robot's grasps and cue line, then the slope over the scenes that had a
+    close and the cue in two or more runs."""
+    from chorus.eval.holdback import HoldBackReport
+    from chorus.eval.probes import GraspReport, RobotGrasps
+
+    def run(cues: list[float], closes: list[float | None]) -> GraspReport:
+        both = enumerate(zip(cues, closes, strict=True))
+        rows = [{"scene": 5000 + i, "cue_s": q, "first_close_s": c} for i, (q, c) in both]
+        leads = [c - q for q, c in zip(cues, closes, strict=True) if c is not None]
+        g = RobotGrasps("kinova_grasped", 1, [(c, np.zeros(3)) for c in closes if c is not None],
+                        cue="book_presented", cue_leads=leads, cue_times=list(cues), rows=rows)  # fmt: skip
+        return GraspReport(2, {"kinova": g}, [1.0, 0.0], [])
+
+    rep = HoldBackReport("kinova", "book_presented", "yam", [0.0, 3.0],
+                         [run([9.0, 8.0], [12.0, None]), run([12.0, 11.0], [13.5, 10.0])])  # fmt: skip
+    lines = rep.lines()
+    assert lines[0].startswith("yam held back 0 s: kinova_grasped 1/2, success 1/2; kinova: first close before")
+    assert lines[1].startswith("yam held back 3 s: ")
+    assert lines[2].startswith("kinova: its first close moves with book_presented by +0.50 s a second")
+    assert "over 1 scenes" in lines[2]  # scene 5001 closed in one run only
+    assert rep.to_json()["slope"] == pytest.approx(0.5) and len(rep.to_json()["runs"]) == 2
+
+
+def test_eval_grasps_holds_a_scripted_teammate_back(checkpoint_sim: Path, monkeypatch, capsys, tmp_path: Path) -> None:
+    """`--hold-back arx --hold-back-s 0 1`: the same scene rolled out once per delay with the scripted
+    ARX's start held back by it (on top of a start delay the flags give), a line per delay, the slope line
+    and the JSON; misuse is a one-line error."""
+    import json
+
+    from chorus.eval import holdback
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 2.0)
+    asked: list[tuple[dict, int]] = []
+    real = holdback.grasps
+
+    def spy(ckpt, task, settings, **kw):
+        asked.append((dict(settings.start_delay_s), settings.seed))
+        return real(ckpt, task, settings, **kw)
+
+    monkeypatch.setattr(holdback, "grasps", spy)
+    ckpt = str(checkpoint_sim)
+    base = ["eval", "grasps", ckpt, "basket_lift", "--episodes", "1", "--seed", "7", "--scripted", "arx"]
+    args = [*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "arx", "--hold-back-s", "0", "1"]
+    args += ["--start-delay-s", "arx", "0.5"]
+    assert main([*args, "--out", str(tmp_path / "h.json")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    held = [ln for ln in lines if " held back " in ln]
+    assert [ln.split(":")[0] for ln in held] == ["arx held back 0 s", "arx held back 1 s"]
+    assert any(ln.startswith("kinova: its first close moves with arx_holds by ") for ln in lines)
+    got = json.loads((tmp_path / "h.json").read_text())
+    assert got["delays_s"] == [0.0, 1.0] and got["teammate"] == "arx" and len(got["runs"]) == 2
+    assert asked == [({"arx": 0.5}, 7), ({"arx": 1.5}, 7)]
+    for bad, msg in (
+        ([*base, "--hold-back", "arx"], "--hold-back needs --close-cue"),
+        ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "kinova"], "is the robot whose close is timed"),
+        ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "arx", "--hold-back-s", "3"], "two or more"),
+        ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "yam"], "not a robot of task 'basket_lift'"),
+    ):
+        assert main(bad) == 2, bad
+        assert msg in capsys.readouterr().err

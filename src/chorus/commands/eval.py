@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -27,15 +27,26 @@ class EvalGrasps:
     #: came before that event (e.g. handover: kinova book_presented)
     close_cue: tuple[str, str] | None = None
     out: Path | None = None  # also write every episode's first close and cue time here (JSON)
+    #: ROBOT: a teammate to hold back by each of --hold-back-s (needs --close-cue): the same scenes once
+    #: per delay, and how far the close-cue robot's first close moves with its cue (chorus.eval.holdback)
+    hold_back: str | None = None
+    hold_back_s: tuple[float, ...] = (0.0, 3.0, 6.0)  # the teammate's extra start delays, s
 
     def run(self) -> None:
         import json
 
+        from chorus.eval.holdback import hold_back
         from chorus.eval.probes import grasps
         from chorus.sim.tasks import get_task
 
         get_task(self.task)  # a typo fails before anything loads
-        report = grasps(self.checkpoint, self.task, self.settings, trace=self.trace, close_cue=self.close_cue)
+        report: Any
+        if self.hold_back is not None:
+            report = hold_back(
+                self.checkpoint, self.task, self.settings, self.close_cue, self.hold_back, self.hold_back_s
+            )
+        else:
+            report = grasps(self.checkpoint, self.task, self.settings, trace=self.trace, close_cue=self.close_cue)
         for line in report.lines():  # one line each, unwrapped: the counts are read and grepped by line
             console.print(line, markup=False, highlight=False, soft_wrap=True)
         if self.out is not None:
