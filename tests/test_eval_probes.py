@@ -231,7 +231,7 @@ def test_hold_back_report_lines_from_constructed_runs() -> None:
 
     def run(cues: list[float], closes: list[float | None]) -> GraspReport:
         both = enumerate(zip(cues, closes, strict=True))
-        rows = [{"scene": 5000 + i, "cue_s": q, "first_close_s": c} for i, (q, c) in both]
+        rows = [{"scene": 5000 + i, "distractors": False, "cue_s": q, "first_close_s": c} for i, (q, c) in both]
         leads = [c - q for q, c in zip(cues, closes, strict=True) if c is not None]
         g = RobotGrasps("kinova_grasped", 1, [(c, np.zeros(3)) for c in closes if c is not None],
                         cue="book_presented", cue_leads=leads, cue_times=list(cues), rows=rows)  # fmt: skip
@@ -245,6 +245,9 @@ def test_hold_back_report_lines_from_constructed_runs() -> None:
     assert lines[2].startswith("kinova: its first close moves with book_presented by +0.50 s a second")
     assert "over 1 scenes" in lines[2]  # scene 5001 closed in one run only
     assert rep.to_json()["slope"] == pytest.approx(0.5) and len(rep.to_json()["runs"]) == 2
+    for r in rep.runs:  # a cluttered scene that shares the clean one's seed is a scene of its own
+        r.robots["kinova"].rows[1].update(scene=5000, distractors=True)
+    assert len(rep.scenes()) == 2
 
 
 def test_eval_grasps_holds_a_scripted_teammate_back(checkpoint_sim: Path, monkeypatch, capsys, tmp_path: Path) -> None:

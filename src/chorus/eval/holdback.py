@@ -62,11 +62,11 @@ class HoldBackReport:
     runs: list[GraspReport]  # one per delay, the same scenes
 
     def scenes(self) -> list[Scene]:
-        by: dict[int, Scene] = {}
+        by: dict[tuple[int, bool], Scene] = {}  # a clean scene and a cluttered one may share a seed
         for run in self.runs:
             for row in run.robots[self.robot].rows:
                 if row["cue_s"] is not None and row["first_close_s"] is not None:
-                    by.setdefault(row["scene"], []).append((row["cue_s"], row["first_close_s"]))
+                    by.setdefault((row["scene"], row["distractors"]), []).append((row["cue_s"], row["first_close_s"]))
         return list(by.values())
 
     def lines(self) -> list[str]:
