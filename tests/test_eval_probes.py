@@ -82,8 +82,10 @@ def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
     from chorus.eval.probes import GraspReport, RobotGrasps
 
     closes = [(t, np.zeros(3)) for t in (7.0, 12.0, 8.0)]
-    came = [9.0, 11.5, None, 13.0]  # a fourth episode: the cue came (13 s), the robot never closed
-    kinova = RobotGrasps("kinova_grasped", 1, closes, cue="book_presented", cue_leads=[-2.0, 0.5, None], cue_times=came)
+    # (first close, cue) per episode; a fourth: the cue came (13 s), the robot never closed
+    episodes = [(7.0, 9.0), (12.0, 11.5), (8.0, None), (None, 13.0)]
+    rows = [{"first_close_s": c, "cue_s": q} for c, q in episodes]
+    kinova = RobotGrasps("kinova_grasped", 1, closes, cue="book_presented", rows=rows)
     lines = GraspReport(4, {"kinova": kinova}, [0.0, 1.0, 0.0, 0.0], []).lines()
     assert lines[1] == (
         "kinova: first close before its cue book_presented in 2 of 3 closes (1 where the cue never came); "
@@ -232,9 +234,8 @@ def test_hold_back_report_lines_from_constructed_runs() -> None:
     def run(cues: list[float], closes: list[float | None]) -> GraspReport:
         both = enumerate(zip(cues, closes, strict=True))
         rows = [{"scene": 5000 + i, "distractors": False, "cue_s": q, "first_close_s": c} for i, (q, c) in both]
-        leads = [c - q for q, c in zip(cues, closes, strict=True) if c is not None]
         g = RobotGrasps("kinova_grasped", 1, [(c, np.zeros(3)) for c in closes if c is not None],
-                        cue="book_presented", cue_leads=leads, cue_times=list(cues), rows=rows)  # fmt: skip
+                        cue="book_presented", rows=rows)  # fmt: skip
         return GraspReport(2, {"kinova": g}, [1.0, 0.0], [])
 
     rep = HoldBackReport("kinova", "book_presented", "yam", [0.0, 3.0],

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +70,12 @@ class HoldBackReport:
                     by.setdefault((row["scene"], row["distractors"]), []).append((row["cue_s"], row["first_close_s"]))
         return list(by.values())
 
+    @cached_property
+    def fit(self) -> tuple[float, float, float, int]:
+        """(slope, interval low, high, scenes used): the bootstrap once for the lines and the JSON."""
+        scenes = self.scenes()
+        return (paired_slope(scenes), *slope_interval(scenes), sum(len(s) >= 2 for s in scenes))
+
     def lines(self) -> list[str]:
         out = []
         for d, run in zip(self.delays, self.runs, strict=True):
@@ -76,26 +83,22 @@ class HoldBackReport:
             full = sum(1 for s in run.scores if s >= 1.0)
             out.append(f"{self.teammate} held back {d:g} s: {g.event} {g.grasped}/{run.episodes}, success "
                        f"{full}/{run.episodes}; {g.cue_line(self.robot)}")  # fmt: skip
-        scenes = self.scenes()
-        used = [s for s in scenes if len(s) >= 2]
-        slope = paired_slope(scenes)
-        lo, hi = slope_interval(scenes)
+        slope, lo, hi, used = self.fit
         out.append(
             f"{self.robot}: its first close moves with {self.cue} by {slope:+.2f} s a second [{lo:+.2f}, {hi:+.2f}] "
-            f"(scene-paired slope over {len(used)} scenes with a close and the cue in two or more runs, 95 % "
+            f"(scene-paired slope over {used} scenes with a close and the cue in two or more runs, 95 % "
             "bootstrap over scenes; 1: it waits for what it sees, 0: it keeps its own time)"
         )
         return out
 
     def to_json(self) -> dict[str, Any]:
-        scenes = self.scenes()
-        lo, hi = slope_interval(scenes)
+        slope, lo, hi, _ = self.fit
         return {
             "robot": self.robot,
             "cue": self.cue,
             "teammate": self.teammate,
             "delays_s": self.delays,
-            "slope": paired_slope(scenes),
+            "slope": slope,
             "interval": [lo, hi],
             "runs": [r.to_json() for r in self.runs],
         }

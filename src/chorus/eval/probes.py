@@ -49,13 +49,10 @@ class RobotGrasps:
     event: str
     grasped: int = 0
     closes: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, hand - target m) of first closes
-    #: the cue this robot's first close should wait for (``--close-cue``), and per first close the time
-    #: from the cue to the close (s; negative: it closed first; None: the cue never came in that episode)
+    #: the cue this robot's first close should wait for (``--close-cue``)
     cue: str | None = None
-    cue_leads: list[float | None] = field(default_factory=list)
-    cue_times: list[float | None] = field(default_factory=list)  # per episode, when the cue fired (s)
-    #: per episode, for the JSON (``--out``): scene, grasped, first close (s) and hand - target there (mm),
-    #: when the cue fired (s); None where it did not happen
+    #: per episode: scene, distractors, grasped, first close (s) and hand - target there (mm), when the cue
+    #: fired (s); None where it did not happen. The cue line and the JSON (``--out``) are read from these.
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
@@ -64,17 +61,19 @@ class RobotGrasps:
     def cue_line(self, name: str) -> str | None:
         if self.cue is None:
             return None
-        n = len(self.cue_leads)
-        never = sum(lead is None for lead in self.cue_leads)
-        early = [lead for lead in self.cue_leads if lead is not None and lead < 0]
-        timed = [lead for lead in self.cue_leads if lead is not None]
+        closed = [r for r in self.rows if r["first_close_s"] is not None]
+        # per first close, cue to close (s; negative: it closed first; None: the cue never came)
+        leads = [None if r["cue_s"] is None else r["first_close_s"] - r["cue_s"] for r in closed]
+        never = sum(lead is None for lead in leads)
+        early = [lead for lead in leads if lead is not None and lead < 0]
+        timed = [lead for lead in leads if lead is not None]
         median = f"{np.median(timed):+.1f} s" if timed else "n/a"
-        came = [t for t in self.cue_times if t is not None]
+        came = [r["cue_s"] for r in self.rows if r["cue_s"] is not None]
         at = f"{np.median(came):.1f} s" if came else "n/a"
         return (
-            f"{name}: first close before its cue {self.cue} in {len(early) + never} of {n} closes "
+            f"{name}: first close before its cue {self.cue} in {len(early) + never} of {len(leads)} closes "
             f"({never} where the cue never came); close - cue {median} (median over the {len(timed)} with both); "
-            f"the cue came at {at} (median over the {len(came)} of {len(self.cue_times)} episodes where it came)"
+            f"the cue came at {at} (median over the {len(came)} of {len(self.rows)} episodes where it came)"
         )
 
 
@@ -182,21 +181,17 @@ def grasps(
                 g = report.robots[r]
                 g.grasped += bool(rep.outcome.get(g.event))
                 fired = watch.fired.get(cue) if g.cue is not None else None
-                if g.cue is not None:
-                    g.cue_times.append(fired)
                 close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
                 g.rows.append({
                     "scene": seed,
                     "distractors": distractors,
                     "grasped": bool(rep.outcome.get(g.event)),
-                    "first_close_s": None if close is None else round(float(close[0]), 4),
-                    "hand_minus_target_mm": None if close is None else [round(float(v) * 1000, 1) for v in close[1]],
-                    "cue_s": None if fired is None else round(float(fired), 4),
+                    "first_close_s": None if close is None else float(close[0]),
+                    "hand_minus_target_mm": None if close is None else [float(v) * 1000 for v in close[1]],
+                    "cue_s": None if fired is None else float(fired),
                 })  # fmt: skip
                 if close is not None:
                     g.closes.append(close)
-                    if g.cue is not None:
-                        g.cue_leads.append(None if fired is None else close[0] - fired)
     return report
 
 
