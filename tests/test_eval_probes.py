@@ -286,6 +286,7 @@ def test_eval_grasps_holds_a_scripted_teammate_back(checkpoint_sim: Path, monkey
         ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "kinova"], "is the robot whose close is timed"),
         ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "arx", "--hold-back-s", "3"], "two or more"),
         ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "yam"], "not a robot of task 'basket_lift'"),
+        ([*base, "--close-cue", "kinova", "arx_holds", "--hold-back", "arx", "--trace"], "without --hold-back"),
     ):
         assert main(bad) == 2, bad
         assert msg in capsys.readouterr().err

@@ -42,6 +42,10 @@ class EvalGrasps:
         get_task(self.task)  # a typo fails before anything loads
         report: Any
         if self.hold_back is not None:
+            if self.trace:
+                from chorus.errors import ChorusError
+
+                raise ChorusError("--trace prints one episode of one rollout: run it without --hold-back")
             report = hold_back(
                 self.checkpoint, self.task, self.settings, self.close_cue, self.hold_back, self.hold_back_s
             )
