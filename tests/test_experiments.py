@@ -353,6 +353,10 @@ def test_the_exposure_trial_gives_each_robot_of_one_shared_policy_what_wo_ws_giv
     assert settings["steps"] == 10 and settings["steps_per"] == "robot" and settings["weighting"] == "balanced"
     assert "weighting" not in get_method("chorus_rn").settings(budget)  # the other keys are unchanged
     assert get_method("chorus_rn_eq").recipe == "chorus_rn_eq"  # its own models, on the reach-noise data
+    # the canonical-data twin: the same exposure, the canonical demonstrations, models of its own
+    eq_canonical = get_method("chorus_eq")
+    assert eq_canonical.reach_noise == 0.0 and eq_canonical.recipe == "chorus_eq"
+    assert eq_canonical.settings(budget) == settings
 
 
 @pytest.mark.timeout(1200)

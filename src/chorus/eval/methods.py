@@ -26,6 +26,7 @@ served, and how the team is deployed against it.
   (``weighting="balanced"``) and the steps multiplied by the team's size (``steps_per="robot"``). Handover
   samples per tuple and the YAM records at twice the Kinova's rate, so CHORUS's 1200 steps give the Kinova
   a third of their batches; w/o WS's Kinova gets 1200 batches of its own. This trial tells the two apart.
+- ``chorus_eq`` (w/o WS's exposure): the same exposure on the canonical demonstrations (no reach noise).
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -293,6 +294,8 @@ METHODS: dict[str, Method] = {
             weighting="balanced",
             steps_per="robot",
         ),
+        # the same question on the canonical demonstrations, where w/o WS's Kinova waits for the book it sees
+        _shared_trial("chorus_eq", "CHORUS (w/o WS's exposure)", weighting="balanced", steps_per="robot"),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",
