@@ -197,7 +197,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 12  # 6 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 14  # 7 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -221,6 +221,9 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert models("wo_ws_rn")["yam"] != models("wo_ws_rn")["kinova"]
     eq = ensure_models(s, "handover", "chorus_rn_eq", 0)
     assert eq["data"] == trial["data"] and eq["robots"]["yam"] == eq["robots"]["kinova"] != trial["robots"]["yam"]
+    eq_canonical = ensure_models(s, "handover", "chorus_eq", 0)  # the same exposure on the canonical data
+    assert eq_canonical["data"] == ensure_models(s, "handover", "chorus", 0)["data"]
+    assert eq_canonical["robots"]["yam"] == eq_canonical["robots"]["kinova"] not in (shared["yam"], eq["robots"]["yam"])
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
@@ -229,6 +232,7 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert head.count("paper:") == 2 and "CHORUS (floor 0.01)" in head  # the paper has no floor trial
     assert "| handover | CHORUS (reach noise) | CHORUS (w/o WS, reach noise) | " in text  # the trial's own pairs
     assert "| handover | CHORUS (reach noise, w/o WS's exposure) | CHORUS (reach noise) | " in text
+    assert "| handover | CHORUS (w/o WS's exposure) | CHORUS (w/o WS) | " in text
     assert "| handover | CHORUS | CHORUS (reach noise) | " in text
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     summary = json.loads((report.parent / "summary.json").read_text())

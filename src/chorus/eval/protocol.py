@@ -400,7 +400,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq"),
+            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq", "chorus_eq"),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -420,7 +420,13 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ),
             ),
             # the weight-sharing claim on reach-noise demonstrations, then with the Kinova's exposure matched
-            pairs=(("chorus_rn", "wo_ws_rn"), ("chorus_rn_eq", "wo_ws_rn"), ("chorus_rn_eq", "chorus_rn")),
+            # (on those and on the canonical ones)
+            pairs=(
+                ("chorus_rn", "wo_ws_rn"),
+                ("chorus_rn_eq", "wo_ws_rn"),
+                ("chorus_rn_eq", "chorus_rn"),
+                ("chorus_eq", "wo_ws"),
+            ),
         ),
         Experiment(
             "q3",
