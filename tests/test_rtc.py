@@ -220,6 +220,7 @@ def test_latency_model_members_stall_and_keys() -> None:
     # settings added later are keyed only away from their defaults: the cells measured before stay valid
     key = settings_key(EvalSettings())
     assert "stitch" not in key and "start_delay_s" not in key and "stall_s" not in key["latency"]
+    assert "blind" not in key and settings_key(EvalSettings(blind=("kinova",)))["blind"] == ["kinova"]
     assert settings_key(EvalSettings(stitch="rtc"))["stitch"] == "rtc"
     with pytest.raises(Exception, match="blend"):
         EvalSettings(stitch="blend")

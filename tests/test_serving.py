@@ -592,3 +592,39 @@ def test_a_late_scripted_teammate_holds_until_its_start(checkpoint_sim: Path, mo
     assert sent["kinova"][0][0] < 0.2 and sent["arx"][0][0] >= 1.5 - 1e-6, (sent["kinova"][0][0], sent["arx"][0][0])
     arx = np.stack([a for _, a in sent["arx"]])
     assert np.abs(arx - arx[0]).max() > 1e-3  # the operator drives it once it starts
+
+
+def test_a_blind_robot_queries_with_its_cameras_zeroed_and_its_teammate_sees(checkpoint_sim: Path, monkeypatch) -> None:
+    """``blind`` blanks one robot's cameras in every query its policy gets, in closed loop; its state and
+    its teammate's views are as they are. Misuse is a one-line error."""
+    from chorus.errors import ChorusError
+    from chorus.runtime.rollout import run_rollout
+    from chorus.sim.tasks.basket_lift import BasketLift
+
+    monkeypatch.setattr(BasketLift, "horizon_s", 1.0)
+    seen: dict[str, list[dict]] = {"arx": [], "kinova": []}
+    infer = PolicyClient.infer
+
+    def spy(self, obs):
+        seen[self.robot].append(obs)
+        return infer(self, obs)
+
+    monkeypatch.setattr(PolicyClient, "infer", spy)
+    srv = PolicyServer(Policy.load(checkpoint_sim), port=0)
+    port = srv.start_in_thread()
+    try:
+        connect = lambda r: PolicyClient("127.0.0.1", port, robot=r)  # noqa: E731
+        rep = run_rollout("basket_lift", connect, EvalSettings(blind=("kinova",)), seed=5)
+        assert rep.robots["kinova"]["errors"] == 0 and rep.robots["arx"]["errors"] == 0
+        with pytest.raises(ChorusError, match="scripted operators do not look"):
+            run_rollout("basket_lift", connect, EvalSettings(blind=("arx",), scripted=("arx",)), seed=5)
+        with pytest.raises(ChorusError, match="drives only"):
+            run_rollout("basket_lift", connect, EvalSettings(blind=("yam",)), seed=5)
+    finally:
+        srv.stop()
+    assert seen["kinova"] and seen["arx"]
+    for obs in seen["kinova"]:
+        assert obs["images"] and all(not np.any(img) for img in obs["images"].values())
+    assert all(any(np.any(img) for img in obs["images"].values()) for obs in seen["arx"])
+    states = np.stack([o["state"] for o in seen["kinova"]])
+    assert np.abs(states - states[0]).max() > 1e-4  # its state still moves with it

@@ -139,6 +139,16 @@ def boundary_jumps(
     }
 
 
+def _blinded(observe: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
+    """``observe`` with every camera image zeroed (the state and everything else as they are)."""
+
+    def dark() -> dict[str, Any]:
+        o = observe()
+        return {**o, "images": {k: np.zeros_like(v) for k, v in o["images"].items()}}
+
+    return dark
+
+
 def gripper_dims(spec: dict[str, Any]) -> list[int]:
     """The action dims that are grippers, from a server's metadata (older servers: by their names)."""
     if "gripper_dims" in spec:
@@ -178,6 +188,9 @@ def run_rollout(
         driven = [n for n in names if n not in s.scripted]
         if not driven:
             raise ChorusError("every robot is scripted: nothing to evaluate")
+        if set(s.blind) - set(driven):
+            raise ChorusError(f"--blind {sorted(set(s.blind) - set(driven))}: blanks a policy's cameras, and "
+                              f"the policy drives only {driven} here (scripted operators do not look)")  # fmt: skip
         for cname in deployment.clients(driven):
             clients[cname] = connect(cname)
             if s.stitch == "rtc" and "stitching" not in clients[cname].metadata:
@@ -194,6 +207,12 @@ def run_rollout(
             spec = client.spec
             plan = deployment.plan(cname, spec, team, driven)
             members = tuple(plan.slices)  # the robots whose observations its queries carry
+            observe = plan.observe
+            if set(members) & set(s.blind):
+                if len(members) > 1:
+                    raise ChorusError("--blind blanks one robot's own cameras: it needs a decentralized "
+                                      f"deployment, and '{cname}' queries for {list(members)}")  # fmt: skip
+                observe = _blinded(plan.observe)
             start_s = max((s.start_delay_s.get(m, 0.0) for m in members), default=0.0)
             rng = np.random.default_rng([seed, len(controllers)])
             req = (
@@ -218,7 +237,7 @@ def run_rollout(
                     stitch=s.stitch,
                 ),
                 req,
-                plan.observe,
+                observe,
                 plan.slices,
                 ObservationHistory(n_obs) if n_obs > 1 else None,
                 start_s=start_s,

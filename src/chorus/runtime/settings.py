@@ -84,6 +84,9 @@ class EvalSettings:
     #: robot -> seconds after the episode's start at which it starts (its controller, or its scripted
     #: operator, holds until then; a controller that gathers several robots starts with the last of them)
     start_delay_s: dict[str, float] = field(default_factory=dict)
+    #: robots whose cameras every query of their policy carries blanked (zeros, as ``chorus eval probe``
+    #: blanks them): a closed-loop probe of what the policy does without its eyes, its state unchanged
+    blind: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         check_eval_settings(self)
@@ -128,7 +131,7 @@ def check_eval_settings(s: EvalSettings) -> None:
 
 
 #: Settings added after cells were first cached (EvalSettings' and LatencyModel's field names).
-LATER_FIELDS = ("stitch", "start_delay_s")
+LATER_FIELDS = ("stitch", "start_delay_s", "blind")
 LATER_LATENCY_FIELDS = ("stall_robot", "stall_at_s", "stall_s")
 
 
@@ -140,9 +143,11 @@ def settings_key(s: EvalSettings) -> dict:
     d["scripted"] = list(s.scripted)
     d["latency"]["network_ms"] = dict(sorted(s.latency.network_ms.items()))
     d["start_delay_s"] = dict(sorted(s.start_delay_s.items()))
+    d["blind"] = sorted(s.blind)
     # Settings added after cells were first cached are keyed only when they differ from their default,
     # so that adding one does not orphan every cell measured without it.
     defaults = dataclasses.asdict(EvalSettings())
+    defaults["blind"] = []  # as the key writes it
     for name in LATER_FIELDS:
         if d[name] == defaults[name]:
             del d[name]
