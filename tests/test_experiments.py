@@ -197,7 +197,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 14  # 7 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 16  # 8 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -361,6 +361,8 @@ def test_the_exposure_trial_gives_each_robot_of_one_shared_policy_what_wo_ws_giv
     eq_canonical = get_method("chorus_eq")
     assert eq_canonical.reach_noise == 0.0 and eq_canonical.recipe == "chorus_eq"
     assert eq_canonical.settings(budget) == settings
+    balanced = get_method("chorus_bal").settings(budget)  # the weighting alone, at CHORUS's steps
+    assert balanced["weighting"] == "balanced" and "steps_per" not in balanced
 
 
 @pytest.mark.timeout(1200)

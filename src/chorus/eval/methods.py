@@ -27,6 +27,8 @@ served, and how the team is deployed against it.
   samples per tuple and the YAM records at twice the Kinova's rate, so CHORUS's 1200 steps give the Kinova
   a third of their batches; w/o WS's Kinova gets 1200 batches of its own. This trial tells the two apart.
 - ``chorus_eq`` (w/o WS's exposure): the same exposure on the canonical demonstrations (no reach noise).
+- ``chorus_bal`` (robots balanced): CHORUS's steps with ``chorus_eq``'s balanced weighting only (the
+  Kinova gets half of 1200 batches where CHORUS gives it a third): the robot sampler's share at equal compute.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -296,6 +298,8 @@ METHODS: dict[str, Method] = {
         ),
         # the same question on the canonical demonstrations, where w/o WS's Kinova waits for the book it sees
         _shared_trial("chorus_eq", "CHORUS (w/o WS's exposure)", weighting="balanced", steps_per="robot"),
+        # ... and with only the weighting of it, at CHORUS's own steps: does the sampler alone give it back?
+        _shared_trial("chorus_bal", "CHORUS (robots balanced)", weighting="balanced"),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

@@ -400,7 +400,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq", "chorus_eq"),
+            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq", "chorus_eq", "chorus_bal"),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -426,6 +426,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_rn_eq", "wo_ws_rn"),
                 ("chorus_rn_eq", "chorus_rn"),
                 ("chorus_eq", "wo_ws"),
+                ("chorus_bal", "wo_ws"),
+                ("chorus_eq", "chorus_bal"),
             ),
         ),
         Experiment(
