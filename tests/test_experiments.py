@@ -235,6 +235,7 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert "| handover | CHORUS (w/o WS's exposure) | CHORUS (w/o WS) | " in text
     assert "| handover | CHORUS | CHORUS (reach noise) | " in text
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
+    assert "(`EvalSettings`, not the library's defaults: `episodes`)" in text  # TINY is not canonical
     summary = json.loads((report.parent / "summary.json").read_text())
     assert [set(g) for g in summary] == [{"goal", "measured", "low", "high", "met"}] * 2
     assert (report.parent / "q2.png").is_file()
@@ -243,6 +244,7 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert f"../videos/{videos[0].name})" in text
     index = write_index(s, TINY).read_text()
     assert "[Q2](q2/report.md)" in index and "goals met" in index and "Wilson" in index
+    assert "These ran with not the library's defaults: `episodes`: 1 rollouts per cell" in index
     assert "- Q1: " in index and "not run yet (`chorus experiment q1`)" in index  # no dead links
     # A rerun finds every cell cached: nothing is trained or evaluated again.
     stamp = {p: p.stat().st_mtime_ns for p in (s.reports / "cache").rglob("*.json")}

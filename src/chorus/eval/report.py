@@ -129,6 +129,24 @@ def _settings_line(base: EvalSettings) -> str:
         + (f" + network {lat['network_ms']}" if lat["network_ms"] else "")
         + (f" ± {lat['jitter_ms']:g} ms jitter" if lat["jitter_ms"] else "")
         + ("; wall-clock time" if base.realtime else "; simulated time")
+        + (f"; chunks stitched by {base.stitch}" + (f" over {base.blend_s:g} s" if base.blend_s else "")
+           if base.stitch != "none" else "")
+        + (f"; start delays {k['start_delay_s']} s" if base.start_delay_s else "")
+        + (f"; {base.latency.stall_robot}'s link down {base.latency.stall_s:g} s from {base.latency.stall_at_s:g} s"
+           if base.latency.stall_s else "")
+        + (f"; scripted {sorted(base.scripted)}" if base.scripted else "")
+        + (f"; cameras blanked for {k['blind']}" if base.blind else "")
+    )  # fmt: skip
+
+
+def _settings_label(base: EvalSettings) -> str:
+    """``the library's defaults``, or which settings differ from them (a report never calls a
+    non-canonical evaluation canonical)."""
+    k, d = settings_key(base), settings_key(EvalSettings())
+    differ = [n for n in k if n != "latency" and k[n] != d.get(n)]
+    differ += [f"latency.{n}" for n in k["latency"] if k["latency"][n] != d["latency"].get(n)]
+    return (
+        "the library's defaults" if not differ else "not the library's defaults: " + ", ".join(f"`{n}`" for n in differ)
     )
 
 
@@ -149,7 +167,7 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "",
         "## Setup",
         "",
-        f"- evaluation (`EvalSettings`, the library's defaults): {_settings_line(base)}",
+        f"- evaluation (`EvalSettings`, {_settings_label(base)}): {_settings_line(base)}",
         f"- training: LoRA on `{s.budget.base}`, {s.budget.steps} steps per VLA policy"
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
@@ -429,7 +447,8 @@ def write_index(s: HarnessSettings, base: EvalSettings) -> Path:
         "## The protocol (`chorus.eval.protocol`)",
         "",
         f"- {SEEDS} training seeds per (task, method); every method of a task is evaluated on the same scenes.",
-        f"- The canonical evaluation is `EvalSettings()`, the library's defaults: {_settings_line(base)}.",
+        f"- The canonical evaluation is `EvalSettings()`, the library's defaults: {_settings_line(EvalSettings())}."
+        + ("" if base == EvalSettings() else f" These ran with {_settings_label(base)}: {_settings_line(base)}."),
         "- Success is full task success, with Wilson 95 % intervals; differences are paired over (seed, scene), "
         "with a bootstrap interval and an exact McNemar test. Half-credit scores are given beside.",
         "- An ablation of a setting is a labelled section of its question's report, on the same models and scenes.",
