@@ -29,7 +29,7 @@ import torch
 
 from chorus.errors import ChorusError
 from chorus.policy import Query
-from chorus.runtime.deployment import DECENTRALIZED
+from chorus.runtime.deployment import DECENTRALIZED, blank_cameras
 from chorus.runtime.settings import EvalSettings
 
 CAMERAS = "cameras"  # the variant that blanks every camera
@@ -117,7 +117,7 @@ def changes_of(spec: Any, state_mean: np.ndarray) -> dict[str, Callable[[dict], 
 
         out[g] = reset
     if spec.cameras:
-        out[CAMERAS] = lambda obs: {**obs, "images": {k: np.zeros_like(v) for k, v in obs["images"].items()}}
+        out[CAMERAS] = blank_cameras
     return out
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from chorus.errors import ChorusError, did_you_mean
+from chorus.runtime.deployment import blank_cameras
 from chorus.runtime.settings import EvalSettings
 from chorus.sim.cue import Cue, CueWatch
 
@@ -274,7 +275,7 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
         finally:
             team.close()
         query = {"images": obs["images"], "state": np.asarray(obs["state"], np.float32)}
-        dark = {**query, "images": {k: np.zeros_like(v) for k, v in query["images"].items()}}
+        dark = blank_cameras(query)
         still = {**query, "state": middle}
         e = _chunk_ends(policy.infer, robot, query, draws, xy)
         ends.append(e)

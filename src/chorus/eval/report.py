@@ -139,12 +139,17 @@ def _settings_line(base: EvalSettings) -> str:
     )  # fmt: skip
 
 
+def _differing(base: EvalSettings) -> list[str]:
+    """The settings (``latency.`` ones prefixed) in which ``base`` is not the library's defaults."""
+    k, d = settings_key(base), settings_key(EvalSettings())
+    differ = [n for n in k if n != "latency" and k[n] != d.get(n)]
+    return differ + [f"latency.{n}" for n in k["latency"] if k["latency"][n] != d["latency"].get(n)]
+
+
 def _settings_label(base: EvalSettings) -> str:
     """``the library's defaults``, or which settings differ from them (a report never calls a
     non-canonical evaluation canonical)."""
-    k, d = settings_key(base), settings_key(EvalSettings())
-    differ = [n for n in k if n != "latency" and k[n] != d.get(n)]
-    differ += [f"latency.{n}" for n in k["latency"] if k["latency"][n] != d["latency"].get(n)]
+    differ = _differing(base)
     return (
         "the library's defaults" if not differ else "not the library's defaults: " + ", ".join(f"`{n}`" for n in differ)
     )
@@ -448,7 +453,7 @@ def write_index(s: HarnessSettings, base: EvalSettings) -> Path:
         "",
         f"- {SEEDS} training seeds per (task, method); every method of a task is evaluated on the same scenes.",
         f"- The canonical evaluation is `EvalSettings()`, the library's defaults: {_settings_line(EvalSettings())}."
-        + ("" if base == EvalSettings() else f" These ran with {_settings_label(base)}: {_settings_line(base)}."),
+        + (f" These ran with {_settings_label(base)}: {_settings_line(base)}." if _differing(base) else ""),
         "- Success is full task success, with Wilson 95 % intervals; differences are paired over (seed, scene), "
         "with a bootstrap interval and an exact McNemar test. Half-credit scores are given beside.",
         "- An ablation of a setting is a labelled section of its question's report, on the same models and scenes.",

@@ -42,6 +42,12 @@ class Deployment(Protocol):
         ...
 
 
+def blank_cameras(obs: dict[str, Any]) -> dict[str, Any]:
+    """``obs`` with every camera image zeroed, the state and everything else as they are (the probes'
+    and ``EvalSettings.blind``'s blanking)."""
+    return {**obs, "images": {k: np.zeros_like(v) for k, v in obs["images"].items()}}
+
+
 def robot_observation(handle: Any) -> dict[str, Any]:
     """What one robot sends: its own cameras and state, nothing of its teammates."""
     o = handle.observe()

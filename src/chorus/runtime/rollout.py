@@ -28,7 +28,7 @@ from chorus_client.executor import ThreadRequester
 from chorus_client.history import ObservationHistory
 
 from chorus.errors import ChorusError
-from chorus.runtime.deployment import DECENTRALIZED, Deployment
+from chorus.runtime.deployment import DECENTRALIZED, Deployment, blank_cameras
 from chorus.runtime.settings import EvalSettings, LatencyModel
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import SimTeam, tick_schedule
@@ -139,16 +139,6 @@ def boundary_jumps(
     }
 
 
-def _blinded(observe: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
-    """``observe`` with every camera image zeroed (the state and everything else as they are)."""
-
-    def dark() -> dict[str, Any]:
-        o = observe()
-        return {**o, "images": {k: np.zeros_like(v) for k, v in o["images"].items()}}
-
-    return dark
-
-
 def gripper_dims(spec: dict[str, Any]) -> list[int]:
     """The action dims that are grippers, from a server's metadata (older servers: by their names)."""
     if "gripper_dims" in spec:
@@ -212,7 +202,7 @@ def run_rollout(
                 if len(members) > 1:
                     raise ChorusError("--blind blanks one robot's own cameras: it needs a decentralized "
                                       f"deployment, and '{cname}' queries for {list(members)}")  # fmt: skip
-                observe = _blinded(plan.observe)
+                observe = lambda f=plan.observe: blank_cameras(f())  # noqa: E731 (bound now, not at the loop's end)
             start_s = max((s.start_delay_s.get(m, 0.0) for m in members), default=0.0)
             rng = np.random.default_rng([seed, len(controllers)])
             req = (

@@ -135,8 +135,8 @@ LATER_FIELDS = ("stitch", "start_delay_s", "blind")
 LATER_LATENCY_FIELDS = ("stall_robot", "stall_at_s", "stall_s")
 
 
-def settings_key(s: EvalSettings) -> dict:
-    """The settings as plain JSON values (what a cached evaluation is keyed by)."""
+def _plain(s: EvalSettings) -> dict:
+    """Every setting as a plain JSON value (tuples as sorted or ordered lists, dicts sorted)."""
     import dataclasses
 
     d = dataclasses.asdict(s)
@@ -144,10 +144,14 @@ def settings_key(s: EvalSettings) -> dict:
     d["latency"]["network_ms"] = dict(sorted(s.latency.network_ms.items()))
     d["start_delay_s"] = dict(sorted(s.start_delay_s.items()))
     d["blind"] = sorted(s.blind)
+    return d
+
+
+def settings_key(s: EvalSettings) -> dict:
+    """The settings as plain JSON values (what a cached evaluation is keyed by)."""
+    d, defaults = _plain(s), _plain(EvalSettings())
     # Settings added after cells were first cached are keyed only when they differ from their default,
     # so that adding one does not orphan every cell measured without it.
-    defaults = dataclasses.asdict(EvalSettings())
-    defaults["blind"] = []  # as the key writes it
     for name in LATER_FIELDS:
         if d[name] == defaults[name]:
             del d[name]
