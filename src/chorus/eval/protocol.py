@@ -380,7 +380,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q1",
             "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
             Q1_TASKS,
-            ("chorus", "wo_ws", "diffusion", "no_images", "chorus_floor", "chorus_rn"),
+            ("chorus", "wo_ws", "diffusion", "no_images", "chorus_floor", "chorus_rn", "chorus_bal"),
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
@@ -434,9 +434,10 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q3",
             "How does CHORUS compare with a centralized VLA conditioned on the whole team?",
             Q1_TASKS,
-            ("chorus", "centralized_down", "centralized_up"),
+            ("chorus", "centralized_down", "centralized_up", "chorus_bal"),
             only={"centralized_up": ("handover",)},  # the paper compares both rate reconciliations there (App. C)
             goals=(Ahead("chorus", "centralized_down", ("handover",), 0.0, significant=False),),
+            pairs=(("chorus_bal", "centralized_down"),),  # the balanced sampler trial against the same team
         ),
         Experiment(
             "async",
