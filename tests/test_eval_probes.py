@@ -72,6 +72,8 @@ def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
     assert "kinova_grasped 1/3" in kinova and "over 3 closes" in kinova
     assert "x +nan" in yam and "over 0 closes" in yam
     assert success == "success 0/3; mean half-credit score 0.17"
+    report.events = {"on_mat": 1, "arx_grasped": 2}  # the task's events, sorted, before the success line
+    assert report.lines()[-2:] == ["events: arx_grasped 2/3, on_mat 1/3", success]
 
 
 def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
@@ -198,6 +200,16 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(
     assert got["robots"]["kinova"]["cue"] == "arx_holds" and got["robots"]["arx"]["cue"] is None
     closes = [r["first_close_s"] for r in rows if r["first_close_s"] is not None]
     assert f"over {len(closes)} closes" in lines[i]
+    # every outcome event of the task is counted over the episodes, the grasp events agreeing with the rows
+    assert set(got["events"]) >= set(BasketLift.grasp_events.values()) | {"on_mat"}
+    for robot, event in BasketLift.grasp_events.items():
+        assert (
+            got["events"][event]
+            == got["robots"][robot]["grasped"]
+            == sum(r["grasped"] for r in got["robots"][robot]["episodes"])
+        )
+    events = next(ln for ln in lines if ln.startswith("events: "))
+    assert all(f"{e} {n}/2" in events for e, n in got["events"].items())
     assert sum(r["grasped"] for r in rows) == got["robots"]["kinova"]["grasped"]
     assert all((r["first_close_s"] is None) == (r["hand_minus_target_mm"] is None) for r in rows)
     assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for

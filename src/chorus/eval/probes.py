@@ -84,6 +84,8 @@ class GraspReport:
     robots: dict[str, RobotGrasps]
     scores: list[float]
     trace: list[str]
+    #: every outcome event of the task (scripted robots' included) -> in how many episodes it happened
+    events: dict[str, int] = field(default_factory=dict)
 
     def lines(self) -> list[str]:
         out = []
@@ -100,6 +102,9 @@ class GraspReport:
             )
             if cue is not None:
                 out.append(cue)
+        if self.events:
+            counts = ", ".join(f"{e} {n}/{self.episodes}" for e, n in sorted(self.events.items()))
+            out.append(f"events: {counts}")
         full = sum(1 for s in self.scores if s >= 1.0)
         out.append(f"success {full}/{self.episodes}; mean half-credit score {np.mean(self.scores):.2f}")
         return out + self.trace
@@ -108,6 +113,7 @@ class GraspReport:
         return {
             "episodes": self.episodes,
             "scores": self.scores,
+            "events": self.events,
             "robots": {name: r.to_json() for name, r in self.robots.items()},
         }
 
@@ -176,6 +182,8 @@ def grasps(
             rep = run_rollout(task_name, connect, settings, seed=seed, distractors=distractors,
                               deployment=method.deployment, frame_sink=sink)  # fmt: skip
             report.scores.append(rep.score)
+            for event, happened in rep.outcome.items():
+                report.events[event] = report.events.get(event, 0) + bool(happened)
             if trace and i == 0:
                 report.trace = trace_lines(log)
             for r in robots:
