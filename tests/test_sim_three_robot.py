@@ -74,6 +74,8 @@ def test_delivered_from_physical_state(team: SimTeam) -> None:
 def test_collisions_robot_robot_frame_and_door(team: SimTeam) -> None:
     task, w = team.task, team.world
     assert task.collisions(w) == []  # the start pose is clear
+    task.track(w)
+    assert task.outcome["collision"] is False  # recorded, so an episode without one counts as 0, not unknown
     _move_base(team, "yam1", -0.3, 0.0)  # YAM-1 backs into the Kinova behind it
     assert ("kinova", "yam1") in task.collisions(w)
     _move_base(team, "yam1", 0.3, 0.0)

@@ -230,8 +230,8 @@ class ThreeRobotTransport(Task):
             held = world.grasping(r, {self.handle_geom(world, r)})
             o[f"{r}_grasped"] = o.get(f"{r}_grasped", False) or held
         o["delivered"] = self.delivered(world)
-        if not o.get("collision", False) and self.collisions(world):
-            o["collision"] = True
+        if not o.get("collision", False):  # recorded as False until the first one, so counts show 0 of N
+            o["collision"] = bool(self.collisions(world))
 
     def score(self) -> float:
         o = self.outcome
