@@ -411,6 +411,32 @@ def test_the_floor_trial_keys_and_trains_with_its_own_normalisation_floor(tmp_pa
     assert seen == {chorus["min_spread"]: s.budget.look_weight, FLOOR_TRIAL: s.budget.look_weight}
 
 
+def test_the_state_noise_trial_keys_and_trains_with_noise_on_the_states_only(tmp_path: Path, monkeypatch) -> None:
+    from chorus.eval import harness
+    from chorus.eval.methods import METHODS, STATE_NOISE_TRIAL
+    from chorus.training import trainer as trainer_mod
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    chorus, noisy = (harness.models_key(s, "three_robot_transport", m, 0) for m in ("chorus", "chorus_sn"))
+    assert "state_noise" not in chorus["method_settings"]  # CHORUS's cached models keep their key
+    assert noisy["method_settings"].pop("state_noise") == STATE_NOISE_TRIAL > 0
+    assert {k: v for k, v in noisy.items() if k != "method"} == {k: v for k, v in chorus.items() if k != "method"}
+    seen = {}
+
+    def fake_train(cfg):
+        seen[cfg.data.state_noise] = (cfg.data.weighting, dict(cfg.data.robot_weights), cfg.data.min_spread)
+        return tmp_path / "run"
+
+    monkeypatch.setattr(trainer_mod, "train_to_completion", fake_train)
+    monkeypatch.setattr("chorus.data.team.TeamDataset", lambda *a, **k: type("T", (), {"robot_names": ["yam1"]})())
+    for name in ("chorus", "chorus_sn"):
+        METHODS[name].train("three_robot_transport", tmp_path / "data", tmp_path / "out", 0, s.budget)
+    assert set(seen) == {0.0, STATE_NOISE_TRIAL} and seen[0.0] == seen[STATE_NOISE_TRIAL]  # nothing else differs
+    q4 = get_experiment("q4")
+    assert "chorus_sn" in q4.methods and ("chorus_sn", "chorus") in q4.pairs
+    assert [g for g in q4.goals if "chorus_sn" in repr(g)] == []  # a labelled trial: no goal reads it
+
+
 def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp_path: Path, monkeypatch) -> None:
     from chorus.errors import ChorusError
     from chorus.eval import harness

@@ -29,6 +29,10 @@ served, and how the team is deployed against it.
 - ``chorus_eq`` (w/o WS's exposure): the same exposure on the canonical demonstrations (no reach noise).
 - ``chorus_bal`` (robots balanced): CHORUS's steps with ``chorus_eq``'s balanced weighting only (the
   Kinova gets half of 1200 batches where CHORUS gives it a third): the robot sampler's share at equal compute.
+- ``chorus_sn`` (state noise): CHORUS's recipe with Gaussian noise on every training tuple's state
+  (``DataConfig.state_noise``, ``STATE_NOISE_TRIAL`` in normalised units): a demonstrator holds a base or a
+  pose still to the millimetre while it waits, so "this dim exactly as it was" can stand for the wait, and a
+  policy whose own loop moves that dim by a bin leaves it (three_robot_transport's YAM-2, docs/experiments.md).
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -72,6 +76,9 @@ FLOOR_TRIAL = 0.01
 #: the reach noise (m, std per axis) ``chorus_rn`` and ``wo_ws_rn`` collect their demonstrations with,
 #: chosen on handover's tuning scenes (docs/experiments.md): a third of the Kinova's first-close error there
 REACH_NOISE_TRIAL = 0.015
+#: the state noise ``chorus_sn`` trains with (std, normalised units: about 6 of the prompt's 256 state bins),
+#: the value measured on handover before (docs/training.md)
+STATE_NOISE_TRIAL = 0.05
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
@@ -113,6 +120,8 @@ class Method:
     trains_as: str | None = None
     #: the robot sampler's weighting, where it is not the task preset's (``DataConfig.weighting``)
     weighting: str | None = None
+    #: std of the noise on each training tuple's state, normalised units (``DataConfig.state_noise``; 0: none)
+    state_noise: float = 0.0
 
     @property
     def recipe(self) -> str:
@@ -138,6 +147,8 @@ class Method:
             out["look_weight"] = self.look_weight(budget)
         if self.weighting is not None:
             out["weighting"] = self.weighting
+        if self.state_noise > 0:  # keyed only where used: every model cached before it keeps its key
+            out["state_noise"] = self.state_noise
         return out
 
 
@@ -165,11 +176,16 @@ def weights_digest(base: str | Path) -> str | None:
 
 
 def _train_shared(
-    *, blind: bool, min_spread: float | None = None, weighting: str | None = None, steps_per_robot: bool = False
+    *,
+    blind: bool,
+    min_spread: float | None = None,
+    weighting: str | None = None,
+    steps_per_robot: bool = False,
+    state_noise: float = 0.0,
 ) -> Trainer:
     """One policy on every robot's tuples (``weighting``: the sampler's, instead of the preset's;
     ``steps_per_robot``: the budget's steps count each robot's share, so the policy trains them times the
-    team's size)."""
+    team's size; ``state_noise``: the training states' noise, normalised units)."""
 
     def trainer(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
         import dataclasses
@@ -190,6 +206,8 @@ def _train_shared(
             cfg = dataclasses.replace(cfg, look_weight=budget.look_weight)
         if min_spread is not None:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, min_spread=min_spread))
+        if state_noise > 0:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, state_noise=state_noise))
         run = train_to_completion(cfg)
         return dict.fromkeys(robots, str(run))
 
@@ -248,12 +266,14 @@ def _shared_trial(
     weighting: str | None = None,
     steps_per: Literal["policy", "robot"] = "policy",
     reach_noise: float = 0.0,
+    state_noise: float = 0.0,
 ) -> Method:
     """CHORUS's recipe (read-out included) with one change, stated once: the same values make its models'
     key (``Method.settings``) and the training it runs, so the two cannot drift apart."""
-    train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting, steps_per_robot=steps_per == "robot")
+    train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting,
+                          steps_per_robot=steps_per == "robot", state_noise=state_noise)  # fmt: skip
     return Method(name, label, train, looks=True, min_spread=min_spread, reach_noise=reach_noise,
-                  steps_per=steps_per, weighting=weighting)  # fmt: skip
+                  steps_per=steps_per, weighting=weighting, state_noise=state_noise)  # fmt: skip
 
 
 def _centralized_deployment() -> Deployment:
@@ -300,6 +320,8 @@ METHODS: dict[str, Method] = {
         _shared_trial("chorus_eq", "CHORUS (w/o WS's exposure)", weighting="balanced", steps_per="robot"),
         # ... and with only the weighting of it, at CHORUS's own steps: does the sampler alone give it back?
         _shared_trial("chorus_bal", "CHORUS (robots balanced)", weighting="balanced"),
+        # noise on the training states: may a policy still tell a wait from one bin of its own state?
+        _shared_trial("chorus_sn", "CHORUS (state noise)", state_noise=STATE_NOISE_TRIAL),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

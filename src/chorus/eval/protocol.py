@@ -478,8 +478,9 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q4",
             "Does the same recipe scale to a three-robot team?",
             ("three_robot_transport",),
-            ("chorus",),
+            ("chorus", "chorus_sn"),
             goals=(AtLeast("chorus", "three_robot_transport", 0.6),),
+            pairs=(("chorus_sn", "chorus"),),  # the state-noise trial against the recipe it changes
         ),
     )
 }
