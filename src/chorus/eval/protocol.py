@@ -479,8 +479,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "Does the same recipe scale to a three-robot team?",
             ("three_robot_transport",),
             ("chorus", "chorus_sn"),
-            goals=(AtLeast("chorus", "three_robot_transport", 0.6),),
-            pairs=(("chorus_sn", "chorus"),),  # the state-noise trial against the recipe it changes
+            goals=(AtLeast("chorus", "three_robot_transport", 0.6),),  # the report pairs chorus_sn with CHORUS
         ),
     )
 }
