@@ -433,7 +433,7 @@ def test_the_state_noise_trial_keys_and_trains_with_noise_on_the_states_only(tmp
         METHODS[name].train("three_robot_transport", tmp_path / "data", tmp_path / "out", 0, s.budget)
     assert set(seen) == {0.0, STATE_NOISE_TRIAL} and seen[0.0] == seen[STATE_NOISE_TRIAL]  # nothing else differs
     q4 = get_experiment("q4")
-    assert "chorus_sn" in q4.methods  # the report pairs every method with CHORUS
+    assert "chorus_sn" in q4.methods and "chorus_sn" in get_experiment("q1").methods  # paired with CHORUS
     assert [g for g in q4.goals if "chorus_sn" in repr(g)] == []  # a labelled trial: no goal reads it
 
 
