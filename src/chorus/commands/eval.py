@@ -1,5 +1,6 @@
-"""`chorus eval grasps | probe | gripper | teacher`: what a trained policy does with its hands, what its
-plans depend on, what decides its gripper, and whether it plans where its demonstrations went."""
+"""`chorus eval grasps | probe | gripper | teacher | sensitivity`: what a trained policy does with its hands,
+what its plans depend on, what decides its gripper, whether it plans where its demonstrations went, and
+which of its state dims its plan hangs on."""
 
 from __future__ import annotations
 
@@ -169,17 +170,57 @@ class EvalTeacher:
             write_json(report, self.out)
 
 
+@dataclass(frozen=True)
+class EvalSensitivity:
+    """State sensitivity: on a robot's own demonstrated ticks, each state dim moved by a few of the prompt's
+    256 state bins, against blanking every camera: how far each moves the plan, per action group
+    (chorus.eval.sensitivity). A dim one bin of which moves the plan as far as the cameras is a shortcut."""
+
+    checkpoint: tyro.conf.Positional[str]  # a checkpoint/run directory, or a harness models.json
+    data: tyro.conf.Positional[Path]  # a team dataset with the robot's demonstrations (e.g. the training data)
+    robot: tyro.conf.Positional[str]  # one of the dataset's robots, served by the policy
+    bins: tuple[int, ...] = (1, 6)  # shifts, in state bins (each applied up and down)
+    ticks: int = 4  # ticks per demonstration, evenly spread over it
+    seed: int = 0  # the noise every plan of a tick starts from (unused at the default noise scale 0)
+    device: str = "cpu"
+    out: Path | None = None  # also write the table as JSON
+
+    def run(self) -> None:
+        from chorus.console import progress
+        from chorus.eval.probes import checkpoints_of
+        from chorus.eval.sensitivity import state_sensitivity, write_json
+        from chorus.policy import Policy
+
+        ckpts = checkpoints_of(self.checkpoint, [self.robot])
+        path = ckpts.get(self.robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
+        policy = Policy.load(path, device=self.device)
+        with progress() as bar:
+            job = bar.add_task(f"{self.robot}: demonstrations", total=None)
+
+            def tell(done: int, total: int) -> None:
+                bar.update(job, completed=done, total=total)
+
+            report = state_sensitivity(
+                policy, self.data, self.robot, bins=self.bins, ticks=self.ticks, seed=self.seed, progress=tell
+            )
+        for line in report.lines():
+            console.print(line, markup=False, highlight=False)
+        if self.out is not None:
+            write_json(report, self.out)
+
+
 EvalCommand = (
     Annotated[EvalGrasps, tyro.conf.subcommand("grasps")]
     | Annotated[EvalProbe, tyro.conf.subcommand("probe")]
     | Annotated[EvalGripper, tyro.conf.subcommand("gripper")]
     | Annotated[EvalTeacher, tyro.conf.subcommand("teacher")]
+    | Annotated[EvalSensitivity, tyro.conf.subcommand("sensitivity")]
 )
 
 
 @dataclass(frozen=True)
 class Eval:
-    """Probes of trained policies: grasps, probe, gripper, teacher."""
+    """Probes of trained policies: grasps, probe, gripper, teacher, sensitivity."""
 
     cmd: EvalCommand
 
