@@ -50,13 +50,12 @@ def test_the_dim_the_plan_hangs_on_comes_first_with_its_move(policy: Policy, che
     for b in (1, 3):  # both signs move it alike: the mean is the one-sided move, linear in the bins
         assert top.moves[b]["ee_pos"] == pytest.approx(10.0 * b * BIN * scale[ex], rel=1e-3)
         assert top.moves[b]["gripper"] == 0.0
-    group, ratio = top.worst(1, rep.cameras)
-    assert group == "ee_pos" and ratio == pytest.approx(10.0 * BIN * scale[ex] / (0.001 * scale[ey]), rel=1e-3)
-    assert ratio >= 1.0  # one bin of this dim outweighs every camera here
+    assert 10.0 * BIN * scale[ex] > 0.001 * scale[ey]  # one bin of this dim outweighs every camera, on every tick
+    assert top.worst(1) == ("ee_pos", 1.0) and top.beyond[1]["gripper"] == 0.0
     assert all(m == 0.0 for r in rep.rows[1:] for per in r.moves.values() for m in per.values())
+    assert all(v == 0.0 for r in rep.rows[1:] for per in r.beyond.values() for v in per.values())
     assert top.bin_size == pytest.approx(policy.pipelines[robot].state_norm.scale[d] * BIN)
-    text = "\n".join(rep.lines())
-    assert "as far as the cameras" in rep.lines()[2] and text.count("as far as") == 1  # flagged: this dim only
+    assert "ee_pos on 100% of ticks" in rep.lines()[2] and "on 0% of ticks" in rep.lines()[3]
 
 
 def test_the_real_policy_is_probed_and_written(checkpoint_sim: Path, tmp_path: Path, capsys) -> None:

@@ -4,11 +4,13 @@ hang on, bin by bin?
 π0.5 writes the normalised state into its prompt in 256 bins (``chorus.models.tokenizer``). On a robot's
 own demonstrated ticks (``ticks`` per episode, evenly spread, cut exactly as training cut them) each real
 state dim in turn is moved up and down by each of ``bins`` state bins and the chunk is planned again from
-the same noise; the same with every camera blanked is the yardstick. Per dim and shift: how far the plan
-moves, per action group (the largest distance over the chunk, in the group's own units: m, rad, gripper
-fraction), averaged over ticks and both signs.
+the same noise; the same with every camera blanked is the yardstick. Per dim and shift, per action group:
+how far the plan moves (the largest distance over the chunk, in the group's own units: m, rad, gripper
+fraction), averaged over ticks and both signs, and on what share of them it moves further than blanking
+every camera does at that tick. A dependence that lives in one phase (a wait) shows in the share where
+the average over the whole episode dilutes it.
 
-A dim one bin of which moves the plan as far as every camera does is one the policy keys on. A scripted
+A dim one bin of which moves the plan further than every camera does is one the policy keys on. A scripted
 demonstrator holds a base or a pose still to the millimetre while it waits, so "this dim exactly as it
 was" can stand for the wait, and the policy's own loop then moves it by a bin (three_robot_transport's
 YAM-2 drove off on a 1 cm creep of its own odometry: docs/experiments.md, Q4). ``--data.state-noise``
@@ -38,12 +40,12 @@ class DimRow:
     name: str
     bin_size: float  # one state bin in the dim's own units
     moves: dict[int, dict[str, float]]  # bins -> action group -> mean largest move of the plan
+    beyond: dict[int, dict[str, float]]  # bins -> action group -> share of ticks it moves further than the cameras
 
-    def worst(self, bins: int, cameras: dict[str, float]) -> tuple[str, float]:
-        """The action group this shift moves most against the cameras' move of it, and that ratio."""
-        ratios = {g: m / max(cameras[g], 1e-9) for g, m in self.moves[bins].items()}
-        group = max(ratios, key=ratios.__getitem__)
-        return group, ratios[group]
+    def worst(self, bins: int) -> tuple[str, float]:
+        """The action group this shift moves further than the cameras on the most ticks, and that share."""
+        group = max(self.beyond[bins], key=lambda g: (self.beyond[bins][g], self.moves[bins][g]))
+        return group, self.beyond[bins][group]
 
 
 @dataclass
@@ -54,7 +56,7 @@ class SensitivityReport:
     ticks: int
     groups: list[str]
     cameras: dict[str, float]  # action group -> mean largest move with every camera blanked
-    rows: list[DimRow]  # most sensitive first (at the smallest shift, against the cameras)
+    rows: list[DimRow]  # most sensitive first (the share at the smallest shift)
 
     def lines(self) -> list[str]:
         bins = sorted(self.rows[0].moves) if self.rows else []
@@ -63,14 +65,13 @@ class SensitivityReport:
             f"{self.robot}: {self.ticks} ticks of {self.episodes} demonstrations; blanking every camera moves "
             f"the plan by {cams} (largest over the chunk, mean over ticks)",
             f"each state dim moved by {', '.join(f'±{b}' for b in bins)} of the prompt's {STATE_BINS} bins; "
-            "per shift the group it moves most against the cameras, its move, and the ratio:",
+            "per shift the group it moves further than blanking the cameras on the most ticks: share, mean move",
         ]
         for r in self.rows:
             cells = []
             for b in bins:
-                g, ratio = r.worst(b, self.cameras)
-                flag = "  <- as far as the cameras" if ratio >= 1.0 and b == bins[0] else ""
-                cells.append(f"±{b}: {g} {r.moves[b][g]:.4f} ({ratio:.1f}×){flag}")
+                g, share = r.worst(b)
+                cells.append(f"±{b}: {g} on {share:.0%} of ticks, mean {r.moves[b][g]:.4f}")
             out.append(f"  {r.name:12s} (1 bin = {r.bin_size:.2g})  " + "; ".join(cells))
         return out
 
@@ -141,18 +142,23 @@ def state_sensitivity(
             progress(n + 1, len(episodes))
     if not dim_moves:
         raise ChorusError(f"{data} holds no ticks of '{robot}' to probe")
-    cams = np.mean(cam_moves, axis=0)  # (groups,)
-    per = np.mean(dim_moves, axis=0)  # (shifts, groups)
+    cam = np.stack(cam_moves)  # (ticks, groups)
+    per = np.stack(dim_moves)  # (ticks, shifts, groups)
+    # further than the cameras at that tick, and more than numerical noise (5 % of their mean move)
+    bar = np.maximum(cam, 0.05 * cam.mean(0))[:, None, :]  # (ticks, 1, groups)
+    beyond = (per > bar).mean(0)  # (shifts, groups)
+    mean = per.mean(0)  # (shifts, groups)
     bin_size = pipe.state_norm.scale * BIN  # (dims,) one bin in data units
     rows = []
     for d in range(dims):
-        moves = {}
+        moves, shares = {}, {}
         for b in bins:
             both = [i for i, (dd, k) in enumerate(shifts) if dd == d and abs(k) == b]
-            moves[b] = {gr: float(per[both, j].mean()) for j, gr in enumerate(groups)}
-        rows.append(DimRow(spec.state[d].name, float(bin_size[d]), moves))
-    cameras = {gr: float(cams[j]) for j, gr in enumerate(groups)}
-    rows.sort(key=lambda r: -r.worst(bins[0], cameras)[1])
+            moves[b] = {gr: float(mean[both, j].mean()) for j, gr in enumerate(groups)}
+            shares[b] = {gr: float(beyond[both, j].mean()) for j, gr in enumerate(groups)}
+        rows.append(DimRow(spec.state[d].name, float(bin_size[d]), moves, shares))
+    cameras = {gr: float(cam[:, j].mean()) for j, gr in enumerate(groups)}
+    rows.sort(key=lambda r: (-r.worst(bins[0])[1], -max(r.moves[bins[0]].values())))
     return SensitivityReport(robot, str(data), len(episodes), len(dim_moves), groups, cameras, rows)
 
 
