@@ -4,6 +4,7 @@ which of its state dims its plan hangs on."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -131,6 +132,30 @@ class EvalGripper:
             write_json(report, self.out)
 
 
+def _on_demonstrations(
+    checkpoint: str, robot: str, device: str, probe: Callable[[Any, Callable[[int, int], None]], Any]
+) -> Any:
+    """Load the policy serving ``robot`` (a checkpoint or a harness models.json), run ``probe(policy,
+    progress)`` over its demonstrations under a progress bar, print the report's lines; the report."""
+    from chorus.console import progress
+    from chorus.eval.probes import checkpoints_of
+    from chorus.policy import Policy
+
+    ckpts = checkpoints_of(checkpoint, [robot])
+    path = ckpts.get(robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
+    policy = Policy.load(path, device=device)
+    with progress() as bar:
+        job = bar.add_task(f"{robot}: demonstrations", total=None)
+
+        def tell(done: int, total: int) -> None:
+            bar.update(job, completed=done, total=total)
+
+        report = probe(policy, tell)
+    for line in report.lines():
+        console.print(line, markup=False, highlight=False)
+    return report
+
+
 @dataclass(frozen=True)
 class EvalTeacher:
     """Teacher-forced: on each demonstration's own observations a few ticks before its gripper closes,
@@ -147,25 +172,16 @@ class EvalTeacher:
     out: Path | None = None  # also write the fits as JSON
 
     def run(self) -> None:
-        from chorus.console import progress
-        from chorus.eval.probes import checkpoints_of
         from chorus.eval.teacher import teacher_probe, write_json
-        from chorus.policy import Policy
 
-        ckpts = checkpoints_of(self.checkpoint, [self.robot])
-        path = ckpts.get(self.robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
-        policy = Policy.load(path, device=self.device)
-        with progress() as bar:
-            job = bar.add_task(f"{self.robot}: demonstrations", total=None)
-
-            def tell(done: int, total: int) -> None:
-                bar.update(job, completed=done, total=total)
-
-            report = teacher_probe(
+        report = _on_demonstrations(
+            self.checkpoint,
+            self.robot,
+            self.device,
+            lambda policy, tell: teacher_probe(
                 policy, self.data, self.robot, before=self.before, closed_above=self.closed_above, progress=tell
-            )
-        for line in report.lines():
-            console.print(line, markup=False, highlight=False)
+            ),
+        )
         if self.out is not None:
             write_json(report, self.out)
 
@@ -186,25 +202,16 @@ class EvalSensitivity:
     out: Path | None = None  # also write the table as JSON
 
     def run(self) -> None:
-        from chorus.console import progress
-        from chorus.eval.probes import checkpoints_of
         from chorus.eval.sensitivity import state_sensitivity, write_json
-        from chorus.policy import Policy
 
-        ckpts = checkpoints_of(self.checkpoint, [self.robot])
-        path = ckpts.get(self.robot, ckpts.get("team")) if isinstance(ckpts, dict) else ckpts
-        policy = Policy.load(path, device=self.device)
-        with progress() as bar:
-            job = bar.add_task(f"{self.robot}: demonstrations", total=None)
-
-            def tell(done: int, total: int) -> None:
-                bar.update(job, completed=done, total=total)
-
-            report = state_sensitivity(
+        report = _on_demonstrations(
+            self.checkpoint,
+            self.robot,
+            self.device,
+            lambda policy, tell: state_sensitivity(
                 policy, self.data, self.robot, bins=self.bins, ticks=self.ticks, seed=self.seed, progress=tell
-            )
-        for line in report.lines():
-            console.print(line, markup=False, highlight=False)
+            ),
+        )
         if self.out is not None:
             write_json(report, self.out)
 
