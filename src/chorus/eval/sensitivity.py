@@ -85,7 +85,7 @@ def state_sensitivity(
     robot: str,
     *,
     bins: Sequence[int] = (1, 6),
-    ticks: int = 8,
+    ticks: int = 4,
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
 ) -> SensitivityReport:
@@ -121,11 +121,11 @@ def state_sensitivity(
     dim_moves: list[np.ndarray] = []  # per tick: (shifts, groups)
     g = torch.Generator().manual_seed(seed)
     for n, e in enumerate(episodes):
-        length = team.robot(robot).dataset.episode(e).length
-        for t in np.unique(np.linspace(0, length - 1, ticks).round().astype(int)):
+        ep = team.robot(robot).dataset.episode(e)
+        for t in np.unique(np.linspace(0, ep.length - 1, ticks).round().astype(int)):
             it = tuples[tuples.tuple_index(robot, e, int(t))]
             item = {k: it[k] for k in ITEM_KEYS}
-            raw_state = np.asarray(tuples.raw(tuples.tuple_index(robot, e, int(t)))["state"], np.float64)
+            raw_state = ep.state[t].astype(np.float64)  # the state the tuple was cut from
             batch = [item, {**item, "images": {c: torch.zeros_like(v) for c, v in item["images"].items()}}]
             for d, k in shifts:
                 state = item["state"].clone()
