@@ -53,6 +53,55 @@ def test_a_camera_reading_policy_moves_with_blank_cameras_and_the_scene() -> Non
     assert rep.across[0] > 0.0  # the scenes' pictures differ, so do the plans
 
 
+class _Follows(_Reads):
+    """A stand-in whose chunk ends at a known fraction of its look target on each scene (it is told the
+    targets, in the order the probe visits the scenes: three queries a scene at one draw)."""
+
+    def __init__(self, targets: np.ndarray, gain: tuple[float, float]) -> None:
+        super().__init__("state")
+        self.targets, self.gain, self.calls = targets, np.asarray(gain), 0
+        self.y = self.spec.action_names.index("ee_y")
+
+    def infer(self, robot: str, query: dict) -> np.ndarray:
+        chunk = np.zeros((10, self.spec.action_dim), np.float32)  # (H, D)
+        end = 0.3 + self.gain * self.targets[self.calls // 3]
+        chunk[-1, [self.x, self.y]] = end
+        self.calls += 1
+        return chunk
+
+
+def _look_targets(seeds: range) -> np.ndarray:
+    from chorus.sim.team import SimTeam
+
+    out = []
+    for s in seeds:
+        team = SimTeam(get_task("basket_lift"), seed=s)
+        try:
+            out.append(team.task.look_target(team.world, "arx")[:2])
+        finally:
+            team.close()
+    return np.array(out)
+
+
+def test_the_probe_measures_how_far_a_plan_follows_its_target() -> None:
+    targets = _look_targets(range(1000, 1004))
+    assert np.all(targets.std(0) > 0.005)  # the basket moves between these scenes
+    rep = probe(_Follows(targets, (0.5, 1.0)), "basket_lift", "arx", scenes=4, draws=1)
+    np.testing.assert_allclose(rep.targets, targets)
+    gain, corr = rep.follows
+    np.testing.assert_allclose(gain, [0.5, 1.0], atol=1e-4)  # float32 chunks
+    np.testing.assert_allclose(corr, [1.0, 1.0], atol=1e-4)
+    assert "slope x 0.50, y 1.00 (correlation 1.00, 1.00)" in rep.lines()[-1]
+    still = probe(_Reads("state"), "basket_lift", "arx", scenes=4, draws=1)  # the t = 0 state: one place
+    np.testing.assert_allclose(still.follows[0], [0.0, 0.0], atol=1e-9)
+
+
+def test_the_probe_does_not_fit_a_slope_to_two_scenes() -> None:
+    rep = probe(_Reads("state"), "basket_lift", "arx", scenes=2, draws=1)
+    assert rep.targets is not None and rep.follows is None
+    assert "too few or too still to fit" in rep.lines()[-1]
+
+
 def test_probe_refuses_an_unknown_robot() -> None:
     with pytest.raises(ChorusError, match="knows no robot 'yam'"):
         probe(_Reads("state"), "basket_lift", "yam")

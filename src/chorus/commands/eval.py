@@ -64,8 +64,9 @@ class EvalGrasps:
 @dataclass(frozen=True)
 class EvalProbe:
     """What one robot's first plan depends on: over scenes' t = 0 observations, where its first chunk's
-    last end-effector target lies, and how far it moves with every camera blanked and with the state
-    blanked (set to the middle of its training range)."""
+    last end-effector target lies, how far it moves with every camera blanked and with the state blanked
+    (set to the middle of its training range), and how far it follows the robot's look target across the
+    scenes (slope 1: as far as the target moves)."""
 
     checkpoint: tyro.conf.Positional[Path]  # a CHORUS checkpoint or run directory
     task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`

@@ -6,9 +6,12 @@ task comes from the task itself (``Task.grasp_events``, ``Task.grasp_target``).
   episode every 0.5 s: each hand's offset, gripper command and base travel.
 - ``probe``: what a robot's first plan depends on. From scenes' t = 0 observations of one robot, where its
   first chunk's last end-effector target lies, per scene (over noise draws), and how far it moves when
-  every camera is blanked and when the state is blanked (set to the middle of its training range). A
-  policy that reads its cameras moves its plan with the scene and with blanked cameras; one that reads
-  time and position off its state moves with a blanked state instead.
+  every camera is blanked and when the state is blanked (set to the middle of its training range), and
+  how far it follows the robot's look target (``Task.look_target``) across the scenes: the slope and
+  correlation of the chunk's end on it. A policy that reads its cameras moves its plan with the scene and
+  with blanked cameras; one that reads time and position off its state moves with a blanked state
+  instead; one that finds its object has a slope near 1, where one that plans to where grasps happen on
+  average has a slope near 0 whatever it reads.
 """
 
 from __future__ import annotations
@@ -228,6 +231,25 @@ class ProbeReport:
     ends: np.ndarray  # (scenes, draws, 2): the chunk's last ee (x, y) target, m
     blank_cameras: np.ndarray  # (scenes,) how far the mean end moves with every camera blanked, m
     blank_state: np.ndarray  # (scenes,) ... with the state set to the middle of its training range, m
+    #: (scenes, 2) the robot's look target at t = 0 (``Task.look_target``: its grasp target in the frame of
+    #: its end-effector actions), x and y, m; None for a task without one
+    targets: np.ndarray | None = None
+
+    @property
+    def follows(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per axis (x, y), the slope and correlation of the mean chunk end on the look target across scenes
+        (slope 1: the plan moves with the target as far as the target moves); None without a target, under
+        three scenes or where the target does not move."""
+        if self.targets is None or len(self.scenes) < 3:
+            return None
+        t, e = self.targets, self.ends.mean(1)  # (S, 2), (S, 2)
+        dt, de = t - t.mean(0), e - e.mean(0)
+        var_t, var_e = (dt**2).sum(0), (de**2).sum(0)
+        if np.any(var_t < 1e-12):
+            return None
+        cov = (dt * de).sum(0)
+        corr = np.where(var_e > 0, cov / np.sqrt(var_t * np.maximum(var_e, 1e-30)), 0.0)
+        return cov / var_t, corr
 
     @property
     def across(self) -> np.ndarray:
@@ -254,6 +276,17 @@ class ProbeReport:
             "a blank state "
             f"{self.blank_state.mean() * 100:.1f} cm on average"
         )
+        if self.targets is not None:
+            spread = np.round(self.targets.std(0), 3)
+            follows = self.follows
+            if follows is None:
+                out.append(f"its look target spreads {spread} m across these scenes: too few or too still to fit")
+            else:
+                gain, corr = follows
+                out.append(
+                    f"follows its look target (spread {spread} m): slope x {gain[0]:.2f}, y {gain[1]:.2f} "
+                    f"(correlation {corr[0]:.2f}, {corr[1]:.2f}); a plan that ends on the target reads 1"
+                )
         return out
 
 
@@ -273,15 +306,18 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
     middle = ((stats.q01 + stats.q99) / 2).astype(np.float32)  # normalised to ~0: no time, no position
     cam = spec.cameras[0]
     seeds = list(range(seed, seed + scenes))
-    ends, blank_cam, blank_state = [], [], []
+    ends, blank_cam, blank_state, targets = [], [], [], []
     for s in seeds:
         team = SimTeam(get_task(task_name, TaskConfig((cam.height, cam.width))), seed=s)
         try:
             if robot not in team.handles:
                 raise ChorusError(f"task '{task_name}' has no robot '{robot}' (robots: {sorted(team.handles)})")
             obs = team.handles[robot].observe()
+            target = team.task.look_target(team.world, robot)  # (3,) or None
         finally:
             team.close()
+        if target is not None:
+            targets.append(np.asarray(target, np.float64)[:2])
         query = {"images": obs["images"], "state": np.asarray(obs["state"], np.float32)}
         dark = blank_cameras(query)
         still = {**query, "state": middle}
@@ -290,7 +326,8 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
         for blanked, out in ((dark, blank_cam), (still, blank_state)):
             moved = e.mean(0) - _chunk_ends(policy.infer, robot, blanked, draws, xy).mean(0)
             out.append(float(np.linalg.norm(moved)))
-    return ProbeReport(seeds, np.stack(ends), np.array(blank_cam), np.array(blank_state))
+    looked = np.stack(targets) if len(targets) == len(seeds) else None
+    return ProbeReport(seeds, np.stack(ends), np.array(blank_cam), np.array(blank_state), looked)
 
 
 def _chunk_ends(infer: Callable, robot: str, query: dict, draws: int, xy: list[int]) -> np.ndarray:
