@@ -107,6 +107,48 @@ def test_probe_refuses_an_unknown_robot() -> None:
         probe(_Reads("state"), "basket_lift", "yam")
 
 
+class _FollowsSolo(_Follows):
+    """The same, on a pretraining skill: it also records the instruction each query carries."""
+
+    def __init__(self, targets: np.ndarray, gain: tuple[float, float]) -> None:
+        super().__init__(targets, gain)
+        self.texts: list[str | None] = []
+
+    def infer(self, robot: str, query: dict) -> np.ndarray:
+        self.texts.append(query.get("task"))
+        return super().infer(robot, query)
+
+
+def test_the_probe_takes_a_pretraining_skill_and_tells_the_policy_its_instruction() -> None:
+    from chorus.sim.pretrain import SoloTask
+    from chorus.sim.team import SimTeam
+
+    targets, texts = [], []
+    for s in range(1000, 1004):
+        team = SimTeam(SoloTask("arx", "reach"), seed=s)
+        try:
+            targets.append(team.task.look_target(team.world, "arx")[:2])
+            texts.append(team.task.task_text)
+        finally:
+            team.close()
+    targets = np.array(targets)
+    assert np.all(targets.std(0) > 0.01) and len(set(texts)) > 1  # the ball moves, its colour changes
+    stand_in = _FollowsSolo(targets, (1.0, 0.25))
+    rep = probe(stand_in, "reach", "arx", scenes=4, draws=1)
+    np.testing.assert_allclose(rep.follows[0], [1.0, 0.25], atol=1e-4)
+    assert stand_in.texts == [t for t in texts for _ in range(3)]  # the plan, blank cameras, blank state
+    assert all(t.startswith("reach the ") and t.endswith(" ball") for t in texts)
+
+
+def test_a_pretraining_skill_takes_an_embodiment_and_an_unknown_task_names_both_kinds() -> None:
+    from chorus.eval.probes import probe_task
+
+    with pytest.raises(ChorusError, match="takes an embodiment as its robot"):
+        probe_task("reach", "yam_1")
+    with pytest.raises(ChorusError, match="or a pretraining task: reach, pick_place, push, drawer"):
+        probe_task("reachh", "arx")
+
+
 def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
     """A hand that closes 10 cm on the +x side of a target that moved away in -x reads as +100 mm (and
     |x| 100), not only as a distance; a robot that never closed reads nan rather than a number."""

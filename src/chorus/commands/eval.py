@@ -69,8 +69,10 @@ class EvalProbe:
     scenes (slope 1: as far as the target moves)."""
 
     checkpoint: tyro.conf.Positional[Path]  # a CHORUS checkpoint or run directory
-    task: tyro.conf.Positional[str]  # a name from `chorus sim tasks`
-    robot: tyro.conf.Positional[str]  # one of the task's robots
+    #: a name from `chorus sim tasks`, or a pretraining skill (reach, pick_place, push, drawer) for a
+    #: single-robot policy such as the tiny base
+    task: tyro.conf.Positional[str]
+    robot: tyro.conf.Positional[str]  # one of the task's robots (a pretraining skill's: kinova, arx, yam)
     scenes: int = 6  # scenes from --seed
     seed: int = 1000
     draws: int = 8  # noise draws per observation (the same draws for every scene and blanking)
@@ -79,11 +81,10 @@ class EvalProbe:
 
     def run(self) -> None:
         from chorus.errors import ChorusError
-        from chorus.eval.probes import probe
+        from chorus.eval.probes import probe, probe_task
         from chorus.policy import Policy, check_noise_scale
-        from chorus.sim.tasks import get_task
 
-        get_task(self.task)
+        probe_task(self.task, self.robot)
         check_noise_scale(self.noise_scale)
         if self.scenes < 1 or self.draws < 1:
             raise ChorusError(f"--scenes and --draws must be >= 1 (got {self.scenes}, {self.draws})")

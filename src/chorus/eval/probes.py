@@ -11,7 +11,8 @@ task comes from the task itself (``Task.grasp_events``, ``Task.grasp_target``).
   correlation of the chunk's end on it. A policy that reads its cameras moves its plan with the scene and
   with blanked cameras; one that reads time and position off its state moves with a blanked state
   instead; one that finds its object has a slope near 1, where one that plans to where grasps happen on
-  average has a slope near 0 whatever it reads.
+  average has a slope near 0 whatever it reads. It takes a team task, or a single-robot pretraining
+  skill (``probe_task``) for a base such as the tiny one, which is then told its episode's instruction.
 """
 
 from __future__ import annotations
@@ -292,7 +293,8 @@ class ProbeReport:
 
 def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int = 1000, draws: int = 8) -> ProbeReport:
     """``policy``: a loaded :class:`chorus.policy.Policy`. See the module's docstring."""
-    from chorus.sim.tasks import TaskConfig, get_task
+    from chorus.sim.pretrain import SoloTask
+    from chorus.sim.tasks import TaskConfig
     from chorus.sim.team import SimTeam
 
     if robot not in policy.robots:
@@ -308,7 +310,8 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
     seeds = list(range(seed, seed + scenes))
     ends, blank_cam, blank_state, targets = [], [], [], []
     for s in seeds:
-        team = SimTeam(get_task(task_name, TaskConfig((cam.height, cam.width))), seed=s)
+        task = probe_task(task_name, robot, TaskConfig((cam.height, cam.width)))
+        team = SimTeam(task, seed=s)
         try:
             if robot not in team.handles:
                 raise ChorusError(f"task '{task_name}' has no robot '{robot}' (robots: {sorted(team.handles)})")
@@ -319,6 +322,8 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
         if target is not None:
             targets.append(np.asarray(target, np.float64)[:2])
         query = {"images": obs["images"], "state": np.asarray(obs["state"], np.float32)}
+        if isinstance(task, SoloTask):  # a single-robot policy is told its episode's instruction
+            query["task"] = task.task_text
         dark = blank_cameras(query)
         still = {**query, "state": middle}
         e = _chunk_ends(policy.infer, robot, query, draws, xy)
@@ -328,6 +333,23 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
             out.append(float(np.linalg.norm(moved)))
     looked = np.stack(targets) if len(targets) == len(seeds) else None
     return ProbeReport(seeds, np.stack(ends), np.array(blank_cam), np.array(blank_state), looked)
+
+
+def probe_task(task_name: str, robot: str, config: Any = None) -> Any:
+    """A team task by name, or a single-robot pretraining skill (``reach``, ``pick_place``, ``push``,
+    ``drawer``) for the embodiment ``robot`` (``kinova``, ``arx``, ``yam``)."""
+    from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask
+    from chorus.sim.tasks import get_task
+
+    if task_name in FAMILIES:
+        if robot not in EMBODIMENTS:
+            kinds = ", ".join(EMBODIMENTS)
+            raise ChorusError(f"the pretraining task '{task_name}' takes an embodiment as its robot: {kinds}")
+        return SoloTask(robot, task_name, config)
+    try:
+        return get_task(task_name, config)
+    except ChorusError as err:
+        raise ChorusError(f"{err} (or a pretraining task: {', '.join(FAMILIES)})") from None
 
 
 def _chunk_ends(infer: Callable, robot: str, query: dict, draws: int, xy: list[int]) -> np.ndarray:
