@@ -68,6 +68,37 @@ def test_drawn_shares_match_reported_shares(three_robot, weighting):
     assert set(idx[(idx >= a) & (idx < b)].tolist()) == set(range(a, b))
 
 
+def test_tuple_weights_draw_early_frames_more_often_and_keep_the_robots_shares(three_robot):
+    t = three_robot.start_times()
+    kinova, yam = three_robot.robot_ranges["kinova"], three_robot.robot_ranges["yam_1"]
+    np.testing.assert_allclose(t[kinova[0] : kinova[0] + 10], np.arange(10) / 15)  # 15 Hz
+    np.testing.assert_allclose(t[yam[0] : yam[0] + 20], np.arange(20) / 30)  # 30 Hz
+    early = t < 0.2  # 3 of the Kinova's 10 frames an episode, 6 of a YAM's 20
+    w = np.where(early, 5.0, 1.0)
+    sampler = RobotSampler(three_robot, "balanced", num_samples=30000, seed=3, tuple_weights=w)
+    idx = np.fromiter(iter(sampler), dtype=np.int64)
+    for a, b in three_robot.robot_ranges.values():
+        mine = idx[(idx >= a) & (idx < b)]
+        assert len(mine) / len(idx) == pytest.approx(1 / 3, abs=0.015)  # shares as without weights
+        assert early[mine].mean() == pytest.approx(15 / 22, abs=0.02)  # 3 x 5 / (3 x 5 + 7), 30 / 44 alike
+        assert set(mine.tolist()) == set(range(a, b))  # late frames are still drawn
+    plain = np.fromiter(iter(RobotSampler(three_robot, "balanced", num_samples=30000, seed=3)), dtype=np.int64)
+    assert early[plain].mean() == pytest.approx(0.3, abs=0.02)
+
+
+def test_bad_tuple_weights_are_explained(three_robot):
+    n = len(three_robot)
+    with pytest.raises(ChorusError, match="finite non-negative"):
+        RobotSampler(three_robot, tuple_weights=np.ones(n - 1))
+    with pytest.raises(ChorusError, match="finite non-negative"):
+        RobotSampler(three_robot, tuple_weights=np.full(n, -1.0))
+    w = np.ones(n)
+    a, b = three_robot.robot_ranges["yam_2"]
+    w[a:b] = 0.0
+    with pytest.raises(ChorusError, match="leave robot 'yam_2' nothing to sample"):
+        RobotSampler(three_robot, tuple_weights=w)
+
+
 def test_sampler_is_deterministic_per_seed_and_epoch(three_robot):
     s = RobotSampler(three_robot, "balanced", num_samples=50, seed=7)
     first = list(s)

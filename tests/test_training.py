@@ -540,3 +540,28 @@ def test_look_weight_trains_on_collected_look_targets_and_needs_them(tmp_path: P
     assert len(looks) == 3 and all(np.isfinite(looks)) and all(v > 0 for v in looks)
     cfg = json.loads((ck.resolve_checkpoint(tmp_path / "runs/debug/look") / "train_config.json").read_text())
     assert cfg["look_weight"] == 0.5
+
+
+def test_early_weight_draws_a_runs_early_tuples_more_often(tmp_path: Path) -> None:
+    from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
+    from chorus.data.team import TeamDataset
+    from chorus.training.config import check_config
+    from chorus.training.data import build_data
+
+    root = write_synthetic_team(tmp_path / "team", episodes=4, seconds=2.0)
+    save_stats(root / NORM_STATS_NAME, compute_team_stats(TeamDataset(root)))
+
+    def early_share(**data) -> float:
+        data = dataclasses.replace(get_preset("debug").data, synthetic=False, path=str(root), **data)
+        cfg = debug(tmp_path, data=data)
+        built = build_data(cfg, root, horizon=4)
+        idx = built.sampler.draw(20000)
+        return float((built.train.start_times()[idx] < 0.5).mean())
+
+    plain = early_share()
+    assert plain == pytest.approx(0.25, abs=0.02)  # 0.5 s of every 2 s episode
+    assert early_share(early_weight=3.0, early_s=0.5) == pytest.approx(0.5, abs=0.02)  # 3 x 1 / (3 x 1 + 3)
+    assert early_share(early_weight=3.0, early_s=1.0) != pytest.approx(0.5, abs=0.02)  # the window is the flag's
+    for bad, msg in (({"early_weight": 0.0}, "early-weight"), ({"early_s": 0.0}, "early-s")):
+        with pytest.raises(ChorusError, match=msg):
+            check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, **bad)))

@@ -78,10 +78,25 @@ class RobotSampler(Sampler[int]):
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
+        tuple_weights: np.ndarray | None = None,
     ) -> None:
         self.ranges = dict(dataset.robot_ranges)
         self.weighting = weighting
         self._shares = robot_shares(dataset.robot_counts(), weighting)
+        #: per robot, the cumulative distribution of its tuples (None: uniform within every robot)
+        self._cdf: dict[str, np.ndarray] | None = None
+        if tuple_weights is not None:
+            w = np.asarray(tuple_weights, np.float64)
+            if w.shape != (len(dataset),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ChorusError(
+                    f"tuple weights must be {len(dataset)} finite non-negative numbers, got shape {w.shape}"
+                )
+            self._cdf = {}
+            for r, (a, b) in self.ranges.items():
+                c = np.cumsum(w[a:b])
+                if b > a and self._shares[r] > 0 and c[-1] <= 0:
+                    raise ChorusError(f"the tuple weights leave robot '{r}' nothing to sample")
+                self._cdf[r] = c / c[-1] if b > a and c[-1] > 0 else c
         self.num_samples = len(dataset) if num_samples is None else int(num_samples)
         self.seed, self.rank, self.world_size = seed, rank, world_size
         self.epoch = 0
@@ -102,7 +117,16 @@ class RobotSampler(Sampler[int]):
         robots = rng.choice(len(names), size=n, p=[self._shares[r] for r in names])
         lo = np.array([self.ranges[r][0] for r in names])
         size = np.array([self.ranges[r][1] - self.ranges[r][0] for r in names])
-        return lo[robots] + (rng.random(n) * size[robots]).astype(np.int64)
+        u = rng.random(n)
+        if self._cdf is None:
+            return lo[robots] + (u * size[robots]).astype(np.int64)
+        out = np.empty(n, np.int64)
+        for j, r in enumerate(names):
+            pick = robots == j
+            if pick.any():
+                k = np.searchsorted(self._cdf[r], u[pick], side="right")
+                out[pick] = lo[j] + np.minimum(k, size[j] - 1)
+        return out
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.draw(self.num_samples).tolist())

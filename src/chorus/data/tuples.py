@@ -193,6 +193,11 @@ class TeamTupleDataset(torch.utils.data.Dataset):
     def robot_counts(self) -> dict[str, int]:
         return {name: b - a for name, (a, b) in self.robot_ranges.items()}
 
+    def start_times(self) -> np.ndarray:
+        """(N,) each tuple's start within its episode, s (its frame over its robot's rate)."""
+        fps = np.array([float(r.fps) for r in self.team.robots])
+        return self._index[:, 2] / fps[self._index[:, 0]]
+
     def at_frame(self, robot: str, frame: int) -> np.ndarray:
         """Indices of ``robot``'s tuples that start at ``frame`` of an episode (one per episode that long)."""
         names = [t.name for t in self.team.robots]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
@@ -50,6 +51,11 @@ class DataConfig:
     #: real state dim of each training tuple, so that a difference of a few state bins (a wrist's tracking
     #: error against a demonstrator's exactly held pose) cannot mark a task's phase; never at serving
     state_noise: float = 0.0
+    #: tuples that start in the first ``early_s`` seconds of their episode are drawn this many times as
+    #: often as the robot's other tuples (the robots' shares unchanged): the frames before a robot has
+    #: moved are the only ones whose plan its own state cannot tell, and they are a few percent of a corpus
+    early_weight: float = 1.0
+    early_s: float = 1.0  # how long "early" lasts, s (only with early_weight != 1)
     #: train (and serve) with no camera at all: every image slot absent (the "without images" ablation);
     #: recorded in the checkpoint, so the served policy is as blind as it was trained
     blind: bool = False
@@ -173,6 +179,10 @@ def check_config(config: TrainConfig) -> None:
         raise ChorusError(f"--data.state-dropout must be in [0, 1), got {config.data.state_dropout}")
     if not 0.0 <= config.data.state_noise < 1.0:
         raise ChorusError(f"--data.state-noise must be in [0, 1) (normalised units), got {config.data.state_noise}")
+    if not (config.data.early_weight > 0 and math.isfinite(config.data.early_weight)):
+        raise ChorusError(f"--data.early-weight must be a finite number > 0 (1: off), got {config.data.early_weight}")
+    if not config.data.early_s > 0:
+        raise ChorusError(f"--data.early-s must be > 0 seconds, got {config.data.early_s}")
     if not config.data.min_spread > 0:
         raise ChorusError(f"--data.min-spread must be > 0 (data units; default 1e-4), got {config.data.min_spread}")
     if not config.look_weight >= 0:

@@ -147,7 +147,10 @@ def build_data(config: TrainConfig, root: Path, horizon: int) -> TrainData:
     weighting = dict(d.robot_weights) if d.robot_weights else d.weighting
     if d.robot_weights and d.weighting == "balanced":
         raise ChorusError("data.robot_weights multiply per-tuple weights; use them with weighting 'uniform'")
-    sampler = RobotSampler(train, weighting, seed=config.seed, rank=0, world_size=1)  # one global stream
+    early = None
+    if d.early_weight != 1.0:
+        early = np.where(train.start_times() < d.early_s, d.early_weight, 1.0)  # (N,)
+    sampler = RobotSampler(train, weighting, seed=config.seed, rank=0, world_size=1, tuple_weights=early)  # one stream
     return TrainData(source, stats, train, val, sampler)
 
 
