@@ -83,3 +83,48 @@ def test_repatch_keeps_what_the_model_learned(capsys, tmp_path: Path) -> None:
     assert actions.shape == (2, new.config.action_horizon, 32) and torch.isfinite(actions).all()
     code, _, err = run(capsys, "model", "repatch", src, tmp_path / "p12", "--patch-size", "12")
     assert code == 2 and "not a multiple" in err
+
+
+def test_restem_sees_below_a_patch_and_keeps_every_other_weight(capsys, tmp_path: Path) -> None:
+    from chorus.models.pi05.model import Observation, set_precision
+    from chorus.models.weights import load_pretrained, vision_from_shapes
+
+    src = tmp_path / "plain"
+    assert run(capsys, "model", "random", src, "--config", "pi05_dummy", "--seed", "3")[0] == 0  # 32 px, 8 px patches
+    code, out, err = run(capsys, "model", "restem", src, tmp_path / "stem", "--stem", "8", "16")
+    assert code == 0, err
+    assert "then a 2 px patch conv (16 tokens per camera)" in out
+    old, _ = load_pretrained(src)
+    new, report = load_pretrained(tmp_path / "stem")  # config.json carries the stem
+    v = new.config.vision
+    assert report.ok and v.stem == (8, 16) and v.patch_size == 8 and v.num_tokens == old.config.vision.num_tokens
+    shapes = {k: tuple(t.shape) for k, t in new.state_dict().items()}
+    assert vision_from_shapes(shapes, num_heads=v.num_heads) == v  # and so do the weights alone
+    assert shapes["vision.embeddings.stem.0.weight"] == (8, 3, 3, 3)
+    assert shapes["vision.embeddings.patch_embedding.weight"] == (v.width, 16, 2, 2)
+    o, n = old.state_dict(), new.state_dict()
+    for k in o:
+        if not k.startswith("vision.embeddings.patch_embedding"):
+            assert torch.equal(o[k], n[k]), k  # position embeddings, tower layers, VLM, expert
+    # A one-pixel change away from a token's border moves that token only (a token at column t sees pixels
+    # 8t-3 .. 8t+7 through the stem), and two pixels of the same 8 px patch move it differently.
+    img = torch.rand(1, 3, 32, 32) * 2 - 1
+    emb = new.vision.embeddings
+    with torch.no_grad():
+        base = emb(img)  # (1, 16, W)
+        moved = []
+        for y, x in ((9, 9), (12, 11)):  # both in the token at row 1, column 1
+            poke = img.clone()
+            poke[0, :, y, x] = 1.0
+            moved.append((emb(poke) - base)[0])  # (16, W)
+    for d in moved:
+        assert d.abs().sum(-1).nonzero().flatten().tolist() == [5]
+    assert not torch.allclose(moved[0][5], moved[1][5])
+    actions = new.sample_actions(Observation.fake(new.config, batch_size=2, slots=("top", "wrist")))
+    assert actions.shape == (2, new.config.action_horizon, 32) and torch.isfinite(actions).all()
+    half = set_precision(new, "bfloat16")
+    assert half.vision.embeddings.stem[0].weight.dtype == torch.float32  # as the patch conv
+    code, _, err = run(capsys, "model", "restem", src, tmp_path / "deep", "--stem", "4", "4", "4", "4")
+    assert code == 2 and "patch_size divisible by 16" in err and err.count("\n") == 1
+    code, _, err = run(capsys, "model", "repatch", tmp_path / "stem", tmp_path / "p16", "--patch-size", "16")
+    assert code == 2 and "convolutional stem" in err

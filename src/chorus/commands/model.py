@@ -1,4 +1,4 @@
-"""`chorus model configs | inspect | random | repatch`: what a configuration or a checkpoint directory holds."""
+"""`chorus model configs | inspect | random | repatch | restem`: what a configuration or a checkpoint holds."""
 
 from __future__ import annotations
 
@@ -141,6 +141,32 @@ class ModelRepatch:
 
 
 @dataclass(frozen=True)
+class ModelRestem:
+    """Put a convolutional stem in front of a trained backbone's vision tower (3x3 stride-2 convolutions,
+    then a smaller patch conv; the same tokens per camera). The stem and the patch conv start fresh,
+    every other weight is kept. Train it further (``chorus train ... --init OUT``) before use."""
+
+    src: tyro.conf.Positional[Path]  # a checkpoint (`chorus train` run step or export) or a weights directory
+    out: tyro.conf.Positional[Path]  # new directory (model.safetensors + config.json, CHORUS layout)
+    stem: tuple[int, ...] = (24, 48, 96)  # output channels of each stride-2 convolution
+
+    def run(self) -> None:
+        from chorus.checkpoint import load_weights
+        from chorus.models.surgery import restem_vision
+        from chorus.models.weights import save_pretrained
+
+        require_new_dir(self.out)
+        model, _ = load_weights(self.src)
+        new = restem_vision(model, self.stem)
+        save_pretrained(new, self.out)
+        v = new.config.vision
+        console.print(
+            f"ok: vision stem {v.stem} then a {v.patch_kernel} px patch conv ({v.num_tokens} tokens per camera) "
+            f"written to {self.out}"
+        )
+
+
+@dataclass(frozen=True)
 class ModelMemory:
     """How much memory one training step takes: parameters, gradients, optimizer state, activations per
     layer, the peak, and the micro-batch x accumulation that fits a card (`--budget 24GB`)."""
@@ -210,12 +236,13 @@ ModelCommand = (
     | Annotated[ModelInspect, tyro.conf.subcommand("inspect")]
     | Annotated[ModelRandom, tyro.conf.subcommand("random")]
     | Annotated[ModelRepatch, tyro.conf.subcommand("repatch")]
+    | Annotated[ModelRestem, tyro.conf.subcommand("restem")]
 )
 
 
 @dataclass(frozen=True)
 class Model:
-    """The π0.5 backbone: configs, memory, inspect, random, repatch."""
+    """The π0.5 backbone: configs, memory, inspect, random, repatch, restem."""
 
     cmd: ModelCommand
 

@@ -46,18 +46,29 @@ class GemmaConfig:
 
 @dataclass(frozen=True)
 class VisionConfig:
-    """A SigLIP-style ViT: patch conv, learned positions, pre-LN blocks, final LayerNorm."""
+    """A SigLIP-style ViT: patch conv, learned positions, pre-LN blocks, final LayerNorm; optionally a
+    convolutional stem in front of the patch conv (Xiao et al. 2021, "Early convolutions help transformers
+    see better"), which keeps the token count and sees below a patch's size."""
 
     image_size: int  # square input side, pixels
-    patch_size: int  # conv kernel = stride, pixels
+    patch_size: int  # conv kernel = stride, pixels (with a stem: the pixels one token covers)
     width: int
     depth: int
     mlp_dim: int
     num_heads: int
+    #: output channels of 3x3 stride-2 convolutions (GELU after each) ahead of the patch conv, which then
+    #: takes patch_size / 2^len(stem) of the stem's output per token; () is SigLIP's single patch conv
+    stem: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "stem", tuple(int(c) for c in self.stem))  # JSON gives a list
         if self.image_size % self.patch_size:
             raise ChorusError(f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}")
+        if any(c < 1 for c in self.stem) or self.patch_size % (2 ** len(self.stem)):
+            raise ChorusError(
+                f"a stem of {len(self.stem)} stride-2 convolutions needs a patch_size divisible by "
+                f"{2 ** len(self.stem)} and positive channels, got patch_size={self.patch_size}, stem={self.stem}"
+            )
         if self.width % self.num_heads:
             raise ChorusError(f"vision width={self.width} is not a multiple of num_heads={self.num_heads}")
 
@@ -65,6 +76,11 @@ class VisionConfig:
     def num_tokens(self) -> int:
         """Image tokens per camera."""
         return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def patch_kernel(self) -> int:
+        """The patch conv's kernel and stride, on the stem's output (the image itself without a stem)."""
+        return self.patch_size // (2 ** len(self.stem))
 
 
 GEMMA_VARIANTS: dict[str, GemmaConfig] = {
@@ -82,6 +98,10 @@ VISION_VARIANTS: dict[str, VisionConfig] = {
     # 16 tokens per 64 px camera: the prefix of two cameras + prompt is ~70 tokens instead of ~165, which
     # makes a CPU training step about twice as fast (docs/model.md).
     "tiny/16": VisionConfig(image_size=64, patch_size=16, width=96, depth=3, mlp_dim=192, num_heads=4),
+    # the same 16 tokens, through three stride-2 convolutions (64 -> 32 -> 16 -> 8 px) and a 2x2 patch conv
+    "tiny/16c": VisionConfig(
+        image_size=64, patch_size=16, width=96, depth=3, mlp_dim=192, num_heads=4, stem=(24, 48, 96)
+    ),
     "micro/8": VisionConfig(image_size=32, patch_size=8, width=32, depth=1, mlp_dim=64, num_heads=2),
 }
 
@@ -191,6 +211,7 @@ register_model_config(
 )
 # Trains on a laptop CPU: 64 px cameras in 16 px patches (16 tokens each), ~1.7 M parameters, the offline tokenizer.
 register_model_config("pi05_tiny", build_config("tiny_vlm", "tiny_expert", "tiny/16", max_token_len=96))
+register_model_config("pi05_tiny_stem", build_config("tiny_vlm", "tiny_expert", "tiny/16c", max_token_len=96))
 # openpi's `dummy` Gemma widths for both streams, with a micro vision tower: for fast tests.
 register_model_config(
     "pi05_dummy", build_config("dummy", "dummy", "micro/8", max_token_len=64, action_horizon=8, vocab_size=1024)

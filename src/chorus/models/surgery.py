@@ -40,6 +40,10 @@ def repatch_vision(model: Pi05Model, patch_size: int) -> Pi05Model:
             f"patch size {patch_size} does not divide the image side {old.image_size}: choose a multiple of "
             f"{old.patch_size} that does"
         )
+    if old.stem:
+        raise ChorusError(
+            "this tower has a convolutional stem; re-patching tiles a pixel kernel, so it takes towers without one"
+        )
     k = patch_size // old.patch_size
     names = dict(model.config.names)
     if "vision" in names:
@@ -54,6 +58,26 @@ def repatch_vision(model: Pi05Model, patch_size: int) -> Pi05Model:
     grid = pos.T.reshape(1, old.width, g, g)
     pooled = F.avg_pool2d(grid, k)  # (1, W, g/k, g/k)
     state["vision.embeddings.position_embedding.weight"] = pooled.reshape(old.width, -1).T.contiguous()
+    with torch.no_grad():
+        new.load_state_dict(state, strict=True)
+    return new
+
+
+def restem_vision(model: Pi05Model, stem: tuple[int, ...]) -> Pi05Model:
+    """A new model whose vision tower sees through a convolutional stem of these channels (``()``: none),
+    its token count unchanged. The stem and the patch conv after it start from a fresh initialisation
+    (their input changed); every other weight, position embeddings included, is copied unchanged."""
+    old = model.config.vision
+    vision = dataclasses.replace(old, stem=tuple(stem))  # checks that the patch size allows the stem
+    names = dict(model.config.names)
+    if "vision" in names:
+        names["vision"] = f"{names['vision'].split('+')[0]}+stem{'-'.join(str(c) for c in vision.stem)}"
+    new = Pi05Model(model.config.replace(vision=vision, names=names))
+    fresh = ("vision.embeddings.stem.", "vision.embeddings.patch_embedding.")
+    state = new.state_dict()
+    for name, t in model.state_dict().items():
+        if not name.startswith(fresh):
+            state[name] = t.detach().clone()
     with torch.no_grad():
         new.load_state_dict(state, strict=True)
     return new

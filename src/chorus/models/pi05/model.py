@@ -397,7 +397,14 @@ class Pi05Model(nn.Module):
 
 
 #: Parameters that stay float32 when the rest of the model is cast to bfloat16 (openpi's choice).
-FLOAT32_PARAMS = ("patch_embedding", "position_embedding", "input_layernorm", "post_attention_layernorm", ".norm.")
+FLOAT32_PARAMS = (
+    "patch_embedding",
+    "embeddings.stem.",
+    "position_embedding",
+    "input_layernorm",
+    "post_attention_layernorm",
+    ".norm.",
+)
 
 
 def set_precision(model: Pi05Model, dtype: str) -> Pi05Model:

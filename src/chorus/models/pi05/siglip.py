@@ -7,6 +7,8 @@ checkpoint's ``vision_tower.vision_model.*`` loads by prefix.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 import torch.nn.functional as F
 import torch.utils.checkpoint
@@ -20,12 +22,21 @@ LN_EPS = 1e-6
 class SiglipEmbeddings(nn.Module):
     def __init__(self, cfg: VisionConfig) -> None:
         super().__init__()
-        self.patch_embedding = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        chans = (3, *cfg.stem)
+        if cfg.stem:  # absent without one, so SigLIP checkpoints keep their keys
+            self.stem = nn.ModuleList(
+                nn.Conv2d(a, b, kernel_size=3, stride=2, padding=1) for a, b in itertools.pairwise(chans)
+            )
+        k = cfg.patch_kernel
+        self.patch_embedding = nn.Conv2d(chans[-1], cfg.width, kernel_size=k, stride=k)
         self.position_embedding = nn.Embedding(cfg.num_tokens, cfg.width)
 
     def forward(self, images: Tensor) -> Tensor:
         """(B, 3, S, S) in [-1, 1] -> (B, S²/p², W)."""
-        x = self.patch_embedding(images.to(self.patch_embedding.weight.dtype))  # (B, W, S/p, S/p)
+        x = images.to(self.patch_embedding.weight.dtype)
+        for conv in getattr(self, "stem", ()):
+            x = F.gelu(conv(x), approximate="tanh")  # (B, C_i, S/2^i, S/2^i)
+        x = self.patch_embedding(x)  # (B, W, S/p, S/p)
         x = x.flatten(2).transpose(1, 2)
         return x + self.position_embedding.weight[None]
 
