@@ -104,6 +104,21 @@ def test_user_presets_register_from_a_plugin_module(tmp_path: Path, monkeypatch,
     assert ck.list_checkpoints(tmp_path / "runs" / "my_team" / "x")[-1].name == "1"
 
 
+def test_plugins_hold_for_every_command_not_only_train(tmp_path: Path, monkeypatch, capsys) -> None:
+    (tmp_path / "my_models.py").write_text(
+        "from chorus.models.config import build_config, register_model_config\n"
+        "register_model_config('pi05_tiny_from_a_plugin', build_config('tiny_vlm', 'tiny_expert', 'tiny/8'))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("CHORUS_PLUGINS", "my_models")
+    code, out, err = run(capsys, "model", "configs")
+    assert code == 0, err
+    assert "pi05_tiny_from_a_plugin" in out
+    monkeypatch.setenv("CHORUS_PLUGINS", "no_such_plugin_module")
+    code, _, err = run(capsys, "model", "configs")
+    assert code == 2 and "CHORUS_PLUGINS names 'no_such_plugin_module'" in err and err.count("\n") == 1
+
+
 # ---------------------------------------------------------------------------------------- the loop
 def test_debug_trains_two_steps_from_the_command_line(tmp_path: Path, capsys) -> None:
     code, _, err = run(

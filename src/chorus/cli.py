@@ -3,7 +3,7 @@
 Groups and commands:
   data info | validate | stats | team-create | synth | tour   team datasets
   embodiments list | show                               registered robots
-  model configs | inspect | random                      the π0.5 backbone and its checkpoints
+  model configs | inspect | random | repatch | restem   the π0.5 backbone and its checkpoints
   sim tasks | collect | play | perturb | collect-pretrain | cues   simulated teams (MuJoCo)
   train PRESET --exp-name NAME [overrides] | train --list    training runs (presets: `chorus train --list`)
   serve CHECKPOINT [--host 127.0.0.1] [--port 8000] [--robot NAME]   the policy server
@@ -47,6 +47,9 @@ Command = (
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     try:
+        from chorus.training.presets import load_plugins
+
+        load_plugins()  # CHORUS_PLUGINS' presets, model configs and prompt hooks hold for every command
         if args[:1] == ["train"]:  # presets are a runtime registry, so this group parses on its own
             from chorus.commands.train import main as train_main
 
