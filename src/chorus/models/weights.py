@@ -132,7 +132,8 @@ def vision_from_shapes(shapes: dict[str, tuple[int, ...]], num_heads: int | None
     """The vision tower's sizes from its weights. Heads are not stored: 16 for So400m (width 1152), else
     one per 64 channels, unless given."""
     patch = _need(shapes, "vision.embeddings.patch_embedding.weight")
-    stem = tuple(shapes[f"vision.embeddings.stem.{i}.weight"][0] for i in range(_count_stem(shapes)))
+    n_stem = _count_layers(shapes, "vision.embeddings.stem.")  # 0 for SigLIP's own towers
+    stem = tuple(shapes[f"vision.embeddings.stem.{i}.weight"][0] for i in range(n_stem))
     width, p = patch[0], patch[2] * 2 ** len(stem)
     n = _need(shapes, "vision.embeddings.position_embedding.weight")[0]
     side = math.isqrt(n)
@@ -145,14 +146,6 @@ def vision_from_shapes(shapes: dict[str, tuple[int, ...]], num_heads: int | None
         mlp_dim=_need(shapes, "vision.encoder.layers.0.mlp.fc1.weight")[0],
         num_heads=num_heads or (16 if width == 1152 else max(1, width // 64)),
     )
-
-
-def _count_stem(shapes: dict[str, tuple[int, ...]]) -> int:
-    """How many stem convolutions the weights hold (0 for SigLIP's own towers)."""
-    n = 0
-    while f"vision.embeddings.stem.{n}.weight" in shapes:
-        n += 1
-    return n
 
 
 def infer_config(shapes: dict[str, tuple[int, ...]], meta: dict[str, Any]) -> Pi05Config:

@@ -23,10 +23,10 @@ class SiglipEmbeddings(nn.Module):
     def __init__(self, cfg: VisionConfig) -> None:
         super().__init__()
         chans = (3, *cfg.stem)
-        if cfg.stem:  # absent without one, so SigLIP checkpoints keep their keys
-            self.stem = nn.ModuleList(
-                nn.Conv2d(a, b, kernel_size=3, stride=2, padding=1) for a, b in itertools.pairwise(chans)
-            )
+        # empty without a stem: no parameters, so SigLIP checkpoints keep their keys
+        self.stem = nn.ModuleList(
+            nn.Conv2d(a, b, kernel_size=3, stride=2, padding=1) for a, b in itertools.pairwise(chans)
+        )
         k = cfg.patch_kernel
         self.patch_embedding = nn.Conv2d(chans[-1], cfg.width, kernel_size=k, stride=k)
         self.position_embedding = nn.Embedding(cfg.num_tokens, cfg.width)
@@ -34,7 +34,7 @@ class SiglipEmbeddings(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         """(B, 3, S, S) in [-1, 1] -> (B, S²/p², W)."""
         x = images.to(self.patch_embedding.weight.dtype)
-        for conv in getattr(self, "stem", ()):
+        for conv in self.stem:
             x = F.gelu(conv(x), approximate="tanh")  # (B, C_i, S/2^i, S/2^i)
         x = self.patch_embedding(x)  # (B, W, S/p, S/p)
         x = x.flatten(2).transpose(1, 2)
