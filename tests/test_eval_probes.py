@@ -149,6 +149,27 @@ def test_a_pretraining_skill_takes_an_embodiment_and_an_unknown_task_names_both_
         probe_task("reachh", "arx")
 
 
+def test_the_probe_asks_in_the_scenes_it_is_given_and_a_team_task_refuses_them() -> None:
+    from chorus.eval.probes import probe_task
+    from chorus.sim.solo_scene import SoloScene
+
+    class _Sees(_FollowsSolo):
+        def infer(self, robot: str, query: dict) -> np.ndarray:
+            self.images = [*getattr(self, "images", []), query["images"]["top"].copy()]
+            return super().infer(robot, query)
+
+    hard = SoloScene(object_scale=2.0, distractors=2)
+    seen = []
+    for scene in (None, hard):
+        stand_in = _Sees(np.zeros((2, 2)), (0.0, 0.0))
+        probe(stand_in, "reach", "arx", scenes=2, draws=1, scene=scene)
+        seen.append(stand_in.images[0].astype(int))
+    assert np.abs(seen[0] - seen[1]).sum(-1).astype(bool).sum() > 60  # a larger ball and two more
+    assert probe_task("reach", "arx", scene=hard).solo_scene == hard
+    with pytest.raises(ChorusError, match="the team task 'basket_lift' has its own"):
+        probe_task("basket_lift", "arx", scene=hard)
+
+
 def test_grasp_report_gives_the_side_of_the_target_a_hand_closes_on() -> None:
     """A hand that closes 10 cm on the +x side of a target that moved away in -x reads as +100 mm (and
     |x| 100), not only as a distance; a robot that never closed reads nan rather than a number."""

@@ -12,7 +12,8 @@ from chorus.data.lerobot_v3 import LeRobotV3Dataset
 from chorus.data.tuples import TeamTupleDataset, TupleConfig, split_source
 from chorus.errors import ChorusError
 from chorus.sim.collect import LOOK_TARGET_NAMES
-from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask, collect_pretrain
+from chorus.sim.pretrain import COLOURS, EMBODIMENTS, FAMILIES, SoloTask, collect_pretrain
+from chorus.sim.solo_scene import SoloScene
 from chorus.sim.tasks import TaskConfig
 from chorus.sim.team import SimTeam
 
@@ -94,3 +95,68 @@ def test_bad_names(tmp_path: Path) -> None:
     with pytest.raises(ChorusError, match="unknown pretraining task 'fly'"):
         SoloTask("yam", "fly")
     assert set(EMBODIMENTS) == {"kinova", "arx", "yam"}
+
+
+def _pixels_of(team: SimTeam, robot: str, geom: str, hw: tuple[int, int] = (64, 64)) -> int:
+    import mujoco
+
+    seg = team.world.render(f"{robot}/top", *hw, segmentation=True)
+    is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+    return int((is_geom & (seg[..., 0] == team.world.geom_id(geom))).sum())
+
+
+def _first_rgba(team: SimTeam, geom: str) -> tuple[float, ...]:
+    return tuple(np.round(team.model.geom_rgba[team.world.geom_id(geom)], 3))
+
+
+@pytest.mark.parametrize("family", ["reach", "pick_place", "push"])
+def test_a_harder_scene_keeps_the_object_and_adds_other_coloured_distractors(family: str) -> None:
+    """Scale 2 makes the object to find ~4x the pixels in the head view, in the same place as the default
+    scene of the same seed; each distractor is another colour than anything the instruction names, and
+    stands apart from the object, its goal and a push's path."""
+    for seed in (3, 4):
+        plain, hard = SoloTask("arx", family), SoloTask("arx", family, scene=SoloScene(object_scale=2.0, distractors=2))
+        teams = [SimTeam(t, seed=seed) for t in (plain, hard)]
+        try:
+            assert plain.task_text == hard.task_text
+            geom = "target" if family == "reach" else "object"
+            where = [t.world.data.geom_xpos[t.world.geom_id(geom)][:2].copy() for t in teams]
+            np.testing.assert_allclose(where[0], where[1], atol=1e-6)
+            assert _pixels_of(teams[1], "arx", geom) >= 3 * _pixels_of(teams[0], "arx", geom) > 0
+            assert len(hard.layout.distractors) == 2 and not plain.layout.distractors
+            named = {COLOURS[w] for w in hard.task_text.split() if w in COLOURS}
+            named_rgba = {tuple(np.round([float(v) for v in c.split()], 3)) for c in named}
+            for i, (colour, p) in enumerate(hard.layout.distractors):
+                assert _first_rgba(teams[1], f"distractor{i}") not in named_rgba and COLOURS[colour] not in named
+                assert _pixels_of(teams[1], "arx", f"distractor{i}") > 0  # the head camera sees it
+                if family == "reach":
+                    assert np.linalg.norm(p - hard.layout.target) >= 0.1 - 1e-9
+                else:
+                    lay = hard.layout
+                    assert np.linalg.norm(p[:2] - np.array(lay.obj)) >= 0.09 - 1e-9
+                    assert np.linalg.norm(p[:2] - np.array(lay.goal)) >= 0.09 - 1e-9
+        finally:
+            for t in teams:
+                t.close()
+
+
+def test_the_drawer_ignores_distractors_and_bad_scenes_are_refused() -> None:
+    task = SoloTask("yam", "drawer", scene=SoloScene(distractors=3))
+    team = SimTeam(task, seed=0)
+    try:
+        assert not any(team.model.geom(i).name.startswith("distractor") for i in range(team.model.ngeom))
+    finally:
+        team.close()
+    with pytest.raises(ChorusError, match=r"object-scale must be within \[0.5, 2.5\]"):
+        SoloScene(object_scale=4.0)
+    with pytest.raises(ChorusError, match=r"distractors must be within \[0, 3\]"):
+        SoloScene(distractors=-1)
+
+
+def test_a_harder_corpus_records_its_scene(tmp_path: Path) -> None:
+    scene = SoloScene(object_scale=1.5, distractors=1)
+    counts = collect_pretrain(
+        tmp_path / "pre", episodes_per_task=1, embodiments=("arx",), families=("reach",), image_hw=(32, 32), scene=scene
+    )
+    assert counts["arx"]["reach"] == 1
+    assert SoloCorpus(tmp_path / "pre").scene == {"object_scale": 1.5, "distractors": 1}

@@ -13,6 +13,7 @@ import tyro
 
 from chorus.console import console
 from chorus.runtime.settings import EvalSettings
+from chorus.sim.solo_scene import SoloScene
 
 
 @dataclass(frozen=True)
@@ -78,18 +79,22 @@ class EvalProbe:
     draws: int = 8  # noise draws per observation (the same draws for every scene and blanking)
     noise_scale: float = 1.0  # the sampler's noise scale (1: π0.5's sampling, so draws differ)
     device: str = "cpu"
+    #: a pretraining skill's scenes (as its corpus was collected: `scene` in its corpus.json)
+    scene: SoloScene = field(default_factory=SoloScene)
 
     def run(self) -> None:
         from chorus.errors import ChorusError
         from chorus.eval.probes import probe, probe_task
         from chorus.policy import Policy, check_noise_scale
 
-        probe_task(self.task, self.robot)
+        probe_task(self.task, self.robot, scene=self.scene)
         check_noise_scale(self.noise_scale)
         if self.scenes < 1 or self.draws < 1:
             raise ChorusError(f"--scenes and --draws must be >= 1 (got {self.scenes}, {self.draws})")
         policy = Policy.load(self.checkpoint, device=self.device, noise_scale=self.noise_scale)
-        report = probe(policy, self.task, self.robot, scenes=self.scenes, seed=self.seed, draws=self.draws)
+        report = probe(
+            policy, self.task, self.robot, scenes=self.scenes, seed=self.seed, draws=self.draws, scene=self.scene
+        )
         for line in report.lines():
             console.print(line, markup=False, highlight=False)
 

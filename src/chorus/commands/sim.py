@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -11,6 +11,7 @@ import tyro
 
 from chorus.console import console, err_console, progress, table
 from chorus.errors import ChorusError, require_new_dir
+from chorus.sim.solo_scene import SoloScene
 
 
 def _hw(image_size: int) -> tuple[int, int]:
@@ -209,6 +210,7 @@ class SimCollectPretrain:
     tasks: tuple[str, ...] = ("reach", "pick_place", "push", "drawer")
     seed: int = 0
     image_size: int = 64
+    scene: SoloScene = field(default_factory=SoloScene)  # larger objects to find, other-coloured distractors
 
     def run(self) -> None:
         from chorus.sim.pretrain import SoloTask, collect_pretrain
@@ -238,6 +240,7 @@ class SimCollectPretrain:
                 families=self.tasks,
                 seed=self.seed,
                 image_hw=hw,
+                scene=self.scene,
                 progress=update,
             )
         t = table(f"pretraining corpus -> {self.out}", "embodiment", *self.tasks)

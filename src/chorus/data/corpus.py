@@ -27,8 +27,11 @@ CORPUS_NAME = "corpus.json"
 CORPUS_FORMAT = "chorus.corpus/v1"
 
 
-def write_corpus_manifest(root: str | Path, name: str, robots: list[tuple[str, EmbodimentSpec, str]]) -> Path:
-    """``robots``: (name, spec, role) per robot, whose dataset is ``<root>/<name>``."""
+def write_corpus_manifest(
+    root: str | Path, name: str, robots: list[tuple[str, EmbodimentSpec, str]], *, scene: dict | None = None
+) -> Path:
+    """``robots``: (name, spec, role) per robot, whose dataset is ``<root>/<name>``; ``scene``: how its
+    scenes were made (``SoloCorpus.scene``, for whoever probes a model trained on it)."""
     root = Path(root)
     entries = [
         dataclasses.asdict(
@@ -37,7 +40,10 @@ def write_corpus_manifest(root: str | Path, name: str, robots: list[tuple[str, E
         for n, s, role in robots
     ]
     path = root / CORPUS_NAME
-    atomic_write_json(path, {"format": CORPUS_FORMAT, "name": name, "robots": entries})
+    obj = {"format": CORPUS_FORMAT, "name": name, "robots": entries}
+    if scene is not None:
+        obj["scene"] = scene
+    atomic_write_json(path, obj)
     return path
 
 
@@ -53,6 +59,10 @@ class SoloCorpus:
         if not isinstance(obj, dict) or obj.get("format") != CORPUS_FORMAT:
             raise DataError(path, "format", f"expected '{CORPUS_FORMAT}'")
         self.name = str(obj.get("name", self.root.name))
+        scene = obj.get("scene") or {}
+        if not isinstance(scene, dict):
+            raise DataError(path, "scene", "expected an object")
+        self.scene: dict = scene
         self.robots: list[TeamRobot] = []
         for i, r in enumerate(obj.get("robots") or []):
             try:

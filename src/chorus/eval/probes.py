@@ -291,8 +291,11 @@ class ProbeReport:
         return out
 
 
-def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int = 1000, draws: int = 8) -> ProbeReport:
-    """``policy``: a loaded :class:`chorus.policy.Policy`. See the module's docstring."""
+def probe(
+    policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int = 1000, draws: int = 8, scene: Any = None
+) -> ProbeReport:
+    """``policy``: a loaded :class:`chorus.policy.Policy`; ``scene``: a pretraining skill's
+    :class:`chorus.sim.solo_scene.SoloScene`. See the module's docstring."""
     from chorus.sim.pretrain import SoloTask
     from chorus.sim.tasks import TaskConfig
     from chorus.sim.team import SimTeam
@@ -310,7 +313,7 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
     seeds = list(range(seed, seed + scenes))
     ends, blank_cam, blank_state, targets = [], [], [], []
     for s in seeds:
-        task = probe_task(task_name, robot, TaskConfig((cam.height, cam.width)))
+        task = probe_task(task_name, robot, TaskConfig((cam.height, cam.width)), scene)
         team = SimTeam(task, seed=s)
         try:
             if robot not in team.handles:
@@ -335,17 +338,21 @@ def probe(policy: Any, task_name: str, robot: str, *, scenes: int = 6, seed: int
     return ProbeReport(seeds, np.stack(ends), np.array(blank_cam), np.array(blank_state), looked)
 
 
-def probe_task(task_name: str, robot: str, config: Any = None) -> Any:
+def probe_task(task_name: str, robot: str, config: Any = None, scene: Any = None) -> Any:
     """A team task by name, or a single-robot pretraining skill (``reach``, ``pick_place``, ``push``,
-    ``drawer``) for the embodiment ``robot`` (``kinova``, ``arx``, ``yam``)."""
+    ``drawer``) for the embodiment ``robot`` (``kinova``, ``arx``, ``yam``) in ``scene`` (a
+    :class:`chorus.sim.solo_scene.SoloScene`; a team task refuses one other than the default)."""
     from chorus.sim.pretrain import EMBODIMENTS, FAMILIES, SoloTask
+    from chorus.sim.solo_scene import SoloScene
     from chorus.sim.tasks import get_task
 
     if task_name in FAMILIES:
         if robot not in EMBODIMENTS:
             kinds = ", ".join(EMBODIMENTS)
             raise ChorusError(f"the pretraining task '{task_name}' takes an embodiment as its robot: {kinds}")
-        return SoloTask(robot, task_name, config)
+        return SoloTask(robot, task_name, config, scene)
+    if scene is not None and scene != SoloScene():
+        raise ChorusError(f"--scene.* sets a pretraining skill's scenes; the team task '{task_name}' has its own")
     try:
         return get_task(task_name, config)
     except ChorusError as err:

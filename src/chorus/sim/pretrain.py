@@ -10,10 +10,16 @@ embodiment (``DIR/<embodiment name>/``), one task text per episode, as a single-
 (``DIR/corpus.json``, see :mod:`chorus.data.corpus`) with its norm stats; every frame also records what
 the robot has to find (``observation.environment_state``, :meth:`SoloTask.look_target`), for the
 image read-out (``--look-weight``).
+
+:class:`SoloScene` varies how hard finding is: ``object_scale`` grows the object to find (the reach ball,
+the object to pick or push) in every camera, and ``distractors`` puts that many other-coloured objects of
+the same kind on the desk, so the instruction's colour word names one of several places and only the
+pixels say which. The default scene is the original corpus, draw for draw.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +31,7 @@ from chorus.data.lerobot_v3 import LeRobotV3Writer
 from chorus.data.stats import NORM_STATS_NAME, compute_team_stats, save_stats
 from chorus.errors import ChorusError, did_you_mean, require_new_dir
 from chorus.sim.collect import LOOK_TARGET_NAMES
+from chorus.sim.solo_scene import SoloScene
 from chorus.sim.tasks.base import TABLE_Z, Task, TaskConfig, in_arm_frame, table_xml
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 from chorus.sim.teleop import Operator, off, random_style
@@ -46,15 +53,15 @@ SHAPES = ("block", "cylinder", "bar")
 DESK_RGBA = "0.45 0.5 0.55 1"  # grey-blue: no team task uses this desk
 
 
-def _shape_xml(shape: str, rgba: str, rng: np.random.Generator) -> tuple[str, float]:
-    """-> geom attributes and the object's half height."""
+def _shape_xml(shape: str, rgba: str, rng: np.random.Generator, scale: float = 1.0) -> tuple[str, float]:
+    """-> geom attributes and the object's half height (every size times ``scale``)."""
     if shape == "block":
-        s = float(rng.uniform(0.018, 0.024))
+        s = float(rng.uniform(0.018, 0.024)) * scale
         return f'type="box" size="{s} {s} {s}" rgba="{rgba}"', s
     if shape == "cylinder":
-        r, h = float(rng.uniform(0.016, 0.022)), float(rng.uniform(0.022, 0.03))
+        r, h = float(rng.uniform(0.016, 0.022)) * scale, float(rng.uniform(0.022, 0.03)) * scale
         return f'type="cylinder" size="{r} {h}" rgba="{rgba}"', h
-    hx, hy, hz = float(rng.uniform(0.03, 0.045)), float(rng.uniform(0.014, 0.018)), 0.02
+    hx, hy, hz = float(rng.uniform(0.03, 0.045)) * scale, float(rng.uniform(0.014, 0.018)) * scale, 0.02 * scale
     return f'type="box" size="{hx} {hy} {hz}" rgba="{rgba}"', hz
 
 
@@ -67,6 +74,7 @@ class _Layout:
     goal: tuple[float, float] = (0.0, 0.0)
     half_height: float = 0.02
     target: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    distractors: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (colour, world position)
 
 
 class SoloTask(Task):
@@ -74,13 +82,16 @@ class SoloTask(Task):
 
     horizon_s = 12.0
 
-    def __init__(self, embodiment: str, family: str, config: TaskConfig | None = None) -> None:
+    def __init__(
+        self, embodiment: str, family: str, config: TaskConfig | None = None, scene: SoloScene | None = None
+    ) -> None:
         if embodiment not in EMBODIMENTS:
             raise ChorusError(f"unknown embodiment '{embodiment}'{did_you_mean(embodiment, EMBODIMENTS)}")
         if family not in FAMILIES:
             raise ChorusError(f"unknown pretraining task '{family}'{did_you_mean(family, FAMILIES)}")
         super().__init__(config)
         self.embodiment, self.family = embodiment, family
+        self.solo_scene = scene or SoloScene()
         self.name = f"{family}_{embodiment}"
         self.layout = _Layout()
         self.task_text = ""
@@ -102,16 +113,24 @@ class SoloTask(Task):
         lay.shape = str(rng.choice(SHAPES))
         lay.obj = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.12, 0.02)))
         desk = table_xml(DESK_RGBA)
+        k = self.solo_scene.object_scale
         if self.family == "reach":
             lay.target = np.array(
                 [rng.uniform(-0.15, 0.15), rng.uniform(-0.14, 0.05), TABLE_Z + rng.uniform(0.08, 0.2)]
             )
             self.task_text = f"reach the {lay.colour} ball"
-            return f"""{desk}
-<geom name="target" type="sphere" size="0.02" pos="{lay.target[0]} {lay.target[1]} {lay.target[2]}"
-      rgba="{COLOURS[lay.colour]}" contype="0" conaffinity="0"/>"""
+            r = 0.02 * k
+            balls = [("target", lay.colour, lay.target)]
+            for i, (c, p) in enumerate(self._distractors(rng, exclude={lay.colour}, apart=max(0.08, 2.5 * r))):
+                balls.append((f"distractor{i}", c, p))
+            return desk + "".join(
+                f"""
+<geom name="{n}" type="sphere" size="{r}" pos="{p[0]} {p[1]} {p[2]}" rgba="{COLOURS[c]}"
+      contype="0" conaffinity="0"/>"""
+                for n, c, p in balls
+            )
         if self.family in ("pick_place", "push"):
-            geom, lay.half_height = _shape_xml(lay.shape, COLOURS[lay.colour], rng)
+            geom, lay.half_height = _shape_xml(lay.shape, COLOURS[lay.colour], rng, k)
             if self.family == "pick_place":
                 while True:
                     lay.goal = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.12, 0.02)))
@@ -122,12 +141,19 @@ class SoloTask(Task):
                 lay.obj = (float(np.clip(lay.obj[0], -0.1, 0.1)), lay.obj[1])
                 lay.goal = (lay.obj[0] + float(rng.choice([-1, 1]) * rng.uniform(0.1, 0.14)), lay.obj[1])
                 self.task_text = f"push the {lay.colour} {lay.shape} onto the {lay.goal_colour} square"
+            others = ""
+            for i, (c, p) in enumerate(self._distractors(rng, exclude={lay.colour, lay.goal_colour}, apart=0.09)):
+                g, h = _shape_xml(str(rng.choice(SHAPES)), COLOURS[c], rng, k)
+                others += f"""
+<body name="distractor{i}" pos="{p[0]} {p[1]} {TABLE_Z + h + 0.001}">
+  <freejoint/><geom name="distractor{i}" {g} mass="0.08" friction="1.3 0.05 0.002" condim="4"/>
+</body>"""
             return f"""{desk}
 <geom name="goal" type="box" size="0.045 0.045 0.001" pos="{lay.goal[0]} {lay.goal[1]} {TABLE_Z + 0.001}"
       rgba="{COLOURS[lay.goal_colour]}" contype="0" conaffinity="0"/>
 <body name="object" pos="{lay.obj[0]} {lay.obj[1]} {TABLE_Z + lay.half_height + 0.001}">
   <freejoint/><geom name="object" {geom} mass="0.08" friction="1.3 0.05 0.002" condim="4"/>
-</body>"""
+</body>{others}"""
         # drawer: a cabinet on the desk, the drawer slides out toward the robot
         cx = float(rng.uniform(-0.1, 0.1))
         lay.obj = (cx, 0.02)
@@ -149,6 +175,33 @@ class SoloTask(Task):
     <geom type="box" size="0.006 0.025 0.006" pos="-0.028 -0.105 0.02" rgba="{COLOURS[lay.colour]}" mass="0.005"/>
   </body>
 </body>"""
+
+    def _distractors(
+        self, rng: np.random.Generator, *, exclude: set[str], apart: float
+    ) -> list[tuple[str, np.ndarray]]:
+        """``SoloScene.distractors`` other-coloured places, each ``apart`` (m) from the object to find, its
+        goal, the path a push sweeps and each other. Draws nothing when there are none (the default scene
+        is the original corpus, draw for draw)."""
+        lay, n = self.layout, self.solo_scene.distractors
+        if n == 0:
+            return []
+        colours = [str(c) for c in rng.choice([c for c in COLOURS if c not in exclude], n, replace=False)]
+        if self.family == "reach":
+            keep = [lay.target]
+        else:
+            keep = [np.array([*lay.obj, 0.0]), np.array([*lay.goal, 0.0])]
+            keep += [np.array([x, lay.obj[1], 0.0]) for x in np.linspace(lay.obj[0], lay.goal[0], 5)]
+        for _ in range(200):
+            if self.family == "reach":
+                p = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.14, 0.05), TABLE_Z + rng.uniform(0.08, 0.2)])
+            else:
+                p = np.array([rng.uniform(-0.18, 0.18), rng.uniform(-0.14, 0.04), 0.0])
+            if all(np.linalg.norm(p - q) >= apart for q in keep):
+                keep.append(p)
+                lay.distractors.append((colours[len(lay.distractors)], p))
+                if len(lay.distractors) == n:
+                    return lay.distractors
+        raise ChorusError(f"no room on the desk for {n} distractors {apart:.2f} m apart; ask for fewer")
 
     # ------------------------------------------------------------------------------------------- scoring
     def workspace_geoms(self, world: SimWorld) -> set[int]:
@@ -263,10 +316,12 @@ def collect_pretrain(
     families: tuple[str, ...] = FAMILIES,
     seed: int = 0,
     image_hw: tuple[int, int] = (64, 64),
+    scene: SoloScene | None = None,
     progress=None,
 ) -> dict[str, dict[str, int]]:
     """Record successful scripted episodes: one LeRobot v3 dataset per embodiment. -> kept/tried counts."""
     out = Path(out)
+    scene = scene or SoloScene()
     if episodes_per_task < 1:
         raise ChorusError("episodes-per-task must be at least 1")
     require_new_dir(out)
@@ -280,7 +335,7 @@ def collect_pretrain(
         for f in families:
             kept = tried = 0
             while kept < episodes_per_task and tried < 2 * episodes_per_task + 3:
-                task = SoloTask(e, f, TaskConfig(image_hw))
+                task = SoloTask(e, f, TaskConfig(image_hw), scene)
                 team = SimTeam(task, seed=seed + 1000 * FAMILIES.index(f) + tried)
                 try:
                     res = run_episode(team, scripted_controllers(team), record=True)
@@ -297,7 +352,7 @@ def collect_pretrain(
             counts.setdefault(e, {})[f] = kept
             counts[e][f"{f}_tried"] = tried
         writer.finalize()
-    write_corpus_manifest(out, "pretrain", entries)
+    write_corpus_manifest(out, "pretrain", entries, scene=dataclasses.asdict(scene))
     corpus = SoloCorpus(out)
     save_stats(out / NORM_STATS_NAME, compute_team_stats(corpus))
     return counts
