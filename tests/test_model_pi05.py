@@ -266,6 +266,29 @@ def test_look_loss_is_the_fixed_readout_of_each_cameras_mean_image_token(dummy_m
         torch.testing.assert_close(both, plain + 0.5 * want, rtol=1e-5, atol=1e-6)
 
 
+def test_the_token_readout_reads_every_image_token_through_its_own_columns(dummy_model: Pi05Model) -> None:
+    from chorus.errors import ChorusError
+    from chorus.models.pi05.model import look_readout
+
+    cfg = dummy_model.config
+    batch = _batch(cfg, b=3)
+    target = torch.randn(3, 2, generator=torch.Generator().manual_seed(3))
+    prefix, _, _ = dummy_model.embed_prefix(batch.obs)
+    n = cfg.vision.num_tokens
+    feats = prefix[:, : len(SLOTS) * n].flatten(1)  # (B, C·n·D): token by token, camera by camera
+    want = (feats @ look_readout(feats.shape[1], 2) - target).square().mean(1)
+    torch.testing.assert_close(dummy_model.look_loss(batch.obs, prefix, target, "tokens"), want)
+    # Two of one camera's tokens swapped: the mean cannot tell, the token read-out can.
+    swapped = prefix.clone()
+    swapped[:, [0, 1]] = prefix[:, [1, 0]]
+    mean = [dummy_model.look_loss(batch.obs, p, target, "mean") for p in (prefix, swapped)]
+    tokens = [dummy_model.look_loss(batch.obs, p, target, "tokens") for p in (prefix, swapped)]
+    torch.testing.assert_close(mean[0], mean[1])
+    assert not torch.allclose(tokens[0], tokens[1])
+    with pytest.raises(ChorusError, match="look pool must be one of"):
+        dummy_model.look_loss(batch.obs, prefix, target, "max")
+
+
 def test_an_absent_camera_adds_nothing_to_the_readout(dummy_model: Pi05Model) -> None:
     cfg = dummy_model.config
     batch = _batch(cfg, b=2)

@@ -96,6 +96,9 @@ class TrainConfig:
     #: give the robot's look target (observation.environment_state, normalised; `chorus sim collect`
     #: records it). Training only: nothing is added to the model or sent by a robot (docs/training.md).
     look_weight: float = 0.0
+    #: what the read-out reads: "mean" (each camera's mean token) or "tokens" (every token, each through
+    #: its own columns, so where in the image a token lies can carry where the target is)
+    look_pool: Literal["mean", "tokens"] = "mean"
     precision: Precision = "auto"  # auto: bf16 autocast on GPUs that support it, float32 on a CPU
     #: keep only each transformer layer's input for backward and recompute the layer (same gradients,
     #: a fraction of the activation memory, ~1/3 more compute; `chorus model memory` shows what fits)

@@ -361,7 +361,14 @@ def _train(cfg: TrainConfig, info: DistInfo, *, show_progress: bool) -> TrainRes
                 ctx = contextlib.nullcontext() if sync else wrapped.no_sync()
                 with ctx, _autocast(cfg, device):
                     loss = (
-                        wrapped(mb, noise=noise, time=tau, noise_draws=cfg.noise_draws, look_weight=cfg.look_weight)
+                        wrapped(
+                            mb,
+                            noise=noise,
+                            time=tau,
+                            noise_draws=cfg.noise_draws,
+                            look_weight=cfg.look_weight,
+                            look_pool=cfg.look_pool,
+                        )
                         .float()
                         .mean()
                     )

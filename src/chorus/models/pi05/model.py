@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from chorus.errors import ChorusError
 from chorus.models.config import Pi05Config
 from chorus.models.pi05.attention import KVCache, make_attention_mask, positions_from_pad, run_streams
 from chorus.models.pi05.gemma import GemmaStream
@@ -84,6 +85,9 @@ def sinusoidal_embedding(tau: Tensor, dim: int, min_period: float, max_period: f
     period = min_period * (max_period / min_period) ** fraction
     angle = tau.double()[:, None] * (2 * math.pi / period)[None]
     return torch.cat([angle.sin(), angle.cos()], dim=1).float()
+
+
+LOOK_POOLS = ("mean", "tokens")
 
 
 @functools.lru_cache(maxsize=8)
@@ -224,15 +228,20 @@ class Pi05Model(nn.Module):
         )
         return outs[0], outs[1]
 
-    def look_loss(self, obs: Observation, prefix: Tensor, target: Tensor) -> Tensor:
-        """Per sample (B,): squared error of the fixed read-out (:func:`look_readout`) of each camera's mean
-        image token against ``target`` (B, k). ``prefix``: the embedded prefix (B, Lp, D), images first."""
+    def look_loss(self, obs: Observation, prefix: Tensor, target: Tensor, pool: str = "mean") -> Tensor:
+        """Per sample (B,): squared error of the fixed read-out (:func:`look_readout`) of the image tokens
+        against ``target`` (B, k). ``prefix``: the embedded prefix (B, Lp, D), images first. ``pool``:
+        "mean" reads each camera's mean token (D numbers a camera), "tokens" every token (n·D a camera: a
+        token's place in the image is then its own column of the read-out)."""
+        if pool not in LOOK_POOLS:
+            raise ChorusError(f"look pool must be one of {LOOK_POOLS}, got '{pool}'")
         slots = list(obs.images)
         b, c = target.shape[0], len(slots)
         n = self.config.vision.num_tokens  # tokens per image
-        img = prefix[:, : c * n].float().reshape(b, c, n, -1).mean(2)  # (B, C, D)
+        img = prefix[:, : c * n].float().reshape(b, c, n, -1)  # (B, C, n, D)
+        img = img.mean(2) if pool == "mean" else img.flatten(2)  # (B, C, D) or (B, C, n·D)
         present = torch.stack([obs.image_masks[s] for s in slots], dim=1).float()  # (B, C)
-        feats = (img * present[..., None]).flatten(1)  # (B, C·D)
+        feats = (img * present[..., None]).flatten(1)  # (B, C·D) or (B, C·n·D)
         pred = feats @ look_readout(feats.shape[1], target.shape[1]).to(feats.device)  # (B, k)
         return (pred - target.float()).square().mean(1)
 
@@ -244,6 +253,7 @@ class Pi05Model(nn.Module):
         time: Tensor | None = None,
         noise_draws: int = 1,
         look_weight: float = 0.0,
+        look_pool: str = "mean",
     ) -> Tensor:
         """Flow-matching loss per sample (B,): mean squared error of the velocity over the robot's real
         action dims and the chunk's real steps only.
@@ -251,7 +261,7 @@ class Pi05Model(nn.Module):
         x_tau = tau·eps + (1 - tau)·A, target u = eps - A. ``noise_draws`` = k > 1 encodes the prefix once and
         reuses it for k (eps, tau) draws of the chunk (the vision and VLM cost is paid once); then a given
         ``noise`` is (B·k, H, 32) and ``time`` (B·k,), sample-major. Returns the mean over the draws, plus
-        ``look_weight`` × :meth:`look_loss` where the batch has a look target.
+        ``look_weight`` × :meth:`look_loss` (pooled by ``look_pool``) where the batch has a look target.
         """
         actions = batch.actions.float()
         b = actions.shape[0]
@@ -285,7 +295,7 @@ class Pi05Model(nn.Module):
         per = per.view(b, noise_draws).mean(dim=1)
         if look:
             assert prefix is not None and batch.look_target is not None
-            look_per = self.look_loss(batch.obs, prefix[0], batch.look_target)
+            look_per = self.look_loss(batch.obs, prefix[0], batch.look_target, look_pool)
             self.last_look_loss = look_per.detach().mean()  # for the trainer's log (unweighted)
             per = per + look_weight * look_per
         return per
@@ -298,9 +308,12 @@ class Pi05Model(nn.Module):
         time: Tensor | None = None,
         noise_draws: int = 1,
         look_weight: float = 0.0,
+        look_pool: str = "mean",
     ) -> Tensor:
         """The training forward pass is the loss (so data-parallel wrappers see a plain ``forward``)."""
-        return self.compute_loss(batch, noise=noise, time=time, noise_draws=noise_draws, look_weight=look_weight)
+        return self.compute_loss(
+            batch, noise=noise, time=time, noise_draws=noise_draws, look_weight=look_weight, look_pool=look_pool
+        )
 
     # ------------------------------------------------------------------------------------------ inference
     def encode_prefix(self, obs: Observation, *, prefix: tuple[Tensor, Tensor, Tensor] | None = None) -> PrefixCache:
