@@ -159,4 +159,21 @@ def test_a_harder_corpus_records_its_scene(tmp_path: Path) -> None:
         tmp_path / "pre", episodes_per_task=1, embodiments=("arx",), families=("reach",), image_hw=(32, 32), scene=scene
     )
     assert counts["arx"]["reach"] == 1
-    assert SoloCorpus(tmp_path / "pre").scene == {"object_scale": 1.5, "distractors": 1}
+    assert SoloCorpus(tmp_path / "pre").scene == {"object_scale": 1.5, "distractors": 1, "colour_words": True}
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_instructions_without_colour_words_name_the_same_scene(family: str) -> None:
+    plain, bare = SoloTask("kinova", family), SoloTask("kinova", family, scene=SoloScene(colour_words=False))
+    teams = [SimTeam(t, seed=7) for t in (plain, bare)]
+    try:
+        assert not set(bare.task_text.split()) & set(COLOURS)
+        assert set(plain.task_text.split()) & set(COLOURS)
+        kept = [w for w in plain.task_text.split() if w not in COLOURS]
+        assert bare.task_text.split() == kept  # only the colour words are gone
+        np.testing.assert_array_equal(teams[0].world.data.qpos, teams[1].world.data.qpos)
+    finally:
+        for t in teams:
+            t.close()
+    with pytest.raises(ChorusError, match="distractors need colour words"):
+        SoloScene(distractors=1, colour_words=False)

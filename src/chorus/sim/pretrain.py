@@ -14,13 +14,16 @@ image read-out (``--look-weight``).
 :class:`SoloScene` varies how hard finding is: ``object_scale`` grows the object to find (the reach ball,
 the object to pick or push) in every camera, and ``distractors`` puts that many other-coloured objects of
 the same kind on the desk, so the instruction's colour word names one of several places and only the
-pixels say which. The default scene is the original corpus, draw for draw.
+pixels say which; ``colour_words=False`` takes the colours out of the instructions instead ("reach the
+ball"), so that with one object to find no word can stand for where it is. The default scene is the
+original corpus, draw for draw.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +53,7 @@ COLOURS = {
     "black": "0.1 0.1 0.1 1",
 }
 SHAPES = ("block", "cylinder", "bar")
+_COLOUR_WORD = re.compile(r"\b(" + "|".join(COLOURS) + r") ")
 DESK_RGBA = "0.45 0.5 0.55 1"  # grey-blue: no team task uses this desk
 
 
@@ -107,6 +111,12 @@ class SoloTask(Task):
 
     # ------------------------------------------------------------------------------------------- scene
     def scene(self, rng: np.random.Generator) -> str:
+        xml = self._scene(rng)
+        if not self.solo_scene.colour_words:
+            self.task_text = _COLOUR_WORD.sub("", self.task_text)
+        return xml
+
+    def _scene(self, rng: np.random.Generator) -> str:
         lay = self.layout = _Layout()
         names = list(COLOURS)
         lay.colour, lay.goal_colour = (str(c) for c in rng.choice(names, 2, replace=False))
