@@ -580,3 +580,25 @@ def test_early_weight_draws_a_runs_early_tuples_more_often(tmp_path: Path) -> No
     for bad, msg in (({"early_weight": 0.0}, "early-weight"), ({"early_s": 0.0}, "early-s")):
         with pytest.raises(ChorusError, match=msg):
             check_config(debug(tmp_path, data=dataclasses.replace(get_preset("debug").data, **bad)))
+
+
+def test_a_shortened_finetune_trains_the_model_its_base_was_built_with(tmp_path: Path) -> None:
+    """The harness and the demo finetune a base as it is: a stem base gets the stem's config, the committed
+    base the preset's, a base not yet trained the preset's (the trainer then says it is missing), and
+    weights no config describes a one-line error."""
+    from chorus.models import Pi05Model, get_model_config
+    from chorus.models.weights import save_pretrained
+    from chorus.training.presets import TINY_BASE, shortened_finetune
+
+    def finetune(init: Path | str):
+        return shortened_finetune("basket_lift", data="d", runs_dir=tmp_path, exp_name="x", steps=10, init=init)
+
+    save_pretrained(Pi05Model(get_model_config("pi05_tiny_stem")), tmp_path / "stem")
+    assert finetune(tmp_path / "stem").model == "pi05_tiny_stem"
+    assert finetune(TINY_BASE).model == "pi05_tiny"
+    assert finetune(tmp_path / "nothing").model == "pi05_tiny"
+    odd = get_model_config("pi05_tiny_stem")
+    odd = dataclasses.replace(odd, vision=dataclasses.replace(odd.vision, stem=(8, 16, 96)))
+    save_pretrained(Pi05Model(odd), tmp_path / "odd")
+    with pytest.raises(ChorusError, match=r"stem \[8, 16, 96\]\) matches no registered model config"):
+        finetune(tmp_path / "odd")

@@ -204,6 +204,20 @@ def list_model_configs() -> list[str]:
     return sorted(_PRESETS)
 
 
+def same_architecture(a: Pi05Config, b: Pi05Config) -> bool:
+    """The same shapes and settings, whatever the variants are called and whichever dtype they load in."""
+    da, db = a.to_dict(), b.to_dict()
+    for d in (da, db):
+        d.pop("names", None)
+        d.pop("dtype", None)
+    return da == db
+
+
+def config_name_of(config: Pi05Config) -> str | None:
+    """The registered model config with ``config``'s architecture (the first by name), or None."""
+    return next((n for n in sorted(_PRESETS) if same_architecture(_PRESETS[n], config)), None)
+
+
 # Full size: real π0.5 weights (PaliGemma 2B + Gemma 300M expert, SigLIP So400m/14), prompt of 200 tokens.
 register_model_config(
     "pi05",

@@ -189,11 +189,13 @@ def shortened_finetune(
     robots: tuple[str, ...] = (),
 ) -> TrainConfig:
     """The task's tiny LoRA preset cut to ``steps`` (warmup and cosine scaled with it), on ``data``: what the
-    demo and the experiment harness train. ``robots`` restricts training to those robots (a policy per robot)."""
+    demo and the experiment harness train. ``robots`` restricts training to those robots (a policy per robot).
+    The model is the base's own (``base_model``): a base pretrained with another tower finetunes as it is."""
     cfg = get_preset(task)
     warmup = min(cfg.optim.warmup_steps, max(1, steps // 10))
     return dataclasses.replace(
         cfg,
+        model=base_model(init, cfg.model),
         exp_name=exp_name,
         runs_dir=str(runs_dir),
         init=str(init),
@@ -204,3 +206,25 @@ def shortened_finetune(
         optim=dataclasses.replace(cfg.optim, warmup_steps=warmup, decay_steps=steps),
         data=dataclasses.replace(cfg.data, path=str(data), robots=robots),
     )
+
+
+def base_model(init: str | Path, default: str) -> str:
+    """The registered model config the weights at ``init`` were built with; ``default`` where there are no
+    weights there yet (the trainer then says so) or they are ``default``'s. Weights of an architecture no
+    config describes are a one-line error naming their tower."""
+    from chorus.models.config import config_name_of, get_model_config, same_architecture
+    from chorus.training import checkpoints as ck
+
+    if not Path(init).exists():
+        return default
+    config = ck.load_weights(init)[0].config
+    if same_architecture(config, get_model_config(default)):
+        return default
+    name = config_name_of(config)
+    if name is None:
+        raise ChorusError(
+            f"{init}: its model (vision {config.vision.image_size} px / {config.vision.patch_size} px"
+            f"{', stem ' + str(list(config.vision.stem)) if config.vision.stem else ''}) matches no registered"
+            " model config (register one from a CHORUS_PLUGINS module)"
+        )
+    return name

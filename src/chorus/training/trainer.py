@@ -21,7 +21,7 @@ from torch.utils.data import default_collate
 
 from chorus.console import console, err_console, table
 from chorus.errors import ChorusError
-from chorus.models.config import Pi05Config, get_model_config
+from chorus.models.config import Pi05Config, get_model_config, same_architecture
 from chorus.models.inputs import ModelInputs, make_tokenizer
 from chorus.models.pi05.model import ModelBatch, Pi05Model
 from chorus.models.tokenizer import find_tokenizer_file
@@ -55,14 +55,6 @@ class TrainResult:
 
 
 # ---------------------------------------------------------------------------------------------- model
-def _same_architecture(a: Pi05Config, b: Pi05Config) -> bool:
-    da, db = a.to_dict(), b.to_dict()
-    for d in (da, db):
-        d.pop("names", None)
-        d.pop("dtype", None)
-    return da == db
-
-
 def build_base(config: TrainConfig, device: torch.device) -> tuple[Pi05Model, Path | None]:
     """The model training starts from -> (plain Pi05Model, directory holding its tokenizer file or None)."""
     wanted = get_model_config(config.model)
@@ -74,7 +66,7 @@ def build_base(config: TrainConfig, device: torch.device) -> tuple[Pi05Model, Pa
         raise ChorusError(f"{init}: the initial weights (--init) do not exist{hint}")
     model, src = ck.load_weights(init, device=str(device))
     model.train()
-    if not _same_architecture(model.config, wanted):
+    if not same_architecture(model.config, wanted):
         raise ChorusError(
             f"{init}: holds a different model than '{config.model}' (set --model to the config it was trained with)"
         )
