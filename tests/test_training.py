@@ -88,13 +88,21 @@ def test_overrides_by_dotted_name_and_typos() -> None:
         parse(["pretrain_tiyn", "--exp-name", "a"])
 
 
-def test_user_presets_register_from_a_plugin_module(tmp_path: Path, monkeypatch, capsys) -> None:
-    (tmp_path / "my_presets.py").write_text(
-        "from chorus.training import register_preset, get_preset\n"
-        "register_preset('my_team', get_preset('debug').replace(num_steps=1), 'mine')\n"
-    )
+def _plugin(tmp_path: Path, monkeypatch, name: str, source: str) -> None:
+    """Write the module ``name`` and name it in CHORUS_PLUGINS."""
+    (tmp_path / f"{name}.py").write_text(source)
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("CHORUS_PLUGINS", "my_presets")
+    monkeypatch.setenv("CHORUS_PLUGINS", name)
+
+
+def test_user_presets_register_from_a_plugin_module(tmp_path: Path, monkeypatch, capsys) -> None:
+    _plugin(
+        tmp_path,
+        monkeypatch,
+        "my_presets",
+        "from chorus.training import register_preset, get_preset\n"
+        "register_preset('my_team', get_preset('debug').replace(num_steps=1), 'mine')\n",
+    )
     code, out, _ = run(capsys, "train", "--list")
     assert code == 0 and "my_team" in out
     with pytest.raises(ChorusError, match="already registered"):
@@ -105,12 +113,13 @@ def test_user_presets_register_from_a_plugin_module(tmp_path: Path, monkeypatch,
 
 
 def test_plugins_hold_for_every_command_not_only_train(tmp_path: Path, monkeypatch, capsys) -> None:
-    (tmp_path / "my_models.py").write_text(
+    _plugin(
+        tmp_path,
+        monkeypatch,
+        "my_models",
         "from chorus.models.config import build_config, register_model_config\n"
-        "register_model_config('pi05_tiny_from_a_plugin', build_config('tiny_vlm', 'tiny_expert', 'tiny/8'))\n"
+        "register_model_config('pi05_tiny_from_a_plugin', build_config('tiny_vlm', 'tiny_expert', 'tiny/8'))\n",
     )
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("CHORUS_PLUGINS", "my_models")
     code, out, err = run(capsys, "model", "configs")
     assert code == 0, err
     assert "pi05_tiny_from_a_plugin" in out

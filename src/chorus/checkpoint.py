@@ -213,6 +213,15 @@ def load_policy_model(path: str | Path, *, device: str = "cpu", use_ema: bool = 
     return model.eval(), ckpt
 
 
+def weights_config(path: str | Path) -> Pi05Config:
+    """The model configuration of what ``load_weights`` would load, read from its JSON and headers only."""
+    from chorus.models.weights import read_config
+
+    if is_checkpoint(path):
+        return read_model_config(resolve_checkpoint(path))[1]
+    return read_config(path)
+
+
 def load_weights(path: str | Path, *, device: str = "cpu") -> tuple[nn.Module, Path]:
     """A ``chorus train`` checkpoint's trained model (as ``load_policy_model``) or a weights directory in
     any layout (as ``load_pretrained``) -> (Pi05Model in eval mode, the directory its files came from)."""

@@ -252,6 +252,22 @@ def index_file(path: str | Path) -> FileIndex:
     return FileIndex(f, layout, keys, shapes, names, header)
 
 
+def _config_of(idx: FileIndex) -> Pi05Config:
+    """The configuration of indexed weights: their ``config.json`` (or header metadata) and shapes."""
+    meta = _read_meta(idx.path.parent)
+    if meta.get("format") != CHORUS_FORMAT and META_KEY in idx.header:
+        try:
+            meta = json.loads(idx.header[META_KEY])
+        except json.JSONDecodeError:
+            raise ChorusError(f"{idx.path}: header entry '{META_KEY}' is not valid JSON") from None
+    return infer_config(idx.shapes, meta)
+
+
+def read_config(path: str | Path) -> Pi05Config:
+    """A weights directory's model configuration, from its header and ``config.json`` (no tensor read)."""
+    return _config_of(index_file(path))
+
+
 def load_pretrained(
     path: str | Path, *, config: Pi05Config | None = None, strict: bool = True, device: str = "cpu"
 ) -> tuple[Pi05Model, LoadReport]:
@@ -267,13 +283,7 @@ def load_pretrained(
     if pi0:
         raise ChorusError(f"{f}: '{pi0[0]}' belongs to π0, not π0.5 (this loader reads π0.5 checkpoints)")
     if config is None:
-        meta = _read_meta(f.parent)
-        if meta.get("format") != CHORUS_FORMAT and META_KEY in idx.header:
-            try:
-                meta = json.loads(idx.header[META_KEY])
-            except json.JSONDecodeError:
-                raise ChorusError(f"{f}: header entry '{META_KEY}' is not valid JSON") from None
-        config = infer_config(shapes, meta)
+        config = _config_of(idx)
     with torch.device("meta"):  # shapes only: a 3B model is not randomly initialised just to be overwritten
         own = Pi05Model(config).state_dict()
     report = LoadReport(layout=layout, config=config)

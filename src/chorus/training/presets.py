@@ -212,12 +212,12 @@ def base_model(init: str | Path, default: str) -> str:
     """The registered model config the weights at ``init`` were built with; ``default`` where there are no
     weights there yet (the trainer then says so) or they are ``default``'s. Weights of an architecture no
     config describes are a one-line error naming their tower."""
+    from chorus.checkpoint import weights_config
     from chorus.models.config import config_name_of, get_model_config, same_architecture
-    from chorus.training import checkpoints as ck
 
     if not Path(init).exists():
         return default
-    config = ck.load_weights(init)[0].config
+    config = weights_config(init)
     if same_architecture(config, get_model_config(default)):
         return default
     name = config_name_of(config)
