@@ -15,12 +15,7 @@ from chorus.cli import main
 from chorus.data import lerobot_v3 as lr
 from chorus.data.lerobot_v3 import LeRobotV3Writer
 from chorus.data.stats import load_stats
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
+from tests.helpers import run
 
 
 def snapshot(root: Path) -> dict[str, tuple[int, int]]:

@@ -192,6 +192,36 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
     assert seen == {"chorus": 0.3, "no_images": 0.0, "centralized_down": 0.3, "diffusion": 0.0}
 
 
+def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_path: Path, monkeypatch) -> None:
+    """chorus_find finetunes its own base (committed), keys its models by that base's path and weights, and
+    the harness's --base moves CHORUS but not it."""
+    from chorus.eval import harness
+    from chorus.eval.methods import FIND_BASE, METHODS, weights_digest
+
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None: tmp_path / "data")
+    seen: dict[tuple[str, str], str] = {}
+    for base in ("assets/pi05_tiny_base", str(tmp_path / "elsewhere")):
+        s = HarnessSettings(tmp_path / "r", tmp_path / base.replace("/", "_"), demos=2, budget=Budget(base=base))
+        for name in ("chorus", "chorus_find"):
+
+            def train(task, data, out, seed, budget, name=name, base=base):
+                seen[name, base] = budget.base
+                return {"r": "ckpt"}
+
+            monkeypatch.setitem(METHODS, name, dataclasses.replace(METHODS[name], train=train))
+            key = harness.ensure_models(s, "basket_lift", name, 0)["key"]["method_settings"]
+            assert key["base"] == seen[name, base]
+            if name == "chorus_find":
+                assert key["base_weights"] == weights_digest(FIND_BASE) != weights_digest("assets/pi05_tiny_base")
+    assert seen["chorus", str(tmp_path / "elsewhere")] == str(tmp_path / "elsewhere")
+    assert seen["chorus_find", "assets/pi05_tiny_base"] == seen["chorus_find", str(tmp_path / "elsewhere")] == FIND_BASE
+    # the committed base is a real one of its registered architecture, so a finetune takes its config
+    from chorus.training.presets import shortened_finetune
+
+    cfg = shortened_finetune("basket_lift", data="d", runs_dir=tmp_path, exp_name="x", steps=10, init=FIND_BASE)
+    assert cfg.model == "pi05_tiny_stem"
+
+
 # ------------------------------------------------------------------------------------------- harness
 @pytest.mark.timeout(1200)
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:

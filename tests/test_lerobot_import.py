@@ -17,19 +17,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from chorus.cli import main
 from chorus.data.lerobot_v3 import LeRobotV3Dataset
 from chorus.data.lerobot_v3.reader import read_tasks
 from chorus.data.team import TeamDataset
 from chorus.data.tuples import decode_episode_frames
 from chorus.errors import DataError
+from tests.helpers import run
 from tests.lerobot_recording import frame_level, schema_of, write_lerobot_recording
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def test_the_reader_reads_lerobot_layout_value_for_value_and_frame_for_frame(tmp_path: Path) -> None:

@@ -7,17 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chorus.cli import main
 from chorus.data.team import TeamDataset
 from chorus.data.validate import validate_team
 from chorus.data.video import decode_all
 from chorus.sim.collect import collect
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
+from tests.helpers import run
 
 
 @pytest.mark.parametrize("task", ["basket_lift", "handover", "tape_measure"])

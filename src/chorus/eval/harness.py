@@ -176,7 +176,7 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
     data = ensure_data(s, task, reach_noise_of(s, method))
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
-    budget = dataclasses.replace(s.budget, look_weight=m.look_weight(s.budget))  # what the key says it trains with
+    budget = m.budget(s.budget)  # what the key says it trains with
     robots = compute.run(m.train, task, data, out, seed, budget)
     info = {"robots": robots, "train_s": time.perf_counter() - t0, "key": key, "data": str(data)}
     _write_json(done, info)

@@ -33,6 +33,10 @@ served, and how the team is deployed against it.
   (``DataConfig.state_noise``, ``STATE_NOISE_TRIAL`` in normalised units): a demonstrator holds a base or a
   pose still to the millimetre while it waits, so "this dim exactly as it was" can stand for the wait, and a
   policy whose own loop moves that dim by a bin leaves it (three_robot_transport's YAM-2, docs/experiments.md).
+- ``chorus_find`` (finding base): CHORUS's recipe from ``FIND_BASE`` instead of the committed base, a
+  ``pi05_tiny_stem`` pretrained so that its first plan goes toward the object its cameras show (reach slope
+  0.34–0.56 on new scenes, the committed base's about 0): does a base that finds its object make a team
+  that finds its own?
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -43,6 +47,7 @@ its ``deployment``; it never names a method.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 from collections.abc import Callable
@@ -79,6 +84,10 @@ REACH_NOISE_TRIAL = 0.015
 #: the state noise ``chorus_sn`` trains with (std, normalised units: about 6 of the prompt's 256 state bins),
 #: the value measured on handover before (docs/training.md)
 STATE_NOISE_TRIAL = 0.05
+#: the base ``chorus_find`` finetunes: pretrained (from the stem) where no word of an instruction can stand for
+#: where its object is, on nearly only first frames, so that its first plan goes toward the object it sees
+#: (assets/pi05_tiny_find_base/README.md; chosen on reach probes of new pretraining scenes, docs/experiments.md)
+FIND_BASE = "assets/pi05_tiny_find_base"
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
@@ -122,6 +131,9 @@ class Method:
     weighting: str | None = None
     #: std of the noise on each training tuple's state, normalised units (``DataConfig.state_noise``; 0: none)
     state_noise: float = 0.0
+    #: the pretrained base it finetunes, where it is not the budget's (a trial of another base: the harness's
+    #: ``--base`` does not replace it)
+    base: str | None = None
 
     @property
     def recipe(self) -> str:
@@ -131,12 +143,16 @@ class Method:
     def look_weight(self, budget: Budget) -> float:
         return budget.look_weight if self.looks else 0.0
 
+    def budget(self, budget: Budget) -> Budget:
+        """What this method trains with: the budget, with its own base and its read-out weight."""
+        return dataclasses.replace(budget, base=self.base or budget.base, look_weight=self.look_weight(budget))
+
     def settings(self, budget: Budget) -> dict:
         """What of the budget determines this method's models (part of their cache key; the read-out's
         weight only where it is used, so models trained before it existed keep their keys). The base is
         keyed by its path, and by its weights where they are not the committed base's: a base pretrained
         again in place never reuses the models of the old one."""
-        base = budget.base if self.recipe != "diffusion" else None
+        base = self.budget(budget).base if self.recipe != "diffusion" else None
         out: dict = {"steps": self.steps(budget), "base": base}
         if self.steps_per != "policy":
             out["steps_per"] = self.steps_per
@@ -267,13 +283,14 @@ def _shared_trial(
     steps_per: Literal["policy", "robot"] = "policy",
     reach_noise: float = 0.0,
     state_noise: float = 0.0,
+    base: str | None = None,
 ) -> Method:
     """CHORUS's recipe (read-out included) with one change, stated once: the same values make its models'
     key (``Method.settings``) and the training it runs, so the two cannot drift apart."""
     train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting,
                           steps_per_robot=steps_per == "robot", state_noise=state_noise)  # fmt: skip
     return Method(name, label, train, looks=True, min_spread=min_spread, reach_noise=reach_noise,
-                  steps_per=steps_per, weighting=weighting, state_noise=state_noise)  # fmt: skip
+                  steps_per=steps_per, weighting=weighting, state_noise=state_noise, base=base)  # fmt: skip
 
 
 def _centralized_deployment() -> Deployment:
@@ -322,6 +339,8 @@ METHODS: dict[str, Method] = {
         _shared_trial("chorus_bal", "CHORUS (robots balanced)", weighting="balanced"),
         # noise on the training states: may a policy still tell a wait from one bin of its own state?
         _shared_trial("chorus_sn", "CHORUS (state noise)", state_noise=STATE_NOISE_TRIAL),
+        # the same recipe from a base whose first plan goes toward its object: does finding it help a team?
+        _shared_trial("chorus_find", "CHORUS (finding base)", base=FIND_BASE),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

@@ -380,7 +380,17 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q1",
             "Does a pretrained backbone help over a from-scratch decentralized diffusion policy?",
             Q1_TASKS,
-            ("chorus", "wo_ws", "diffusion", "no_images", "chorus_floor", "chorus_rn", "chorus_bal", "chorus_sn"),
+            (
+                "chorus",
+                "wo_ws",
+                "diffusion",
+                "no_images",
+                "chorus_floor",
+                "chorus_rn",
+                "chorus_bal",
+                "chorus_sn",
+                "chorus_find",
+            ),
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
