@@ -488,8 +488,9 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q4",
             "Does the same recipe scale to a three-robot team?",
             ("three_robot_transport",),
-            ("chorus", "chorus_sn"),
-            goals=(AtLeast("chorus", "three_robot_transport", 0.6),),  # the report pairs chorus_sn with CHORUS
+            ("chorus", "chorus_sn", "chorus_find"),
+            # the report pairs each trial with CHORUS
+            goals=(AtLeast("chorus", "three_robot_transport", 0.6),),
         ),
     )
 }
