@@ -220,6 +220,15 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 
     cfg = shortened_finetune("basket_lift", data="d", runs_dir=tmp_path, exp_name="x", steps=10, init=FIND_BASE)
     assert cfg.model == "pi05_tiny_stem"
+    # the report's set-up names the base of each method that has its own, and of none that has not
+    from chorus.eval.report import write_report
+
+    def setup_line(exp: str) -> str:
+        text = write_report(get_experiment(exp), HarnessSettings(tmp_path / exp, tmp_path / "w"), EvalSettings())
+        return next(line for line in text.read_text().splitlines() if line.startswith("- training:"))
+
+    assert f"(CHORUS (finding base) on `{FIND_BASE}`)" in setup_line("q4")
+    assert "finding base" not in setup_line("q2") and "`assets/pi05_tiny_base`" in setup_line("q2")
 
 
 # ------------------------------------------------------------------------------------------- harness

@@ -173,7 +173,9 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "## Setup",
         "",
         f"- evaluation (`EvalSettings`, {_settings_label(base)}): {_settings_line(base)}",
-        f"- training: LoRA on `{s.budget.base}`, {s.budget.steps} steps per VLA policy"
+        f"- training: LoRA on `{s.budget.base}`"
+        + "".join(f" ({get_method(m).label} on `{get_method(m).base}`)" for m in exp.methods if get_method(m).base)
+        + f", {s.budget.steps} steps per VLA policy"
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
             if "diffusion" in exp.methods
