@@ -31,6 +31,7 @@ from chorus.sim.pretrain import SoloTask
 from chorus.sim.solo_scene import SoloScene
 from chorus.sim.tasks import TaskConfig
 from chorus.sim.team import SimTeam
+from chorus.training.data import random_shift
 from common import args_dict, machine, save, table
 
 SHIFT = 4  # px, as the tiny presets' augment_shift
@@ -51,7 +52,7 @@ class Args:
 
 
 def views(robot: str, seeds: range, scale: float) -> tuple[Tensor, Tensor]:
-    """-> head views (N, 3, 64, 64) in [-1, 1] and ball places (N, 2) in the arm frame, m."""
+    """-> head views (N, 64, 64, 3) uint8 and ball places (N, 2) in the arm frame, m."""
     images, places = [], []
     for s in seeds:
         team = SimTeam(SoloTask(robot, "reach", TaskConfig((64, 64)), SoloScene(object_scale=scale)), seed=s)
@@ -60,7 +61,7 @@ def views(robot: str, seeds: range, scale: float) -> tuple[Tensor, Tensor]:
             places.append(team.task.look_target(team.world, robot)[:2])
         finally:
             team.close()
-    return image_to_model(torch.from_numpy(np.stack(images)), 64), torch.tensor(np.stack(places), dtype=torch.float32)
+    return torch.from_numpy(np.stack(images)), torch.tensor(np.stack(places), dtype=torch.float32)
 
 
 def make_eye(name: str) -> nn.Module:
@@ -87,10 +88,10 @@ def make_eye(name: str) -> nn.Module:
 
 
 def shifted(x: Tensor, g: torch.Generator) -> Tensor:
-    """One random shift of up to SHIFT px for the whole batch (edges replicated)."""
-    pad = nn.functional.pad(x, (SHIFT,) * 4, mode="replicate")
-    i, j = torch.randint(0, 2 * SHIFT + 1, (2,), generator=g).tolist()
-    return pad[:, :, i : i + x.shape[2], j : j + x.shape[3]]
+    """(N, H, W, 3) uint8 -> the model's (N, 3, 64, 64), all shifted by one random offset of up to SHIFT px
+    (training's augmentation, ``random_shift``, with one offset for the whole batch)."""
+    offsets = torch.randint(0, 2 * SHIFT + 1, (2,), generator=g).expand(len(x), 1, 2)  # (N, 1 camera, 2)
+    return image_to_model(random_shift({"top": x}, SHIFT, offsets)["top"], 64)
 
 
 def r2(pred: Tensor, y: Tensor) -> list[float]:
@@ -100,10 +101,11 @@ def r2(pred: Tensor, y: Tensor) -> list[float]:
 def trial(name: str, steps: int, data: dict[str, Tensor], seed: int) -> dict:
     torch.manual_seed(seed)
     eye = make_eye(name)
-    x, y = data["train_x"], data["train_y"]
+    x, y = data["train_x"], data["train_y"]  # x: (N, H, W, 3) uint8
     mu, sd = y.mean(0), y.std(0)
+    seen, new_x = image_to_model(x, 64), image_to_model(data["test_x"], 64)
     with torch.no_grad():
-        head = nn.Linear(eye(x[:1]).shape[1], 2)
+        head = nn.Linear(eye(seen[:1]).shape[1], 2)
     opt = torch.optim.Adam([*eye.parameters(), *head.parameters()], 1e-3)
     g = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
@@ -114,8 +116,8 @@ def trial(name: str, steps: int, data: dict[str, Tensor], seed: int) -> dict:
         opt.step()
     seconds = time.perf_counter() - t0
     with torch.no_grad():
-        fit = r2(head(eye(x)) * sd + mu, y)
-        new = r2(head(eye(data["test_x"])) * sd + mu, data["test_y"])
+        fit = r2(head(eye(seen)) * sd + mu, y)
+        new = r2(head(eye(new_x)) * sd + mu, data["test_y"])
     return {"eye": name, "steps": steps, "train_r2": fit, "new_r2": new, "seconds": seconds}
 
 

@@ -174,7 +174,7 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "",
         f"- evaluation (`EvalSettings`, {_settings_label(base)}): {_settings_line(base)}",
         f"- training: LoRA on `{s.budget.base}`"
-        + "".join(f" ({get_method(m).label} on `{get_method(m).base}`)" for m in exp.methods if get_method(m).base)
+        + "".join(f" ({m.label} on `{m.base}`)" for m in map(get_method, exp.methods) if m.base)
         + f", {s.budget.steps} steps per VLA policy"
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
