@@ -202,19 +202,30 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
     seen: dict[tuple[str, str], str] = {}
     for base in ("assets/pi05_tiny_base", str(tmp_path / "elsewhere")):
         s = HarnessSettings(tmp_path / "r", tmp_path / base.replace("/", "_"), demos=2, budget=Budget(base=base))
-        for name in ("chorus", "chorus_find"):
+        keys = {}
+        for name in ("chorus", "chorus_find", "chorus_find_eq", "chorus_eq"):
 
             def train(task, data, out, seed, budget, name=name, base=base):
                 seen[name, base] = budget.base
                 return {"r": "ckpt"}
 
             monkeypatch.setitem(METHODS, name, dataclasses.replace(METHODS[name], train=train))
-            key = harness.ensure_models(s, "basket_lift", name, 0)["key"]["method_settings"]
+            key = keys[name] = harness.ensure_models(s, "basket_lift", name, 0)["key"]["method_settings"]
             assert key["base"] == seen[name, base]
-            if name == "chorus_find":
+            if name.startswith("chorus_find"):
                 assert key["base_weights"] == weights_digest(FIND_BASE) != weights_digest("assets/pi05_tiny_base")
+        # the finding base with w/o WS's exposure keys as both of its parents' changes, and as neither parent
+        both = keys["chorus_find_eq"]
+        assert (both["weighting"], both["steps_per"]) == ("balanced", "robot")
+        assert both == {**keys["chorus_eq"], "base": FIND_BASE, "base_weights": both["base_weights"]}
+        assert both != keys["chorus_find"] and both != keys["chorus_eq"]
     assert seen["chorus", str(tmp_path / "elsewhere")] == str(tmp_path / "elsewhere")
-    assert seen["chorus_find", "assets/pi05_tiny_base"] == seen["chorus_find", str(tmp_path / "elsewhere")] == FIND_BASE
+    for name in ("chorus_find", "chorus_find_eq"):
+        assert seen[name, "assets/pi05_tiny_base"] == seen[name, str(tmp_path / "elsewhere")] == FIND_BASE
+    # q1 runs the exposure trial where the Kinova has a third of the tuples, and not on basket_lift
+    q1 = get_experiment("q1")
+    assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq")] == ["tape_measure", "handover"]
+    assert all(q1.runs(t, "chorus_find") for t in q1.tasks)
     # the committed base is a real one of its registered architecture, so a finetune takes its config
     from chorus.training.presets import shortened_finetune
 
@@ -228,7 +239,10 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         return next(line for line in text.read_text().splitlines() if line.startswith("- training:"))
 
     assert f"(CHORUS (finding base) on `{FIND_BASE}`)" in setup_line("q4")
-    assert "finding base" not in setup_line("q2") and "`assets/pi05_tiny_base`" in setup_line("q2")
+    assert f"(CHORUS (finding base, w/o WS's exposure) on `{FIND_BASE}`)" in setup_line("q2")
+    both = f"(CHORUS (finding base), CHORUS (finding base, w/o WS's exposure) on `{FIND_BASE}`)"
+    assert setup_line("q1").count(FIND_BASE) == 1 and both in setup_line("q1")  # one base, named once
+    assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
 
 
 # ------------------------------------------------------------------------------------------- harness

@@ -37,6 +37,8 @@ served, and how the team is deployed against it.
   ``pi05_tiny_stem`` pretrained so that its first plan goes toward the object its cameras show (reach slope
   0.34–0.56 on new scenes, the committed base's about 0): does a base that finds its object make a team
   that finds its own?
+- ``chorus_find_eq`` (finding base, w/o WS's exposure): ``chorus_find`` with ``chorus_eq``'s exposure: the
+  base whose YAM finds its object, and a Kinova given as many batches as w/o WS's (tape_measure, handover).
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -341,6 +343,14 @@ METHODS: dict[str, Method] = {
         _shared_trial("chorus_sn", "CHORUS (state noise)", state_noise=STATE_NOISE_TRIAL),
         # the same recipe from a base whose first plan goes toward its object: does finding it help a team?
         _shared_trial("chorus_find", "CHORUS (finding base)", base=FIND_BASE),
+        # ... and with w/o WS's exposure: the base's YAM and the exposure's Kinova in one recipe
+        _shared_trial(
+            "chorus_find_eq",
+            "CHORUS (finding base, w/o WS's exposure)",
+            base=FIND_BASE,
+            weighting="balanced",
+            steps_per="robot",
+        ),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

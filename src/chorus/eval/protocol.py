@@ -390,7 +390,10 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_bal",
                 "chorus_sn",
                 "chorus_find",
+                "chorus_find_eq",
             ),
+            # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third
+            only={"chorus_find_eq": ("tape_measure", "handover")},
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
@@ -410,7 +413,17 @@ EXPERIMENTS: dict[str, Experiment] = {
             "q2",
             "Does weight sharing make a robot react better to its teammate (handover under perturbation)?",
             ("handover",),
-            ("chorus", "wo_ws", "chorus_floor", "chorus_rn", "wo_ws_rn", "chorus_rn_eq", "chorus_eq", "chorus_bal"),
+            (
+                "chorus",
+                "wo_ws",
+                "chorus_floor",
+                "chorus_rn",
+                "wo_ws_rn",
+                "chorus_rn_eq",
+                "chorus_eq",
+                "chorus_bal",
+                "chorus_find_eq",
+            ),
             PERTURBATION,
             goals=(
                 AtLeast(
@@ -438,6 +451,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_eq", "wo_ws"),
                 ("chorus_bal", "wo_ws"),
                 ("chorus_eq", "chorus_bal"),
+                ("chorus_find_eq", "chorus_eq"),
             ),
         ),
         Experiment(

@@ -146,6 +146,15 @@ def _differing(base: EvalSettings) -> list[str]:
     return differ + [f"latency.{n}" for n in k["latency"] if k["latency"][n] != d["latency"].get(n)]
 
 
+def _own_bases(exp: Experiment) -> dict[str, list[str]]:
+    """base -> the labels of the experiment's methods that finetune it instead of the harness's base."""
+    out: dict[str, list[str]] = {}
+    for m in map(get_method, exp.methods):
+        if m.base:
+            out.setdefault(m.base, []).append(m.label)
+    return out
+
+
 def _settings_label(base: EvalSettings) -> str:
     """``the library's defaults``, or which settings differ from them (a report never calls a
     non-canonical evaluation canonical)."""
@@ -174,7 +183,7 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         "",
         f"- evaluation (`EvalSettings`, {_settings_label(base)}): {_settings_line(base)}",
         f"- training: LoRA on `{s.budget.base}`"
-        + "".join(f" ({m.label} on `{m.base}`)" for m in map(get_method, exp.methods) if m.base)
+        + "".join(f" ({', '.join(labels)} on `{b}`)" for b, labels in _own_bases(exp).items())
         + f", {s.budget.steps} steps per VLA policy"
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
