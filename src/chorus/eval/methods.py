@@ -39,6 +39,8 @@ served, and how the team is deployed against it.
   that finds its own?
 - ``chorus_find_eq`` (finding base, w/o WS's exposure): ``chorus_find`` with ``chorus_eq``'s exposure: the
   base whose YAM finds its object, and a Kinova given as many batches as w/o WS's (tape_measure, handover).
+- ``wo_ws_find`` (w/o WS, finding base): w/o WS's recipe from ``FIND_BASE``, one policy per robot, the pair
+  of ``chorus_find_eq`` (which gives each robot this exposure) that differs only in sharing the weights.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -351,6 +353,8 @@ METHODS: dict[str, Method] = {
             weighting="balanced",
             steps_per="robot",
         ),
+        # ... and its pair without weight sharing: the Q2 question on the finding base
+        Method("wo_ws_find", "CHORUS (w/o WS, finding base)", train_wo_ws, looks=True, base=FIND_BASE),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

@@ -391,9 +391,11 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_sn",
                 "chorus_find",
                 "chorus_find_eq",
+                "wo_ws_find",
             ),
-            # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third
-            only={"chorus_find_eq": ("tape_measure", "handover")},
+            # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, and
+            # its pair without weight sharing on handover (Q2's models)
+            only={"chorus_find_eq": ("tape_measure", "handover"), "wo_ws_find": ("handover",)},
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
@@ -422,7 +424,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_rn_eq",
                 "chorus_eq",
                 "chorus_bal",
+                "chorus_find",
                 "chorus_find_eq",
+                "wo_ws_find",
             ),
             PERTURBATION,
             goals=(
@@ -452,6 +456,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_bal", "wo_ws"),
                 ("chorus_eq", "chorus_bal"),
                 ("chorus_find_eq", "chorus_eq"),
+                ("chorus_find_eq", "chorus_find"),
+                ("chorus_find_eq", "wo_ws_find"),
             ),
         ),
         Experiment(
