@@ -239,9 +239,10 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         return next(line for line in text.read_text().splitlines() if line.startswith("- training:"))
 
     assert f"(CHORUS (finding base) on `{FIND_BASE}`)" in setup_line("q4")
-    assert f"(CHORUS (finding base, w/o WS's exposure) on `{FIND_BASE}`)" in setup_line("q2")
-    both = f"(CHORUS (finding base), CHORUS (finding base, w/o WS's exposure) on `{FIND_BASE}`)"
-    assert setup_line("q1").count(FIND_BASE) == 1 and both in setup_line("q1")  # one base, named once
+    three = "CHORUS (finding base), CHORUS (finding base, w/o WS's exposure), CHORUS (w/o WS, finding base)"
+    for exp in ("q1", "q2"):  # one base, named once for the three methods that finetune it
+        line = setup_line(exp)
+        assert line.count(FIND_BASE) == 1 and f"({three} on `{FIND_BASE}`)" in line, exp
     assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
 
 
@@ -250,7 +251,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 16  # 8 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 22  # 11 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -277,6 +278,10 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     eq_canonical = ensure_models(s, "handover", "chorus_eq", 0)  # the same exposure on the canonical data
     assert eq_canonical["data"] == ensure_models(s, "handover", "chorus", 0)["data"]
     assert eq_canonical["robots"]["yam"] == eq_canonical["robots"]["kinova"] not in (shared["yam"], eq["robots"]["yam"])
+    # the finding-base pair: shared with w/o WS's exposure, and one policy per robot, both from the find base
+    find_eq, find_wo = models("chorus_find_eq"), models("wo_ws_find")
+    assert find_eq["yam"] == find_eq["kinova"] != eq_canonical["robots"]["yam"]
+    assert find_wo["yam"] != find_wo["kinova"] and find_wo["yam"] != per_robot["yam"]
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
@@ -287,6 +292,7 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert "| handover | CHORUS (reach noise, w/o WS's exposure) | CHORUS (reach noise) | " in text
     assert "| handover | CHORUS (w/o WS's exposure) | CHORUS (w/o WS) | " in text
     assert "| handover | CHORUS | CHORUS (reach noise) | " in text
+    assert "| handover | CHORUS (finding base, w/o WS's exposure) | CHORUS (w/o WS, finding base) | " in text
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     assert "(`EvalSettings`, not the library's defaults: `episodes`)" in text  # TINY is not canonical
     summary = json.loads((report.parent / "summary.json").read_text())
