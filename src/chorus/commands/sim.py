@@ -55,14 +55,18 @@ class SimCollect:
     #: path by a slowly varying offset and the operator's own command is recorded, so the demonstrations
     #: show the way back from a policy's own reach error (0: none; docs/sim.md)
     reach_noise: float = 0.0
+    #: rad, the largest angle per axis: each operator's commanded wrist orientation wanders by slow sines,
+    #: as a person's does, so that "the wrist exactly as commanded" cannot mark a grasp's hold (0: none)
+    wrist_wander: float = 0.0
 
     def run(self) -> None:
         from chorus.sim.collect import check_short_streams, collect
         from chorus.sim.tasks import get_task
-        from chorus.sim.team import check_reach_noise
+        from chorus.sim.team import check_reach_noise, check_wrist_wander
 
         hw = _hw(self.image_size)
         check_reach_noise(self.reach_noise)
+        check_wrist_wander(self.wrist_wander)
         task = get_task(self.task)  # a bad name fails before the progress bar starts
         short = check_short_streams(_parse_fractions(self.short_streams), [p.name for p in task.robots()])
         if self.episodes < 1:
@@ -84,6 +88,7 @@ class SimCollect:
                 image_hw=hw,
                 short_streams=short,
                 reach_noise=self.reach_noise,
+                wrist_wander=self.wrist_wander,
                 progress=update,
             )
         wall = time.perf_counter() - t0

@@ -27,7 +27,7 @@ import numpy as np
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
 from chorus.sim.tasks.base import Task
-from chorus.sim.teleop import Operator, ReachNoise
+from chorus.sim.teleop import Operator, ReachNoise, WristWander
 from chorus.sim.world import RobotPlacement, SimWorld, scene_xml
 
 TRACK_DT = 0.02  # s between the task's outcome checks
@@ -240,15 +240,35 @@ def check_reach_noise(std: float) -> float:
     return float(std)
 
 
-def scripted_controllers(team: SimTeam, *, reach_noise: float = 0.0) -> dict[str, Controller]:
+#: the most a demonstration's wrist may wander (rad per axis): beyond it the fingers move by more than a
+#: book's or a handle's margin at the grasp
+MAX_WRIST_WANDER = 0.1
+
+
+def check_wrist_wander(amplitude: float) -> float:
+    if not 0.0 <= amplitude <= MAX_WRIST_WANDER:
+        raise ChorusError(
+            f"wrist wander {amplitude} rad: give 0 (none) up to {MAX_WRIST_WANDER} rad, the largest angle per "
+            "axis the operators' wrists turn off their command (a person's: 0.01-0.03)"
+        )
+    return float(amplitude)
+
+
+def scripted_controllers(
+    team: SimTeam, *, reach_noise: float = 0.0, wrist_wander: float = 0.0
+) -> dict[str, Controller]:
     """The task's scripted operators as controllers (they read privileged state, not the observation).
 
     ``reach_noise`` > 0 (m, std per axis): while reaching, each operator's hand is sent off its own path by a
     slowly varying offset and the operator's own command is what gets recorded (DART-style noise injection,
     :class:`chorus.sim.teleop.ReachNoise`); a script names its reach phases in ``NOISY_PHASES``. The noise
     draws from its own generator, seeded from the episode's seed and the robot's name, so the scene and
-    every other draw of the episode stay those of the same seed without noise."""
+    every other draw of the episode stay those of the same seed without noise.
+
+    ``wrist_wander`` > 0 (rad): each operator's commanded orientation wanders by up to that much per axis
+    (:class:`chorus.sim.teleop.WristWander`), from a generator of its own in the same way."""
     check_reach_noise(reach_noise)
+    check_wrist_wander(wrist_wander)
     ops = team.task.operators(team.world, team.rng)
 
     def wrap(name: str, script: object) -> Controller:
@@ -261,6 +281,12 @@ def scripted_controllers(team: SimTeam, *, reach_noise: float = 0.0) -> dict[str
             rng = np.random.default_rng([team.seed, zlib.crc32(name.encode())])
             op.noise = ReachNoise(reach_noise, rng)
             op.noisy_phases = tuple(getattr(script, "NOISY_PHASES", op.noisy_phases))
+        if wrist_wander > 0:
+            if not isinstance(op, Operator):
+                raise ChorusError(
+                    f"task '{team.task.name}': the script of '{name}' has no operator whose wrist to wander"
+                )
+            op.wander = WristWander(wrist_wander, np.random.default_rng([team.seed, zlib.crc32(name.encode()), 1]))
 
         def act(t: float, _obs: dict[str, object]) -> np.ndarray:
             return script.action(t)  # type: ignore[attr-defined]

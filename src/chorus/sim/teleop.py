@@ -16,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
+from chorus.sim.robots import euler_to_mat
 from chorus.sim.world import SimWorld
 
 #: Gripper pointing down, fingers closing along world y (handles and book edges run along x).
@@ -47,6 +48,35 @@ class ReachNoise:
             a = min(dt / self.tau, 1.0)
             self.offset = self.offset * (1.0 - a) + self.std * np.sqrt(2.0 * a) * self.rng.normal(0.0, 1.0, 3)
         return self.offset
+
+
+@dataclass
+class WristWander:
+    """A wrist that does not hold still, as a person's does not: the operator's commanded orientation turned
+    by a small rotation whose roll, pitch and yaw (world axes) are slow sines, each with its own amplitude
+    (uniform in [amplitude / 4, amplitude] rad, per episode), period (uniform in ``PERIODS_S``) and phase.
+    A scripted operator otherwise commands one orientation to the microradian through a whole grasp and
+    hold, so "the wrist exactly as demonstrated" marks the hold, and a policy whose wrist is a few mrad off
+    in closed loop reads "not holding yet" (docs/experiments.md, "What decides each robot's gripper")."""
+
+    amplitude: float  # rad, the largest angle per axis
+    rng: np.random.Generator
+
+    PERIODS_S = (1.5, 4.0)
+
+    def __post_init__(self) -> None:
+        a = float(self.amplitude)
+        self._amp = self.rng.uniform(a / 4.0, a, 3)  # (3,) rad
+        self._omega = 2.0 * np.pi / self.rng.uniform(*self.PERIODS_S, 3)  # (3,) rad/s
+        self._phase = self.rng.uniform(0.0, 2.0 * np.pi, 3)  # (3,)
+
+    def angles(self, t: float) -> np.ndarray:
+        """(3,) roll, pitch, yaw at time ``t`` (s), rad."""
+        return self._amp * np.sin(self._omega * t + self._phase)
+
+    def rotation(self, t: float) -> np.ndarray:
+        """(3, 3): the turn to apply (on the left, world frame) to the operator's orientation at ``t``."""
+        return euler_to_mat(self.angles(t))
 
 
 def off(x: float, y: float, z: float) -> np.ndarray:
@@ -118,6 +148,9 @@ class Operator:
     noisy_phases: tuple[str, ...] = ("approach",)
     #: this tick's own command where the hand was sent elsewhere (reach noise); None when they agree
     label: np.ndarray | None = None
+    #: while recording with a wandering wrist (``scripted_controllers(..., wrist_wander=)``): turns every
+    #: commanded orientation (not the arm held still on a driving base); the command is the recorded one
+    wander: WristWander | None = None
 
     def reacts(self, event: str, happening: bool, t: float, *, felt: bool = False) -> bool:
         """Whether the operator acts on ``event`` now: it was seen happening (``happening`` on this or an
@@ -185,7 +218,8 @@ class Operator:
         max_move = self.style.speed * max(dt, 0.0)
         self._pos = target.copy() if dist <= max_move else self._pos + step * (max_move / dist)
         o, r = c.base_frame(self.world.data)
-        rot_local = r.T @ self.rot
+        rot = self.rot if self.wander is None else self.wander.rotation(t) @ self.rot
+        rot_local = r.T @ rot
         own = self.world.codecs[self.robot].encode(self.base, r.T @ (self._pos - o), rot_local, self.grip)
         if self.noise is None:
             return own
