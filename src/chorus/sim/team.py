@@ -231,13 +231,16 @@ def run_episode(
 MAX_REACH_NOISE = 0.05
 
 
+def _in_range(value: float, most: float, what: str, unit: str, meaning: str) -> float:
+    """``value`` as a float where it is in [0, ``most``] (NaN is not); else a ChorusError saying what it means."""
+    if not 0.0 <= value <= most:
+        raise ChorusError(f"{what} {value} {unit}: give 0 (none) up to {most} {unit}, {meaning}")
+    return float(value)
+
+
 def check_reach_noise(std: float) -> float:
-    if not 0.0 <= std <= MAX_REACH_NOISE:
-        raise ChorusError(
-            f"reach noise {std} m: give 0 (none) up to {MAX_REACH_NOISE} m, the std per axis of the offset the "
-            "hand is sent off its operator's path while reaching (about a policy's own reach error, 1-2 cm)"
-        )
-    return float(std)
+    return _in_range(std, MAX_REACH_NOISE, "reach noise", "m", "the std per axis of the offset the hand is sent "
+                     "off its operator's path while reaching (about a policy's own reach error, 1-2 cm)")  # fmt: skip
 
 
 #: the most a demonstration's wrist may wander (rad per axis): beyond it the fingers move by more than a
@@ -246,12 +249,8 @@ MAX_WRIST_WANDER = 0.1
 
 
 def check_wrist_wander(amplitude: float) -> float:
-    if not 0.0 <= amplitude <= MAX_WRIST_WANDER:
-        raise ChorusError(
-            f"wrist wander {amplitude} rad: give 0 (none) up to {MAX_WRIST_WANDER} rad, the largest angle per "
-            "axis the operators' wrists turn off their command (a person's: 0.01-0.03)"
-        )
-    return float(amplitude)
+    return _in_range(amplitude, MAX_WRIST_WANDER, "wrist wander", "rad", "the largest angle per axis the "
+                     "operators' wrists turn off their command (a person's: 0.01-0.03)")  # fmt: skip
 
 
 def scripted_controllers(
