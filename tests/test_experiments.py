@@ -178,7 +178,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
     from chorus.eval.methods import METHODS
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, budget=Budget(look_weight=0.3))
-    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None: tmp_path / "data")
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None, wrist_wander=0.0: tmp_path / "data")
     seen = {}
     for name in ("chorus", "no_images", "centralized_down", "diffusion"):
 
@@ -198,7 +198,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
     from chorus.eval import harness
     from chorus.eval.methods import FIND_BASE, METHODS, weights_digest
 
-    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None: tmp_path / "data")
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None, wrist_wander=0.0: tmp_path / "data")
     seen: dict[tuple[str, str], str] = {}
     for base in ("assets/pi05_tiny_base", str(tmp_path / "elsewhere")):
         s = HarnessSettings(tmp_path / "r", tmp_path / base.replace("/", "_"), demos=2, budget=Budget(base=base))
@@ -239,10 +239,14 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         return next(line for line in text.read_text().splitlines() if line.startswith("- training:"))
 
     assert f"(CHORUS (finding base) on `{FIND_BASE}`)" in setup_line("q4")
-    three = "CHORUS (finding base), CHORUS (finding base, w/o WS's exposure), CHORUS (w/o WS, finding base)"
-    for exp in ("q1", "q2"):  # one base, named once for the three methods that finetune it
+    five = (
+        "CHORUS (finding base), CHORUS (finding base, w/o WS's exposure), CHORUS (w/o WS, finding base), "
+        "CHORUS (finding base, w/o WS's exposure, wandering wrists), "
+        "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01)"
+    )
+    for exp in ("q1", "q2"):  # one base, named once for the five methods that finetune it
         line = setup_line(exp)
-        assert line.count(FIND_BASE) == 1 and f"({three} on `{FIND_BASE}`)" in line, exp
+        assert line.count(FIND_BASE) == 1 and f"({five} on `{FIND_BASE}`)" in line, exp
     assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
 
 
@@ -251,7 +255,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 22  # 11 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 26  # 13 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -282,6 +286,12 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     find_eq, find_wo = models("chorus_find_eq"), models("wo_ws_find")
     assert find_eq["yam"] == find_eq["kinova"] != eq_canonical["robots"]["yam"]
     assert find_wo["yam"] != find_wo["kinova"] and find_wo["yam"] != per_robot["yam"]
+    # ... and the shared one again on demonstrations whose wrists wander, collected apart
+    wander = ensure_models(s, "handover", "chorus_find_eq_ww", 0)
+    assert Path(wander["data"]).name.endswith("-wander0.02") and wander["data"] != trial["data"]
+    assert wander["robots"]["yam"] == wander["robots"]["kinova"] != find_eq["yam"]
+    floored = ensure_models(s, "handover", "chorus_find_eq_wwf", 0)  # the same data, its own floor
+    assert floored["data"] == wander["data"] and floored["robots"]["yam"] not in (wander["robots"]["yam"],)
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first
@@ -293,6 +303,10 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert "| handover | CHORUS (w/o WS's exposure) | CHORUS (w/o WS) | " in text
     assert "| handover | CHORUS | CHORUS (reach noise) | " in text
     assert "| handover | CHORUS (finding base, w/o WS's exposure) | CHORUS (w/o WS, finding base) | " in text
+    assert (
+        "| handover | CHORUS (finding base, w/o WS's exposure, wandering wrists) | "
+        "CHORUS (finding base, w/o WS's exposure) | " in text
+    )
     assert "noise scale 0" in text and "gripper dead band 0.5" in text  # the settings it ran with
     assert "(`EvalSettings`, not the library's defaults: `episodes`)" in text  # TINY is not canonical
     summary = json.loads((report.parent / "summary.json").read_text())
@@ -538,3 +552,51 @@ def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp
         harness.fill_cells(
             get_experiment("q2"), HarnessSettings(tmp_path / "r", tmp_path / "w", reach_noise=-1), EvalSettings()
         )
+
+
+def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tmp_path: Path, monkeypatch) -> None:
+    """chorus_find_eq_ww is chorus_find_eq on demonstrations collected with wandering wrists: its own data
+    (collected with the wander), its own key (the wander added, nothing else changed), and q1 runs it on
+    handover only."""
+    from chorus.eval import harness
+    from chorus.eval.methods import METHODS, WRIST_WANDER_TRIAL
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    a, b = (harness.models_key(s, "handover", m, 0) for m in ("chorus_find_eq", "chorus_find_eq_ww"))
+    assert "wrist_wander" not in a  # every model cached before the setting existed keeps its key
+    assert b.pop("wrist_wander") == WRIST_WANDER_TRIAL == 0.02
+    assert b.pop("method") == "chorus_find_eq_ww" and a.pop("method") == "chorus_find_eq" and a == b
+    calls = []
+
+    def fake_collect(task, episodes, root, **kw):
+        calls.append((Path(root).name, kw["reach_noise"], kw["wrist_wander"]))
+        Path(root).mkdir(parents=True)
+        (Path(root) / "norm_stats.json").write_text("{}")
+
+    monkeypatch.setattr("chorus.sim.collect.collect_with_stats", fake_collect)
+    trained = []
+
+    def fake_train(task, data, out, seed, budget):
+        trained.append((Path(data).name, budget.base))
+        return {"yam": str(out), "kinova": str(out)}
+
+    for name in ("chorus_find_eq", "chorus_find_eq_ww"):
+        monkeypatch.setitem(METHODS, name, dataclasses.replace(METHODS[name], train=fake_train))
+        harness.ensure_models(s, "handover", name, 0)
+    from chorus.sim.tasks import get_task
+
+    rev = get_task("handover").revision
+    plain, wander = (f"handover-demos2-rev{rev}{x}" for x in ("", "-wander0.02"))
+    assert calls == [(plain, 0.0, 0.0), (wander, 0.0, 0.02)]
+    assert [d for d, _ in trained] == [plain, wander] and trained[0][1] == trained[1][1]  # the same base
+    q1 = get_experiment("q1")
+    assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_ww")] == ["handover"]
+    assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_wwf")] == ["handover"]
+    # the floored one keys as the wandering one with the floor, and trains on the same data with it
+    from chorus.eval.methods import FLOOR_TRIAL
+
+    c = harness.models_key(s, "handover", "chorus_find_eq_wwf", 0)
+    assert c.pop("min_spread") == FLOOR_TRIAL and c.pop("method") == "chorus_find_eq_wwf"
+    assert c.pop("wrist_wander") == WRIST_WANDER_TRIAL
+    assert b.pop("min_spread") != FLOOR_TRIAL and c == b
+    assert harness.ensure_data(s, "handover", 0.0, METHODS["chorus_find_eq_wwf"].wrist_wander).name == wander

@@ -79,6 +79,7 @@ def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[st
         method_settings=m.settings(s.budget),
         min_spread=m.min_spread,
         reach_noise=reach_noise_of(s, method),
+        wrist_wander=m.wrist_wander,
     )
 
 
@@ -140,14 +141,16 @@ def experiment_cells(exp: Experiment, s: HarnessSettings, *, selected: bool = Tr
 
 
 # -------------------------------------------------------------------------------------------- stages
-def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None) -> Path:
-    """A task's demonstrations (``reach_noise``: m, default the harness's), collected once."""
+def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None, wrist_wander: float = 0.0) -> Path:
+    """A task's demonstrations (``reach_noise``: m, default the harness's; ``wrist_wander``: rad), collected
+    once."""
     from chorus.data.stats import NORM_STATS_NAME
     from chorus.sim.collect import collect_with_stats
     from chorus.sim.tasks import get_task
 
     reach_noise = s.reach_noise if reach_noise is None else reach_noise
     noise = f"-noise{reach_noise:g}" if reach_noise > 0 else ""
+    noise += f"-wander{wrist_wander:g}" if wrist_wander > 0 else ""
     root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{noise}"
     if (root / NORM_STATS_NAME).is_file():
         return root
@@ -161,6 +164,7 @@ def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None)
         seed=0,
         short_streams=SHORT_STREAMS.get(task),
         reach_noise=reach_noise,
+        wrist_wander=wrist_wander,
     )
     return root
 
@@ -173,7 +177,7 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())
-    data = ensure_data(s, task, reach_noise_of(s, method))
+    data = ensure_data(s, task, reach_noise_of(s, method), m.wrist_wander)
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
     budget = m.budget(s.budget)  # what the key says it trains with

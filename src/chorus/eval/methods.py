@@ -41,6 +41,13 @@ served, and how the team is deployed against it.
   base whose YAM finds its object, and a Kinova given as many batches as w/o WS's (tape_measure, handover).
 - ``wo_ws_find`` (w/o WS, finding base): w/o WS's recipe from ``FIND_BASE``, one policy per robot, the pair
   of ``chorus_find_eq`` (which gives each robot this exposure) that differs only in sharing the weights.
+- ``chorus_find_eq_ww`` (wandering wrists): ``chorus_find_eq`` on demonstrations whose operators' wrists
+  wander (``chorus sim collect --wrist-wander``, ``WRIST_WANDER_TRIAL``): a scripted operator holds its wrist
+  at one orientation to the microradian through a grasp and hold, and the handover Kinova's policy opens its
+  gripper when its own wrist is a few mrad off (``chorus eval gripper``: 25 of 27 openings).
+- ``chorus_find_eq_wwf`` (wandering wrists, floor 0.01): ``chorus_find_eq_ww`` with ``chorus_floor``'s
+  normalisation floor: with the wrist no longer marking the hold, the handover YAM's policy lets go on its
+  base odometry, which only jitters (25 of 26 openings); under the floor those dims stay constant.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -92,6 +99,8 @@ STATE_NOISE_TRIAL = 0.05
 #: where its object is, on nearly only first frames, so that its first plan goes toward the object it sees
 #: (assets/pi05_tiny_find_base/README.md; chosen on reach probes of new pretraining scenes, docs/experiments.md)
 FIND_BASE = "assets/pi05_tiny_find_base"
+#: rad, the largest angle per axis ``chorus_find_eq_ww``'s demonstrators' wrists wander by (a person's: 0.01-0.03)
+WRIST_WANDER_TRIAL = 0.02
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
@@ -129,6 +138,9 @@ class Method:
     min_spread: float | None = None
     #: m: this method's demonstrations are collected with DART-style reach noise (0: the harness's setting)
     reach_noise: float = 0.0
+    #: rad: this method's demonstrations are collected with wandering wrists (``chorus sim collect
+    #: --wrist-wander``; 0: none, the protocol's)
+    wrist_wander: float = 0.0
     #: the method whose recipe it trains with, where it is another's on other data (its models' key names it)
     trains_as: str | None = None
     #: the robot sampler's weighting, where it is not the task preset's (``DataConfig.weighting``)
@@ -286,6 +298,7 @@ def _shared_trial(
     weighting: str | None = None,
     steps_per: Literal["policy", "robot"] = "policy",
     reach_noise: float = 0.0,
+    wrist_wander: float = 0.0,
     state_noise: float = 0.0,
     base: str | None = None,
 ) -> Method:
@@ -294,7 +307,8 @@ def _shared_trial(
     train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting,
                           steps_per_robot=steps_per == "robot", state_noise=state_noise)  # fmt: skip
     return Method(name, label, train, looks=True, min_spread=min_spread, reach_noise=reach_noise,
-                  steps_per=steps_per, weighting=weighting, state_noise=state_noise, base=base)  # fmt: skip
+                  wrist_wander=wrist_wander, steps_per=steps_per, weighting=weighting, state_noise=state_noise,
+                  base=base)  # fmt: skip
 
 
 def _centralized_deployment() -> Deployment:
@@ -355,6 +369,25 @@ METHODS: dict[str, Method] = {
         ),
         # ... and its pair without weight sharing: the Q2 question on the finding base
         Method("wo_ws_find", "CHORUS (w/o WS, finding base)", train_wo_ws, looks=True, base=FIND_BASE),
+        # chorus_find_eq on demonstrations whose wrists wander: may the wrist still mark the hold?
+        _shared_trial(
+            "chorus_find_eq_ww",
+            "CHORUS (finding base, w/o WS's exposure, wandering wrists)",
+            base=FIND_BASE,
+            weighting="balanced",
+            steps_per="robot",
+            wrist_wander=WRIST_WANDER_TRIAL,
+        ),
+        # ... and with the floor of chorus_floor, under which the base dims that only jitter stay constant
+        _shared_trial(
+            "chorus_find_eq_wwf",
+            "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01)",
+            base=FIND_BASE,
+            weighting="balanced",
+            steps_per="robot",
+            wrist_wander=WRIST_WANDER_TRIAL,
+            min_spread=FLOOR_TRIAL,
+        ),
         Method(
             "centralized_down",
             "VLA Centralized (downsample)",

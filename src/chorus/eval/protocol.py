@@ -392,10 +392,17 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_find",
                 "chorus_find_eq",
                 "wo_ws_find",
+                "chorus_find_eq_ww",
+                "chorus_find_eq_wwf",
             ),
-            # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, and
-            # its pair without weight sharing on handover (Q2's models)
-            only={"chorus_find_eq": ("tape_measure", "handover"), "wo_ws_find": ("handover",)},
+            # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, its
+            # pair without weight sharing on handover (Q2's models), and it on wandering-wrist handover demos
+            only={
+                "chorus_find_eq": ("tape_measure", "handover"),
+                "wo_ws_find": ("handover",),
+                "chorus_find_eq_ww": ("handover",),
+                "chorus_find_eq_wwf": ("handover",),
+            },
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
                 Ahead("chorus", "diffusion", Q1_TASKS, 0.40),
@@ -427,6 +434,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_find",
                 "chorus_find_eq",
                 "wo_ws_find",
+                "chorus_find_eq_ww",
+                "chorus_find_eq_wwf",
             ),
             PERTURBATION,
             goals=(
@@ -458,6 +467,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_find_eq", "chorus_eq"),
                 ("chorus_find_eq", "chorus_find"),
                 ("chorus_find_eq", "wo_ws_find"),
+                ("chorus_find_eq_ww", "chorus_find_eq"),
+                ("chorus_find_eq_wwf", "chorus_find_eq_ww"),
             ),
         ),
         Experiment(
@@ -538,10 +549,12 @@ def model_key(
     method_settings: dict[str, Any],
     min_spread: float | None = None,
     reach_noise: float = 0.0,
+    wrist_wander: float = 0.0,
 ) -> dict[str, Any]:
     """Everything that determines a trained model (``min_spread``: the method's normalisation floor where
-    it is not the task preset's; ``reach_noise``: the demonstrations' DART-style noise, m, keyed only where
-    it is used so that every model cached without it keeps its key)."""
+    it is not the task preset's; ``reach_noise``: the demonstrations' DART-style noise, m, and
+    ``wrist_wander``: their operators' wrist wander, rad, each keyed only where it is used so that every
+    model cached without it keeps its key)."""
     from chorus.sim.tasks import get_task
     from chorus.training.presets import get_preset
 
@@ -559,6 +572,8 @@ def model_key(
     }
     if reach_noise > 0:
         key["reach_noise"] = reach_noise
+    if wrist_wander > 0:
+        key["wrist_wander"] = wrist_wander
     return key
 
 
