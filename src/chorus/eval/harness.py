@@ -149,9 +149,10 @@ def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None,
     from chorus.sim.tasks import get_task
 
     reach_noise = s.reach_noise if reach_noise is None else reach_noise
-    noise = f"-noise{reach_noise:g}" if reach_noise > 0 else ""
-    noise += f"-wander{wrist_wander:g}" if wrist_wander > 0 else ""
-    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{noise}"
+    suffix = (f"-noise{reach_noise:g}" if reach_noise > 0 else "") + (
+        f"-wander{wrist_wander:g}" if wrist_wander > 0 else ""
+    )
+    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{suffix}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again

@@ -272,20 +272,17 @@ def scripted_controllers(
 
     def wrap(name: str, script: object) -> Controller:
         op = getattr(script, "op", None)
+        if (reach_noise > 0 or wrist_wander > 0) and not isinstance(op, Operator):
+            raise ChorusError(
+                f"task '{team.task.name}': the script of '{name}' has no operator to add reach noise or wrist "
+                "wander to; collect it without them"
+            )
+        own = [team.seed, zlib.crc32(name.encode())]  # this robot's own draws, apart from the scene's
         if reach_noise > 0:
-            if not isinstance(op, Operator):
-                raise ChorusError(
-                    f"task '{team.task.name}': the script of '{name}' has no operator to add reach noise to"
-                )
-            rng = np.random.default_rng([team.seed, zlib.crc32(name.encode())])
-            op.noise = ReachNoise(reach_noise, rng)
+            op.noise = ReachNoise(reach_noise, np.random.default_rng(own))
             op.noisy_phases = tuple(getattr(script, "NOISY_PHASES", op.noisy_phases))
         if wrist_wander > 0:
-            if not isinstance(op, Operator):
-                raise ChorusError(
-                    f"task '{team.task.name}': the script of '{name}' has no operator whose wrist to wander"
-                )
-            op.wander = WristWander(wrist_wander, np.random.default_rng([team.seed, zlib.crc32(name.encode()), 1]))
+            op.wander = WristWander(wrist_wander, np.random.default_rng([*own, 1]))
 
         def act(t: float, _obs: dict[str, object]) -> np.ndarray:
             return script.action(t)  # type: ignore[attr-defined]
