@@ -12,6 +12,7 @@ from chorus.eval.harness import HarnessSettings
 from chorus.eval.methods import Budget, get_method
 from chorus.eval.protocol import get_experiment
 from chorus.runtime.settings import EvalSettings
+from chorus.sim.demonstrators import Demonstrators
 
 
 def test_the_exposure_trial_gives_each_robot_of_one_shared_policy_what_wo_ws_gives_its_own(
@@ -50,7 +51,7 @@ def test_the_exposure_trial_gives_each_robot_of_one_shared_policy_what_wo_ws_giv
     assert get_method("chorus_rn_eq").recipe == "chorus_rn_eq"  # its own models, on the reach-noise data
     # the canonical-data twin: the same exposure, the canonical demonstrations, models of its own
     eq_canonical = get_method("chorus_eq")
-    assert eq_canonical.reach_noise == 0.0 and eq_canonical.recipe == "chorus_eq"
+    assert eq_canonical.demonstrators == Demonstrators() and eq_canonical.recipe == "chorus_eq"
     assert eq_canonical.settings(budget) == settings
     balanced = get_method("chorus_bal").settings(budget)  # the weighting alone, at CHORUS's steps
     assert balanced["weighting"] == "balanced" and "steps_per" not in balanced
@@ -121,7 +122,7 @@ def test_reach_noise_collects_keys_and_refuses_apart_from_the_protocols_data(tmp
     calls = []
 
     def fake_collect(task, episodes, root, **kw):
-        calls.append((Path(root).name, kw["reach_noise"]))
+        calls.append((Path(root).name, kw["demonstrators"].reach_noise))
         Path(root).mkdir(parents=True)
         (Path(root) / "norm_stats.json").write_text("{}")
 
@@ -167,7 +168,8 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
     calls = []
 
     def fake_collect(task, episodes, root, **kw):
-        calls.append((Path(root).name, kw["reach_noise"], kw["wrist_wander"]))
+        d = kw["demonstrators"]
+        calls.append((Path(root).name, d.reach_noise, d.wrist_wander, d.retry_share))
         Path(root).mkdir(parents=True)
         (Path(root) / "norm_stats.json").write_text("{}")
 
@@ -185,7 +187,7 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
 
     rev = get_task("handover").revision
     plain, wander = (f"handover-demos2-rev{rev}{x}" for x in ("", "-wander0.02"))
-    assert calls == [(plain, 0.0, 0.0), (wander, 0.0, 0.02)]
+    assert calls == [(plain, 0.0, 0.0, 0.0), (wander, 0.0, 0.02, 0.0)]
     assert [d for d, _ in trained] == [plain, wander] and trained[0][1] == trained[1][1]  # the same base
     q1 = get_experiment("q1")
     assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_ww")] == ["handover"]
@@ -197,4 +199,13 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
     assert c.pop("min_spread") == FLOOR_TRIAL and c.pop("method") == "chorus_find_eq_wwf"
     assert c.pop("wrist_wander") == WRIST_WANDER_TRIAL
     assert b.pop("min_spread") != FLOOR_TRIAL and c == b
-    assert harness.ensure_data(s, "handover", 0.0, METHODS["chorus_find_eq_wwf"].wrist_wander).name == wander
+    assert harness.ensure_data(s, "handover", METHODS["chorus_find_eq_wwf"].demonstrators).name == wander
+    # the retry trial keys as the floored one with its retry share, and collects data of its own with it
+    from chorus.eval.methods import RETRY_SHARE_TRIAL
+
+    r = harness.models_key(s, "handover", "chorus_find_eq_wwfr", 0)
+    assert r.pop("retry_share") == RETRY_SHARE_TRIAL == 0.4 and r.pop("method") == "chorus_find_eq_wwfr"
+    assert r == {**c, "min_spread": FLOOR_TRIAL, "wrist_wander": WRIST_WANDER_TRIAL}
+    retried = harness.ensure_data(s, "handover", METHODS["chorus_find_eq_wwfr"].demonstrators)
+    assert retried.name == f"{wander}-retry0.4" and calls[-1] == (retried.name, 0.0, 0.02, 0.4)
+    assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_wwfr")] == ["handover"]

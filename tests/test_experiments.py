@@ -178,7 +178,7 @@ def test_each_method_trains_with_the_read_out_weight_its_key_records(tmp_path: P
     from chorus.eval.methods import METHODS
 
     s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2, budget=Budget(look_weight=0.3))
-    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None, wrist_wander=0.0: tmp_path / "data")
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, demonstrators=None: tmp_path / "data")
     seen = {}
     for name in ("chorus", "no_images", "centralized_down", "diffusion"):
 
@@ -198,7 +198,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
     from chorus.eval import harness
     from chorus.eval.methods import FIND_BASE, METHODS, weights_digest
 
-    monkeypatch.setattr(harness, "ensure_data", lambda s, task, reach_noise=None, wrist_wander=0.0: tmp_path / "data")
+    monkeypatch.setattr(harness, "ensure_data", lambda s, task, demonstrators=None: tmp_path / "data")
     seen: dict[tuple[str, str], str] = {}
     for base in ("assets/pi05_tiny_base", str(tmp_path / "elsewhere")):
         s = HarnessSettings(tmp_path / "r", tmp_path / base.replace("/", "_"), demos=2, budget=Budget(base=base))
@@ -239,14 +239,15 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         return next(line for line in text.read_text().splitlines() if line.startswith("- training:"))
 
     assert f"(CHORUS (finding base) on `{FIND_BASE}`)" in setup_line("q4")
-    five = (
+    six = (
         "CHORUS (finding base), CHORUS (finding base, w/o WS's exposure), CHORUS (w/o WS, finding base), "
         "CHORUS (finding base, w/o WS's exposure, wandering wrists), "
-        "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01)"
+        "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01), "
+        "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01, retries)"
     )
-    for exp in ("q1", "q2"):  # one base, named once for the five methods that finetune it
+    for exp in ("q1", "q2"):  # one base, named once for the six methods that finetune it
         line = setup_line(exp)
-        assert line.count(FIND_BASE) == 1 and f"({five} on `{FIND_BASE}`)" in line, exp
+        assert line.count(FIND_BASE) == 1 and f"({six} on `{FIND_BASE}`)" in line, exp
     assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
 
 
@@ -255,7 +256,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 26  # 13 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 28  # 14 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -292,6 +293,9 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     assert wander["robots"]["yam"] == wander["robots"]["kinova"] != find_eq["yam"]
     floored = ensure_models(s, "handover", "chorus_find_eq_wwf", 0)  # the same data, its own floor
     assert floored["data"] == wander["data"] and floored["robots"]["yam"] not in (wander["robots"]["yam"],)
+    retried = ensure_models(s, "handover", "chorus_find_eq_wwfr", 0)  # its own data: the Kinova retries
+    assert Path(retried["data"]).name.endswith("-wander0.02-retry0.4") and retried["data"] != wander["data"]
+    assert retried["robots"]["yam"] == retried["robots"]["kinova"] != floored["robots"]["yam"]
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first

@@ -12,6 +12,7 @@ from chorus.cli import main
 from chorus.data.team import TeamDataset
 from chorus.errors import ChorusError
 from chorus.sim.collect import collect
+from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 
@@ -23,7 +24,7 @@ def episode(noise: float, seed: int = 0):
     """A recorded handover episode, and per robot and tick the command the hand was sent."""
     team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=seed)
     sent: dict[str, list[np.ndarray]] = {n: [] for n in team.handles}
-    ctl = scripted_controllers(team, reach_noise=noise)
+    ctl = scripted_controllers(team, Demonstrators(reach_noise=noise))
 
     def watch(name: str):
         inner = ctl[name]
@@ -108,7 +109,7 @@ def test_bad_reach_noise_is_refused(bad: float, tmp_path: Path, capsys) -> None:
     team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=0)
     try:
         with pytest.raises(ChorusError, match="reach noise"):
-            scripted_controllers(team, reach_noise=bad)
+            scripted_controllers(team, Demonstrators(reach_noise=bad))
     finally:
         team.close()
     code = main(
@@ -121,7 +122,7 @@ def test_bad_reach_noise_is_refused(bad: float, tmp_path: Path, capsys) -> None:
 
 def test_collect_records_the_operators_command_with_reach_noise(tmp_path: Path) -> None:
     collect("handover", 1, tmp_path / "clean", image_hw=(16, 16))
-    collect("handover", 1, tmp_path / "noisy", image_hw=(16, 16), reach_noise=NOISE)
+    collect("handover", 1, tmp_path / "noisy", image_hw=(16, 16), demonstrators=Demonstrators(reach_noise=NOISE))
     clean, noisy = (TeamDataset(tmp_path / d).robot("kinova").dataset.episode(0) for d in ("clean", "noisy"))
     n = min(clean.length, noisy.length)
     assert np.abs(noisy.state[:n, EE] - clean.state[:n, EE]).max() > 0.01  # the reach went elsewhere

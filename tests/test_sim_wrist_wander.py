@@ -12,6 +12,7 @@ from chorus.cli import main
 from chorus.data.team import TeamDataset
 from chorus.errors import ChorusError
 from chorus.sim.collect import collect
+from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.robots import euler_to_mat, quat_to_mat
 from chorus.sim.tasks import TaskConfig, get_task
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
@@ -43,7 +44,7 @@ def hold_angles(rec, robot: str, which: str) -> np.ndarray:
 def episode(wander: float, seed: int = 0):
     team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=seed)
     try:
-        res = run_episode(team, scripted_controllers(team, wrist_wander=wander), record=True)
+        res = run_episode(team, scripted_controllers(team, Demonstrators(wrist_wander=wander)), record=True)
         return res, team.task.present_dx, team.task.book_start
     finally:
         team.close()
@@ -108,7 +109,7 @@ def test_bad_wrist_wander_is_refused(bad: float, tmp_path: Path, capsys) -> None
     team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=0)
     try:
         with pytest.raises(ChorusError, match="wrist wander"):
-            scripted_controllers(team, wrist_wander=bad)
+            scripted_controllers(team, Demonstrators(wrist_wander=bad))
     finally:
         team.close()
     code = main(
@@ -121,7 +122,7 @@ def test_bad_wrist_wander_is_refused(bad: float, tmp_path: Path, capsys) -> None
 
 def test_collect_records_the_wandering_command(tmp_path: Path) -> None:
     collect("handover", 1, tmp_path / "clean", image_hw=(16, 16))
-    collect("handover", 1, tmp_path / "wander", image_hw=(16, 16), wrist_wander=AMP)
+    collect("handover", 1, tmp_path / "wander", image_hw=(16, 16), demonstrators=Demonstrators(wrist_wander=AMP))
     clean, wander = (TeamDataset(tmp_path / d).robot("kinova").dataset.episode(0) for d in ("clean", "wander"))
     res, _, _ = episode(AMP)  # the dataset holds that episode's commands, wander included
     np.testing.assert_allclose(wander.action, np.array(res.recordings["kinova"].actions)[: wander.length], atol=1e-6)

@@ -11,6 +11,7 @@ import tyro
 
 from chorus.console import console, err_console, progress, table
 from chorus.errors import ChorusError, require_new_dir
+from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.solo_scene import SoloScene
 
 
@@ -51,23 +52,16 @@ class SimCollect:
     #: ROBOT=FRACTION: in that fraction of episodes the robot's stream stops early (the paper's
     #: three-robot data: ``--short-streams kinova=0.47`` leaves the Kinova 18 whole streams of 34)
     short_streams: tuple[str, ...] = ()
-    #: m, std per axis: DART-style noise injection while reaching: each hand is sent off its operator's
-    #: path by a slowly varying offset and the operator's own command is recorded, so the demonstrations
-    #: show the way back from a policy's own reach error (0: none; docs/sim.md)
-    reach_noise: float = 0.0
-    #: rad, the largest angle per axis: each operator's commanded wrist orientation wanders by slow sines,
-    #: as a person's does, so that "the wrist exactly as commanded" cannot mark a grasp's hold (0: none)
-    wrist_wander: float = 0.0
+    #: how the operators vary beyond the protocol's demonstrations (docs/sim.md)
+    demonstrators: Annotated[Demonstrators, tyro.conf.OmitArgPrefixes] = field(default_factory=Demonstrators)
 
     def run(self) -> None:
         from chorus.sim.collect import check_short_streams, collect
         from chorus.sim.tasks import get_task
-        from chorus.sim.team import check_reach_noise, check_wrist_wander
 
         hw = _hw(self.image_size)
-        check_reach_noise(self.reach_noise)
-        check_wrist_wander(self.wrist_wander)
         task = get_task(self.task)  # a bad name fails before the progress bar starts
+        self.demonstrators.check_for(task)
         short = check_short_streams(_parse_fractions(self.short_streams), [p.name for p in task.robots()])
         if self.episodes < 1:
             raise ChorusError("episodes must be at least 1")
@@ -87,8 +81,7 @@ class SimCollect:
                 seed=self.seed,
                 image_hw=hw,
                 short_streams=short,
-                reach_noise=self.reach_noise,
-                wrist_wander=self.wrist_wander,
+                demonstrators=self.demonstrators,
                 progress=update,
             )
         wall = time.perf_counter() - t0

@@ -36,6 +36,7 @@ from chorus.eval.protocol import (
     model_key,
 )
 from chorus.runtime.settings import EvalSettings
+from chorus.sim.demonstrators import Demonstrators, check_reach_noise
 
 
 @dataclass(frozen=True)
@@ -64,9 +65,11 @@ def demos_of(s: HarnessSettings, task: str) -> int:
     return s.demos or DEMOS[task]
 
 
-def reach_noise_of(s: HarnessSettings, method: str) -> float:
-    """The reach noise a method's demonstrations are collected with: its own, else the harness's."""
-    return get_method(method).reach_noise or s.reach_noise
+def demonstrators_of(s: HarnessSettings, method: str) -> Demonstrators:
+    """How a method's demonstrations are collected: its own demonstrators, with the harness's reach noise
+    where it has none of its own."""
+    d = get_method(method).demonstrators
+    return d if d.reach_noise > 0 else dataclasses.replace(d, reach_noise=s.reach_noise)
 
 
 def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[str, Any]:
@@ -78,8 +81,7 @@ def models_key(s: HarnessSettings, task: str, method: str, seed: int) -> dict[st
         demos=demos_of(s, task),
         method_settings=m.settings(s.budget),
         min_spread=m.min_spread,
-        reach_noise=reach_noise_of(s, method),
-        wrist_wander=m.wrist_wander,
+        demonstrators=demonstrators_of(s, method),
     )
 
 
@@ -141,18 +143,15 @@ def experiment_cells(exp: Experiment, s: HarnessSettings, *, selected: bool = Tr
 
 
 # -------------------------------------------------------------------------------------------- stages
-def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None, wrist_wander: float = 0.0) -> Path:
-    """A task's demonstrations (``reach_noise``: m, default the harness's; ``wrist_wander``: rad), collected
-    once."""
+def ensure_data(s: HarnessSettings, task: str, demonstrators: Demonstrators | None = None) -> Path:
+    """A task's demonstrations, collected once (``demonstrators``: default the protocol's with the harness's
+    reach noise), in a directory whose name says how."""
     from chorus.data.stats import NORM_STATS_NAME
     from chorus.sim.collect import collect_with_stats
     from chorus.sim.tasks import get_task
 
-    reach_noise = s.reach_noise if reach_noise is None else reach_noise
-    suffix = (f"-noise{reach_noise:g}" if reach_noise > 0 else "") + (
-        f"-wander{wrist_wander:g}" if wrist_wander > 0 else ""
-    )
-    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{suffix}"
+    d = Demonstrators(reach_noise=s.reach_noise) if demonstrators is None else demonstrators
+    root = s.work / "data" / f"{task}-demos{demos_of(s, task)}-rev{get_task(task).revision}{d.suffix()}"
     if (root / NORM_STATS_NAME).is_file():
         return root
     if root.exists():  # an interrupted collection: start it again
@@ -164,8 +163,7 @@ def ensure_data(s: HarnessSettings, task: str, reach_noise: float | None = None,
         workers=s.workers,
         seed=0,
         short_streams=SHORT_STREAMS.get(task),
-        reach_noise=reach_noise,
-        wrist_wander=wrist_wander,
+        demonstrators=d,
     )
     return root
 
@@ -178,7 +176,7 @@ def ensure_models(s: HarnessSettings, task: str, method: str, seed: int) -> dict
     done = out / "models.json"
     if done.is_file():
         return json.loads(done.read_text())
-    data = ensure_data(s, task, reach_noise_of(s, method), m.wrist_wander)
+    data = ensure_data(s, task, demonstrators_of(s, method))
     t0 = time.perf_counter()
     # on the torch thread that will also serve the models (chorus.compute)
     budget = m.budget(s.budget)  # what the key says it trains with
@@ -244,8 +242,6 @@ def fill_cells(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> int:
         bad = sorted(set(chosen) - set(have))
         if bad:
             raise ChorusError(f"{exp.name} has no {kind} {bad} (its {kind}s: {', '.join(have)})")
-    from chorus.sim.team import check_reach_noise
-
     check_reach_noise(s.reach_noise)
     t0, filled = time.perf_counter(), 0
     for cell in experiment_cells(exp, s):

@@ -48,6 +48,10 @@ served, and how the team is deployed against it.
 - ``chorus_find_eq_wwf`` (wandering wrists, floor 0.01): ``chorus_find_eq_ww`` with ``chorus_floor``'s
   normalisation floor: with the wrist no longer marking the hold, the handover YAM's policy lets go on its
   base odometry, which only jitters (25 of 26 openings); under the floor those dims stay constant.
+- ``chorus_find_eq_wwfr`` (retries): ``chorus_find_eq_wwf`` on demonstrations in which the handover
+  Kinova's first grasp closes on air in ``RETRY_SHARE_TRIAL`` of the episodes, is felt and tried again
+  (``chorus sim collect --retry-share``): with the wrist no longer opening it, a Kinova's close on air was
+  final (98 of 103 closed queries shut on nothing), and nothing it was shown ever retried.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -69,6 +73,7 @@ from typing import Literal
 from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.deployment import DECENTRALIZED, Deployment
 from chorus.serving.protocol import ServedPolicy
+from chorus.sim.demonstrators import Demonstrators
 
 
 @dataclass(frozen=True)
@@ -101,6 +106,9 @@ STATE_NOISE_TRIAL = 0.05
 FIND_BASE = "assets/pi05_tiny_find_base"
 #: rad, the largest angle per axis ``chorus_find_eq_ww``'s demonstrators' wrists wander by (a person's: 0.01-0.03)
 WRIST_WANDER_TRIAL = 0.02
+#: the share of demonstrations whose first grasp misses and is tried again in the retry trial (``chorus sim
+#: collect --retry-share``): about the share of closes on air a trial's Kinova made (docs/experiments.md)
+RETRY_SHARE_TRIAL = 0.4
 
 Trainer = Callable[[str, Path, Path, int, Budget], dict[str, str]]  # (task, data, out, seed, budget)
 Loader = Callable[..., ServedPolicy]  # (checkpoint, *, device, noise_scale) -> a served policy
@@ -136,11 +144,9 @@ class Method:
     #: the normalisation floor this method trains with, where it is not the task preset's
     #: (``DataConfig.min_spread``; part of its models' key through ``chorus.eval.protocol.model_key``)
     min_spread: float | None = None
-    #: m: this method's demonstrations are collected with DART-style reach noise (0: the harness's setting)
-    reach_noise: float = 0.0
-    #: rad: this method's demonstrations are collected with wandering wrists (``chorus sim collect
-    #: --wrist-wander``; 0: none, the protocol's)
-    wrist_wander: float = 0.0
+    #: how this method's demonstrations are collected (``chorus sim collect``'s): reach noise 0 takes the
+    #: harness's setting; wandering wrists and retries none, the protocol's
+    demonstrators: Demonstrators = dataclasses.field(default_factory=Demonstrators)
     #: the method whose recipe it trains with, where it is another's on other data (its models' key names it)
     trains_as: str | None = None
     #: the robot sampler's weighting, where it is not the task preset's (``DataConfig.weighting``)
@@ -297,8 +303,7 @@ def _shared_trial(
     min_spread: float | None = None,
     weighting: str | None = None,
     steps_per: Literal["policy", "robot"] = "policy",
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
     state_noise: float = 0.0,
     base: str | None = None,
 ) -> Method:
@@ -306,9 +311,8 @@ def _shared_trial(
     key (``Method.settings``) and the training it runs, so the two cannot drift apart."""
     train = _train_shared(blind=False, min_spread=min_spread, weighting=weighting,
                           steps_per_robot=steps_per == "robot", state_noise=state_noise)  # fmt: skip
-    return Method(name, label, train, looks=True, min_spread=min_spread, reach_noise=reach_noise,
-                  wrist_wander=wrist_wander, steps_per=steps_per, weighting=weighting, state_noise=state_noise,
-                  base=base)  # fmt: skip
+    return Method(name, label, train, looks=True, min_spread=min_spread, demonstrators=demonstrators or Demonstrators(),
+                  steps_per=steps_per, weighting=weighting, state_noise=state_noise, base=base)  # fmt: skip
 
 
 def _centralized_deployment() -> Deployment:
@@ -332,7 +336,7 @@ METHODS: dict[str, Method] = {
             "CHORUS (reach noise)",
             train_chorus,
             looks=True,
-            reach_noise=REACH_NOISE_TRIAL,
+            demonstrators=Demonstrators(reach_noise=REACH_NOISE_TRIAL),
             trains_as="chorus",
         ),
         Method(
@@ -340,14 +344,14 @@ METHODS: dict[str, Method] = {
             "CHORUS (w/o WS, reach noise)",
             train_wo_ws,
             looks=True,
-            reach_noise=REACH_NOISE_TRIAL,
+            demonstrators=Demonstrators(reach_noise=REACH_NOISE_TRIAL),
             trains_as="wo_ws",
         ),
         # CHORUS on them with the exposure per robot that w/o WS gives: is the gap weight sharing or batches?
         _shared_trial(
             "chorus_rn_eq",
             "CHORUS (reach noise, w/o WS's exposure)",
-            reach_noise=REACH_NOISE_TRIAL,
+            demonstrators=Demonstrators(reach_noise=REACH_NOISE_TRIAL),
             weighting="balanced",
             steps_per="robot",
         ),
@@ -376,7 +380,7 @@ METHODS: dict[str, Method] = {
             base=FIND_BASE,
             weighting="balanced",
             steps_per="robot",
-            wrist_wander=WRIST_WANDER_TRIAL,
+            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL),
         ),
         # ... and with the floor of chorus_floor, under which the base dims that only jitter stay constant
         _shared_trial(
@@ -385,7 +389,17 @@ METHODS: dict[str, Method] = {
             base=FIND_BASE,
             weighting="balanced",
             steps_per="robot",
-            wrist_wander=WRIST_WANDER_TRIAL,
+            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL),
+            min_spread=FLOOR_TRIAL,
+        ),
+        # ... on demonstrations whose Kinova sometimes closes on air and grasps again: a close on air is final
+        _shared_trial(
+            "chorus_find_eq_wwfr",
+            "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01, retries)",
+            base=FIND_BASE,
+            weighting="balanced",
+            steps_per="robot",
+            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
             min_spread=FLOOR_TRIAL,
         ),
         Method(

@@ -28,6 +28,7 @@ from typing import Any
 
 from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.settings import EvalSettings, settings_key
+from chorus.sim.demonstrators import Demonstrators
 
 SEEDS = 2  # training seeds per (task, method)
 #: Goes up whenever how a trained model is evaluated changes (serving, execution, scoring).
@@ -394,14 +395,17 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "wo_ws_find",
                 "chorus_find_eq_ww",
                 "chorus_find_eq_wwf",
+                "chorus_find_eq_wwfr",
             ),
             # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, its
             # pair without weight sharing on handover (Q2's models), and it on wandering-wrist handover demos
+            # (then with retries)
             only={
                 "chorus_find_eq": ("tape_measure", "handover"),
                 "wo_ws_find": ("handover",),
                 "chorus_find_eq_ww": ("handover",),
                 "chorus_find_eq_wwf": ("handover",),
+                "chorus_find_eq_wwfr": ("handover",),
             },
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
@@ -436,6 +440,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "wo_ws_find",
                 "chorus_find_eq_ww",
                 "chorus_find_eq_wwf",
+                "chorus_find_eq_wwfr",
             ),
             PERTURBATION,
             goals=(
@@ -469,6 +474,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_find_eq", "wo_ws_find"),
                 ("chorus_find_eq_ww", "chorus_find_eq"),
                 ("chorus_find_eq_wwf", "chorus_find_eq_ww"),
+                ("chorus_find_eq_wwfr", "chorus_find_eq_wwf"),
             ),
         ),
         Experiment(
@@ -548,13 +554,11 @@ def model_key(
     demos: int,
     method_settings: dict[str, Any],
     min_spread: float | None = None,
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
 ) -> dict[str, Any]:
     """Everything that determines a trained model (``min_spread``: the method's normalisation floor where
-    it is not the task preset's; ``reach_noise``: the demonstrations' DART-style noise, m, and
-    ``wrist_wander``: their operators' wrist wander, rad, each keyed only where it is used so that every
-    model cached without it keeps its key)."""
+    it is not the task preset's; ``demonstrators``: how its demonstrations were collected, each value keyed
+    only where it is used, so that every model cached without it keeps its key)."""
     from chorus.sim.tasks import get_task
     from chorus.training.presets import get_preset
 
@@ -570,10 +574,8 @@ def model_key(
         "seed": seed,
         "train_version": TRAIN_VERSION,
     }
-    if reach_noise > 0:
-        key["reach_noise"] = reach_noise
-    if wrist_wander > 0:
-        key["wrist_wander"] = wrist_wander
+    if demonstrators is not None:
+        key.update(demonstrators.key())
     return key
 
 

@@ -21,16 +21,9 @@ import numpy as np
 
 from chorus.data.team import TeamWriter
 from chorus.errors import ChorusError, require_new_dir
+from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.tasks import TaskConfig, get_task
-from chorus.sim.team import (
-    EpisodeResult,
-    Recording,
-    SimTeam,
-    check_reach_noise,
-    check_wrist_wander,
-    run_episode,
-    scripted_controllers,
-)
+from chorus.sim.team import EpisodeResult, Recording, SimTeam, run_episode, scripted_controllers
 
 VISIBILITY_EVERY = 5  # check the collection rule on every 5th control tick of each robot
 #: observation.environment_state's entries in collected teams: Task.look_target
@@ -58,8 +51,7 @@ def simulate(
     seed: int,
     image_hw: tuple[int, int],
     distractors: bool = False,
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
 ) -> EpisodeResult:
     """One scripted episode with recording (runs in a worker process)."""
     task = get_task(task_name, TaskConfig(image_hw, distractors))
@@ -67,7 +59,7 @@ def simulate(
     try:
         return run_episode(
             team,
-            scripted_controllers(team, reach_noise=reach_noise, wrist_wander=wrist_wander),
+            scripted_controllers(team, demonstrators),
             record=True,
             check_visibility_every=VISIBILITY_EVERY,
             stop_after_success_s=task.record_tail_s,
@@ -76,9 +68,9 @@ def simulate(
         team.close()
 
 
-def _simulate_star(args: tuple[str, int, tuple[int, int], float, float]) -> EpisodeResult:
-    task, seed, hw, noise, wander = args
-    return simulate(task, seed, hw, reach_noise=noise, wrist_wander=wander)
+def _simulate_star(args: tuple[str, int, tuple[int, int], Demonstrators | None]) -> EpisodeResult:
+    task, seed, hw, demonstrators = args
+    return simulate(task, seed, hw, demonstrators=demonstrators)
 
 
 def _results(
@@ -86,10 +78,9 @@ def _results(
     seeds: Iterator[int],
     image_hw: tuple[int, int],
     workers: int,
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
 ) -> Iterator[EpisodeResult]:
-    jobs = ((task, s, image_hw, reach_noise, wrist_wander) for s in seeds)
+    jobs = ((task, s, image_hw, demonstrators) for s in seeds)
     if workers <= 1:
         yield from map(_simulate_star, jobs)
         return
@@ -108,22 +99,20 @@ def collect(
     image_hw: tuple[int, int] = (64, 64),
     max_attempts: int | None = None,
     short_streams: Mapping[str, float] | None = None,
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
     progress=None,
 ) -> CollectReport:
     """Record ``episodes`` successful scripted demonstrations of ``task_name`` into a new team dataset.
 
     ``short_streams`` = {robot: fraction}: in round(fraction x episodes) of the kept episodes (chosen from
-    ``seed``), the robot's recording stops early, as when part of a robot's data is lost. ``reach_noise``
-    (m): DART-style noise on the operators' reaches, their own commands recorded
-    (:func:`chorus.sim.team.scripted_controllers`). ``wrist_wander`` (rad): the operators' commanded wrist
-    orientations wander by up to that much per axis, as a person's do (the same function)."""
+    ``seed``), the robot's recording stops early, as when part of a robot's data is lost. ``demonstrators``:
+    how the scripted operators vary beyond the protocol's (reach noise, wandering wrists, retries;
+    :func:`chorus.sim.team.scripted_controllers`)."""
     if episodes < 1:
         raise ChorusError("episodes must be at least 1")
-    check_reach_noise(reach_noise)
-    check_wrist_wander(wrist_wander)
     task = get_task(task_name, TaskConfig(image_hw))
+    if demonstrators is not None:
+        demonstrators.check_for(task)  # before the directory is made
     short = check_short_streams(short_streams or {}, [p.name for p in task.robots()])
     out = Path(out)
     require_new_dir(out)
@@ -139,7 +128,7 @@ def collect(
     report = CollectReport(task_name, out, shortened={r: [] for r in short})
     limit = max_attempts or max(episodes + 5, int(episodes * 1.5))
     vis_sum = {p.name: 0.0 for p in placements}
-    results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers, reach_noise, wrist_wander)
+    results = _results(task_name, iter(range(seed, seed + limit)), image_hw, workers, demonstrators)
     try:
         _record(results, writer, report, vis_sum, episodes, progress, _Shortener(short, seed, episodes))
     finally:
@@ -220,8 +209,7 @@ def collect_with_stats(
     workers: int = 1,
     seed: int = 0,
     short_streams: Mapping[str, float] | None = None,
-    reach_noise: float = 0.0,
-    wrist_wander: float = 0.0,
+    demonstrators: Demonstrators | None = None,
 ) -> CollectReport:
     """``collect`` with a progress bar, then the team's per-robot norm stats (ready to train on)."""
     from chorus.console import progress
@@ -237,8 +225,7 @@ def collect_with_stats(
             workers=workers,
             seed=seed,
             short_streams=short_streams,
-            reach_noise=reach_noise,
-            wrist_wander=wrist_wander,
+            demonstrators=demonstrators,
             progress=lambda r: bar.update(
                 job, completed=r.kept, description=f"collecting {task_name} ({r.attempts} tried)"
             ),

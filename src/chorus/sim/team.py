@@ -26,8 +26,9 @@ import numpy as np
 
 from chorus.embodiments import EmbodimentSpec
 from chorus.errors import ChorusError
+from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.tasks.base import Task
-from chorus.sim.teleop import Operator, ReachNoise, WristWander
+from chorus.sim.teleop import MissedGrasp, Operator, ReachNoise, WristWander
 from chorus.sim.world import RobotPlacement, SimWorld, scene_xml
 
 TRACK_DT = 0.02  # s between the task's outcome checks
@@ -226,63 +227,38 @@ def run_episode(
     return EpisodeResult(team.seed, team.score(), dict(team.task.outcome), recs, visibility, horizon)
 
 
-#: the most reach noise a demonstration may carry (m, per axis): beyond it the offset is as large as the
-#: objects a hand reaches for, and a script's grasp is no longer what is demonstrated
-MAX_REACH_NOISE = 0.05
+def scripted_controllers(team: SimTeam, demonstrators: Demonstrators | None = None) -> dict[str, Controller]:
+    """The task's scripted operators as controllers (they read privileged state, not the observation), varied
+    as ``demonstrators`` says (:class:`chorus.sim.teleop.Demonstrators`; default none of it):
 
+    - ``reach_noise`` > 0 (m, std per axis): while reaching, each operator's hand is sent off its own path by
+      a slowly varying offset and the operator's own command is what gets recorded (DART-style noise
+      injection, :class:`chorus.sim.teleop.ReachNoise`); a script names its reach phases in ``NOISY_PHASES``.
+    - ``wrist_wander`` > 0 (rad): each operator's commanded orientation wanders by up to that much per axis
+      (:class:`chorus.sim.teleop.WristWander`).
+    - ``retry_share`` > 0: in that share of episodes each script that can retry (one with ``MISSES``) closes
+      its first grasp on air, feels it and grasps again (:class:`chorus.sim.teleop.MissedGrasp`).
 
-def _in_range(value: float, most: float, what: str, unit: str, meaning: str) -> float:
-    """``value`` as a float where it is in [0, ``most``] (NaN is not); else a ChorusError saying what it means."""
-    if not 0.0 <= value <= most:
-        raise ChorusError(f"{what} {value} {unit}: give 0 (none) up to {most} {unit}, {meaning}")
-    return float(value)
-
-
-def check_reach_noise(std: float) -> float:
-    return _in_range(std, MAX_REACH_NOISE, "reach noise", "m", "the std per axis of the offset the hand is sent "
-                     "off its operator's path while reaching (about a policy's own reach error, 1-2 cm)")  # fmt: skip
-
-
-#: the most a demonstration's wrist may wander (rad per axis): beyond it the fingers move by more than a
-#: book's or a handle's margin at the grasp
-MAX_WRIST_WANDER = 0.1
-
-
-def check_wrist_wander(amplitude: float) -> float:
-    return _in_range(amplitude, MAX_WRIST_WANDER, "wrist wander", "rad", "the largest angle per axis the "
-                     "operators' wrists turn off their command (a person's: 0.01-0.03)")  # fmt: skip
-
-
-def scripted_controllers(
-    team: SimTeam, *, reach_noise: float = 0.0, wrist_wander: float = 0.0
-) -> dict[str, Controller]:
-    """The task's scripted operators as controllers (they read privileged state, not the observation).
-
-    ``reach_noise`` > 0 (m, std per axis): while reaching, each operator's hand is sent off its own path by a
-    slowly varying offset and the operator's own command is what gets recorded (DART-style noise injection,
-    :class:`chorus.sim.teleop.ReachNoise`); a script names its reach phases in ``NOISY_PHASES``. The noise
-    draws from its own generator, seeded from the episode's seed and the robot's name, so the scene and
-    every other draw of the episode stay those of the same seed without noise.
-
-    ``wrist_wander`` > 0 (rad): each operator's commanded orientation wanders by up to that much per axis
-    (:class:`chorus.sim.teleop.WristWander`), from a generator of its own in the same way."""
-    check_reach_noise(reach_noise)
-    check_wrist_wander(wrist_wander)
+    Each draws from a generator of its own, seeded from the episode's seed and the robot's name, so the scene
+    and every other draw of the episode stay those of the same seed without it."""
+    d = (demonstrators or Demonstrators()).check_for(team.task)
     ops = team.task.operators(team.world, team.rng)
 
     def wrap(name: str, script: object) -> Controller:
         op = getattr(script, "op", None)
-        if (reach_noise > 0 or wrist_wander > 0) and not isinstance(op, Operator):
+        if (d.reach_noise > 0 or d.wrist_wander > 0) and not isinstance(op, Operator):
             raise ChorusError(
                 f"task '{team.task.name}': the script of '{name}' has no operator to add reach noise or wrist "
                 "wander to; collect it without them"
             )
         own = [team.seed, zlib.crc32(name.encode())]  # this robot's own draws, apart from the scene's
-        if reach_noise > 0:
-            op.noise = ReachNoise(reach_noise, np.random.default_rng(own))
+        if d.reach_noise > 0:
+            op.noise = ReachNoise(d.reach_noise, np.random.default_rng(own))
             op.noisy_phases = tuple(getattr(script, "NOISY_PHASES", op.noisy_phases))
-        if wrist_wander > 0:
-            op.wander = WristWander(wrist_wander, np.random.default_rng([*own, 1]))
+        if d.wrist_wander > 0:
+            op.wander = WristWander(d.wrist_wander, np.random.default_rng([*own, 1]))
+        if d.retry_share > 0 and name in team.task.retries:
+            op.retry = MissedGrasp(d.retry_share, np.random.default_rng([*own, 2]))
 
         def act(t: float, _obs: dict[str, object]) -> np.ndarray:
             return script.action(t)  # type: ignore[attr-defined]

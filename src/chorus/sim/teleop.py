@@ -79,6 +79,30 @@ class WristWander:
         return euler_to_mat(self.angles(t))
 
 
+@dataclass
+class MissedGrasp:
+    """A demonstrator that sometimes misses its grasp and tries again, as a person does: in a ``share`` of
+    episodes (drawn once per episode) a script's first close happens off its grasp point by one of the
+    script's miss offsets, on air; the operator feels the empty grip (its gripper shut past ``EMPTY``),
+    opens and grasps again. While it goes for the miss, the recording keeps the command the operator meant
+    (the grasp point, the gripper open), so the demonstrations show what to do after a close on air and
+    never a close on air to imitate."""
+
+    share: float
+    rng: np.random.Generator
+
+    EMPTY = 0.9  # the gripper's reading (0 open, 1 shut) above which a closed grip holds nothing
+
+    def draw(self, kinds: tuple[tuple[tuple[float, float], ...], ...]) -> np.ndarray | None:
+        """This episode's miss (m, world frame): one of ``kinds`` (per axis a (low, high) range), or None for
+        an episode whose first grasp holds. Always makes the same draws, so a share changes no other one."""
+        miss, kind, u = self.rng.random(), int(self.rng.integers(len(kinds))), self.rng.random(3)
+        if miss >= self.share:
+            return None
+        lo, hi = np.array(kinds[kind], np.float64).T  # (3,), (3,)
+        return lo + u * (hi - lo)
+
+
 def off(x: float, y: float, z: float) -> np.ndarray:
     """A world-frame offset (m) to add to a position."""
     return np.array([x, y, z], np.float64)
@@ -151,6 +175,9 @@ class Operator:
     #: while recording with a wandering wrist (``scripted_controllers(..., wrist_wander=)``): turns every
     #: commanded orientation (not the arm held still on a driving base); the command is the recorded one
     wander: WristWander | None = None
+    #: while recording with retries (``scripted_controllers(..., retry_share=)``): whether this episode's first
+    #: grasp misses, for the scripts that can retry (``MissedGrasp``)
+    retry: MissedGrasp | None = None
 
     def reacts(self, event: str, happening: bool, t: float, *, felt: bool = False) -> bool:
         """Whether the operator acts on ``event`` now: it was seen happening (``happening`` on this or an
@@ -217,10 +244,7 @@ class Operator:
             self._via = None
         max_move = self.style.speed * max(dt, 0.0)
         self._pos = target.copy() if dist <= max_move else self._pos + step * (max_move / dist)
-        o, r = c.base_frame(self.world.data)
-        rot = self.rot if self.wander is None else self.wander.rotation(t) @ self.rot
-        rot_local = r.T @ rot
-        own = self.world.codecs[self.robot].encode(self.base, r.T @ (self._pos - o), rot_local, self.grip)
+        own = self.command(self._pos, self.grip, t)
         if self.noise is None:
             return own
         fade = float(np.clip(np.linalg.norm(self.goal - self._pos) / ReachNoise.FADE, 0.0, 1.0))
@@ -228,7 +252,19 @@ class Operator:
         if not shift.any():
             return own
         self.label = own
-        return self.world.codecs[self.robot].encode(self.base, r.T @ (self._pos + shift - o), rot_local, self.grip)
+        return self.command(self._pos + shift, self.grip, t)
+
+    def command(self, pos: np.ndarray, grip: float, t: float) -> np.ndarray:
+        """The robot's action sending its hand to world point ``pos`` (m) with the gripper at ``grip``: the
+        base as commanded, the orientation the operator's (wandering, where it wanders) at ``t``."""
+        o, r = self.world.controllers[self.robot].base_frame(self.world.data)
+        rot = self.rot if self.wander is None else self.wander.rotation(t) @ self.rot
+        return self.world.codecs[self.robot].encode(self.base, r.T @ (pos - o), r.T @ rot, grip)
+
+    def meant(self) -> np.ndarray | None:
+        """Where this tick's hand command is headed on the operator's own path (its last ``action``), before
+        any reach noise: the point a script shifts to record what it meant instead (``MissedGrasp``)."""
+        return None if self._pos is None else self._pos.copy()
 
 
 #: The phases of carrying an object by two handles, in order (teammates compare how far each got).

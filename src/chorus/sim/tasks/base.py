@@ -164,6 +164,10 @@ class Task(ABC):
             return None
         return in_arm_frame(world, robot, self.grasp_target(world, robot))
 
+    #: The robots whose demonstrator can miss a grasp on purpose and retry (a script with ``MISSES``;
+    #: ``chorus sim collect --retry-share``).
+    retries: ClassVar[tuple[str, ...]] = ()
+
     #: What each waiting robot waits for and what shows it (`chorus sim cues` audits them).
     cues: ClassVar[tuple[Cue, ...]] = ()
 
