@@ -209,3 +209,15 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
     retried = harness.ensure_data(s, "handover", METHODS["chorus_find_eq_wwfr"].demonstrators)
     assert retried.name == f"{wander}-retry0.4" and calls[-1] == (retried.name, 0.0, 0.02, 0.4)
     assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_wwfr")] == ["handover"]
+    # CHORUS's own recipe on those demonstrations: the canonical key with the floor and the demonstrators
+    k = harness.models_key(s, "handover", "chorus_wwfr", 0)
+    canonical = harness.models_key(s, "handover", "chorus", 0)
+    assert k.pop("method") == "chorus_wwfr" and canonical.pop("method") == "chorus"
+    assert {x: k.pop(x) for x in ("min_spread", "wrist_wander", "retry_share")} == {
+        "min_spread": FLOOR_TRIAL,
+        "wrist_wander": WRIST_WANDER_TRIAL,
+        "retry_share": RETRY_SHARE_TRIAL,
+    }
+    assert canonical.pop("min_spread") != FLOOR_TRIAL and k == canonical
+    assert [t for t in q1.tasks if q1.runs(t, "chorus_wwfr")] == ["handover"]
+    assert ("chorus_wwfr", "chorus") in get_experiment("q2").pairs

@@ -256,7 +256,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 28  # 14 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 30  # 15 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -296,6 +296,9 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     retried = ensure_models(s, "handover", "chorus_find_eq_wwfr", 0)  # its own data: the Kinova retries
     assert Path(retried["data"]).name.endswith("-wander0.02-retry0.4") and retried["data"] != wander["data"]
     assert retried["robots"]["yam"] == retried["robots"]["kinova"] != floored["robots"]["yam"]
+    canonical_on_them = ensure_models(s, "handover", "chorus_wwfr", 0)  # the same data, CHORUS's own recipe
+    assert canonical_on_them["data"] == retried["data"]
+    assert canonical_on_them["robots"]["yam"] == canonical_on_them["robots"]["kinova"] != retried["robots"]["yam"]
     report = write_report(exp, s, TINY)
     text = report.read_text()
     assert text.index("## Goals") < text.index("## Setup")  # the goals come first

@@ -52,6 +52,9 @@ served, and how the team is deployed against it.
   Kinova's first grasp closes on air in ``RETRY_SHARE_TRIAL`` of the episodes, is felt and tried again
   (``chorus sim collect --retry-share``): with the wrist no longer opening it, a Kinova's close on air was
   final (98 of 103 closed queries shut on nothing), and nothing it was shown ever retried.
+- ``chorus_wwfr`` (the canonical recipe on them): CHORUS's recipe (its base, sampler and 1200 steps) with
+  the 0.01 floor on the same wandering-wrist, retrying demonstrations: what those demonstrators would give
+  the canonical cells if they became handover's next revision.
 - ``diffusion`` (``chorus.baselines.diffusion``): one diffusion policy per robot from scratch, on that
   robot's own cameras, state history (2 frames) and actions; decentralized.
 
@@ -399,6 +402,14 @@ METHODS: dict[str, Method] = {
             base=FIND_BASE,
             weighting="balanced",
             steps_per="robot",
+            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
+            min_spread=FLOOR_TRIAL,
+        ),
+        # CHORUS's own recipe (committed base, its sampler and steps) on those demonstrations with the floor:
+        # would they, adopted as handover's next revision, move the canonical cells?
+        _shared_trial(
+            "chorus_wwfr",
+            "CHORUS (wandering wrists, floor 0.01, retries)",
             demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
             min_spread=FLOOR_TRIAL,
         ),

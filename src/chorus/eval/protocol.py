@@ -396,6 +396,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_find_eq_ww",
                 "chorus_find_eq_wwf",
                 "chorus_find_eq_wwfr",
+                "chorus_wwfr",
             ),
             # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, its
             # pair without weight sharing on handover (Q2's models), and it on wandering-wrist handover demos
@@ -406,6 +407,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_find_eq_ww": ("handover",),
                 "chorus_find_eq_wwf": ("handover",),
                 "chorus_find_eq_wwfr": ("handover",),
+                "chorus_wwfr": ("handover",),
             },
             goals=(
                 *(AtLeast("chorus", t, 0.7) for t in Q1_TASKS),
@@ -441,6 +443,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "chorus_find_eq_ww",
                 "chorus_find_eq_wwf",
                 "chorus_find_eq_wwfr",
+                "chorus_wwfr",
             ),
             PERTURBATION,
             goals=(
@@ -475,6 +478,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ("chorus_find_eq_ww", "chorus_find_eq"),
                 ("chorus_find_eq_wwf", "chorus_find_eq_ww"),
                 ("chorus_find_eq_wwfr", "chorus_find_eq_wwf"),
+                ("chorus_wwfr", "chorus"),
             ),
         ),
         Experiment(
