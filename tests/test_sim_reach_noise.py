@@ -8,9 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chorus.cli import main
 from chorus.data.team import TeamDataset
-from chorus.errors import ChorusError
 from chorus.sim.collect import collect
 from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.tasks import TaskConfig, get_task
@@ -102,22 +100,6 @@ def test_reach_noise_is_reproducible() -> None:
     for name in a.recordings:
         np.testing.assert_array_equal(np.array(a.recordings[name].actions), np.array(b.recordings[name].actions))
         np.testing.assert_array_equal(np.array(a.recordings[name].states), np.array(b.recordings[name].states))
-
-
-@pytest.mark.parametrize("bad", [-0.01, 0.2, float("nan")])
-def test_bad_reach_noise_is_refused(bad: float, tmp_path: Path, capsys) -> None:
-    team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=0)
-    try:
-        with pytest.raises(ChorusError, match="reach noise"):
-            scripted_controllers(team, Demonstrators(reach_noise=bad))
-    finally:
-        team.close()
-    code = main(
-        ["sim", "collect", "handover", "--episodes", "1", "--out", str(tmp_path / "t"), "--reach-noise", str(bad)]
-    )
-    err = capsys.readouterr().err
-    assert code != 0 and "reach noise" in err and "Traceback" not in err
-    assert not (tmp_path / "t").exists()
 
 
 def test_collect_records_the_operators_command_with_reach_noise(tmp_path: Path) -> None:

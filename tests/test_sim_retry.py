@@ -1,6 +1,7 @@
-"""Retry demonstrations: in a share of handover episodes the Kinova's first grasp closes on air, the
-operator feels the empty grip, opens and grasps again; the recording keeps what it meant (never a close on
-air), the scene stays the seed's, and bad requests are refused before anything is written."""
+"""Retry demonstrations: in a share of handover episodes the Kinova's first grasp closes on air, the operator
+feels the empty grip, opens and grasps again; the recording keeps what it meant (never a close on air), the
+scene stays the seed's, and bad requests (any demonstrator value out of range, a task that cannot retry) are
+refused before anything is written."""
 
 from __future__ import annotations
 
@@ -97,18 +98,27 @@ def test_retries_leave_the_scene_and_an_episode_that_does_not_miss_as_the_protoc
     assert len(missed.recordings["kinova"].actions) > len(plain.recordings["kinova"].actions)  # the retry takes time
 
 
-@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
-def test_a_bad_retry_share_is_refused(bad: float, tmp_path: Path, capsys) -> None:
+@pytest.mark.parametrize(
+    ("field", "what", "bad"),
+    [
+        *(("reach_noise", "reach noise", b) for b in (-0.01, 0.2, float("nan"))),
+        *(("wrist_wander", "wrist wander", b) for b in (-0.01, 0.5, float("nan"))),
+        *(("retry_share", "retry share", b) for b in (-0.1, 1.5, float("nan"))),
+    ],
+)
+def test_a_bad_demonstrator_value_is_refused(field: str, what: str, bad: float, tmp_path: Path, capsys) -> None:
+    """Each of the demonstrators' values, out of range (or NaN), is refused by the API and by `chorus sim
+    collect` with a message naming it, no traceback and no directory left behind."""
     team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=0)
     try:
-        with pytest.raises(ChorusError, match="retry share"):
-            scripted_controllers(team, Demonstrators(retry_share=bad))
+        with pytest.raises(ChorusError, match=what):
+            scripted_controllers(team, Demonstrators(**{field: bad}))
     finally:
         team.close()
-    out = str(tmp_path / "t")
-    code = main(["sim", "collect", "handover", "--episodes", "1", "--out", out, "--retry-share", str(bad)])
+    flag = "--" + field.replace("_", "-")
+    code = main(["sim", "collect", "handover", "--episodes", "1", "--out", str(tmp_path / "t"), flag, str(bad)])
     err = capsys.readouterr().err
-    assert code != 0 and "retry share" in err and "Traceback" not in err
+    assert code != 0 and what in err and "Traceback" not in err
     assert not (tmp_path / "t").exists()
 
 

@@ -8,9 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chorus.cli import main
 from chorus.data.team import TeamDataset
-from chorus.errors import ChorusError
 from chorus.sim.collect import collect
 from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.robots import euler_to_mat, quat_to_mat
@@ -102,22 +100,6 @@ def test_wander_is_reproducible() -> None:
     b, _, _ = episode(AMP, seed=2)
     for name in a.recordings:
         np.testing.assert_array_equal(np.array(a.recordings[name].actions), np.array(b.recordings[name].actions))
-
-
-@pytest.mark.parametrize("bad", [-0.01, 0.5, float("nan")])
-def test_bad_wrist_wander_is_refused(bad: float, tmp_path: Path, capsys) -> None:
-    team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=0)
-    try:
-        with pytest.raises(ChorusError, match="wrist wander"):
-            scripted_controllers(team, Demonstrators(wrist_wander=bad))
-    finally:
-        team.close()
-    code = main(
-        ["sim", "collect", "handover", "--episodes", "1", "--out", str(tmp_path / "t"), "--wrist-wander", str(bad)]
-    )
-    err = capsys.readouterr().err
-    assert code != 0 and "wrist wander" in err and "Traceback" not in err
-    assert not (tmp_path / "t").exists()
 
 
 def test_collect_records_the_wandering_command(tmp_path: Path) -> None:
