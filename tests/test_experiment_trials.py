@@ -221,3 +221,37 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
     assert canonical.pop("min_spread") != FLOOR_TRIAL and k == canonical
     assert [t for t in q1.tasks if q1.runs(t, "chorus_wwfr")] == ["handover"]
     assert ("chorus_wwfr", "chorus") in get_experiment("q2").pairs
+
+
+def test_the_retry_trials_pair_without_weight_sharing_trains_one_floored_policy_per_robot(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """wo_ws_find_wwfr is chorus_find_eq_wwfr's Q2 pair: the same data, base and floor (its key says so), one
+    policy per robot, each trained with the floor (the per-robot trainer's own config sees it)."""
+    from chorus.baselines import per_robot
+    from chorus.eval import harness
+    from chorus.eval.methods import FLOOR_TRIAL, METHODS
+
+    s = HarnessSettings(tmp_path / "r", tmp_path / "w", demos=2)
+    shared, pair, plain = (
+        harness.models_key(s, "handover", m, 0) for m in ("chorus_find_eq_wwfr", "wo_ws_find_wwfr", "wo_ws_find")
+    )
+    for k in ("min_spread", "wrist_wander", "retry_share"):
+        assert pair[k] == shared[k] and pair[k] != plain.get(k)
+    assert pair["method_settings"]["base"] == shared["method_settings"]["base"]
+    seen = []
+
+    def fake_train(cfg):
+        seen.append((cfg.exp_name, cfg.data.min_spread))
+        return tmp_path / "run" / cfg.exp_name
+
+    monkeypatch.setattr(per_robot, "train_to_completion", fake_train)
+    monkeypatch.setattr(per_robot, "TeamDataset", lambda *a, **k: type("T", (), {"robot_names": ["yam", "kinova"]})())
+    out = METHODS["wo_ws_find_wwfr"].train("handover", tmp_path / "data", tmp_path / "out", 0, s.budget)
+    assert out["yam"] != out["kinova"] and [r for r, _ in seen] == ["yam", "kinova"]
+    assert {f for _, f in seen} == {FLOOR_TRIAL}
+    seen.clear()
+    METHODS["wo_ws_find"].train("handover", tmp_path / "data", tmp_path / "out", 0, s.budget)
+    assert {f for _, f in seen} == {plain["min_spread"]} != {FLOOR_TRIAL}
+    assert ("chorus_find_eq_wwfr", "wo_ws_find_wwfr") in get_experiment("q2").pairs
+    assert "wo_ws_find_wwfr" not in get_experiment("q1").methods  # a Q2 question only

@@ -245,9 +245,10 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01), "
         "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01, retries)"
     )
-    for exp in ("q1", "q2"):  # one base, named once for the six methods that finetune it
+    seven = six + ", CHORUS (w/o WS, finding base, wandering wrists, floor 0.01, retries)"  # its Q2 pair
+    for exp, methods in (("q1", six), ("q2", seven)):  # one base, named once for the methods that finetune it
         line = setup_line(exp)
-        assert line.count(FIND_BASE) == 1 and f"({six} on `{FIND_BASE}`)" in line, exp
+        assert line.count(FIND_BASE) == 1 and f"({methods} on `{FIND_BASE}`)" in line, exp
     assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
 
 
@@ -256,7 +257,7 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
 def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Path, capsys, monkeypatch) -> None:
     s = HarnessSettings(tmp_path / "reports", tmp_path / "work", seeds=1, budget=Budget(steps=2), demos=2)
     exp = get_experiment("q2")
-    assert fill_cells(exp, s, TINY) == 30  # 15 methods x 2 sides x 1 seed
+    assert fill_cells(exp, s, TINY) == 32  # 16 methods x 2 sides x 1 seed
     for method in exp.methods:
         for variant, side in zip(exp.variants, ("left", "right"), strict=True):
             cell = read_cell(s, TINY, Cell("handover", method, 0, variant))
@@ -296,6 +297,9 @@ def test_q2_trains_once_caches_cells_and_reports_under_the_protocol(tmp_path: Pa
     retried = ensure_models(s, "handover", "chorus_find_eq_wwfr", 0)  # its own data: the Kinova retries
     assert Path(retried["data"]).name.endswith("-wander0.02-retry0.4") and retried["data"] != wander["data"]
     assert retried["robots"]["yam"] == retried["robots"]["kinova"] != floored["robots"]["yam"]
+    unshared = models("wo_ws_find_wwfr")  # its pair: the same data, one policy per robot
+    assert ensure_models(s, "handover", "wo_ws_find_wwfr", 0)["data"] == retried["data"]
+    assert unshared["yam"] != unshared["kinova"] and retried["robots"]["yam"] not in unshared.values()
     canonical_on_them = ensure_models(s, "handover", "chorus_wwfr", 0)  # the same data, CHORUS's own recipe
     assert canonical_on_them["data"] == retried["data"]
     assert canonical_on_them["robots"]["yam"] == canonical_on_them["robots"]["kinova"] != retried["robots"]["yam"]

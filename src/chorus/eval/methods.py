@@ -52,6 +52,9 @@ served, and how the team is deployed against it.
   Kinova's first grasp closes on air in ``RETRY_SHARE_TRIAL`` of the episodes, is felt and tried again
   (``chorus sim collect --retry-share``): with the wrist no longer opening it, a Kinova's close on air was
   final (98 of 103 closed queries shut on nothing), and nothing it was shown ever retried.
+- ``wo_ws_find_wwfr`` (w/o WS on them): ``wo_ws_find``'s recipe (one policy per robot from the finding
+  base) with the floor on ``chorus_find_eq_wwfr``'s demonstrations: that trial's pair differing only in
+  sharing the weights (Q2).
 - ``chorus_wwfr`` (the canonical recipe on them): CHORUS's recipe (its base, sampler and 1200 steps) with
   the 0.01 floor on the same wandering-wrist, retrying demonstrations: what those demonstrators would give
   the canonical cells if they became handover's next revision.
@@ -258,12 +261,14 @@ def _train_shared(
 train_chorus = _train_shared(blind=False)
 
 
-def train_wo_ws(task: str, data: Path, out: Path, seed: int, budget: Budget) -> dict[str, str]:
+def train_wo_ws(
+    task: str, data: Path, out: Path, seed: int, budget: Budget, *, min_spread: float | None = None
+) -> dict[str, str]:
+    """``min_spread``: the normalisation floor, where it is not the preset's (a method's ``min_spread``)."""
     from chorus.baselines.per_robot import train_per_robot
 
-    return train_per_robot(
-        task, data, out, steps=budget.steps, init=budget.base, seed=seed, look_weight=budget.look_weight
-    )
+    return train_per_robot(task, data, out, steps=budget.steps, init=budget.base, seed=seed,
+                           look_weight=budget.look_weight, min_spread=min_spread)  # fmt: skip
 
 
 def _train_centralized(rate: str) -> Trainer:
@@ -404,6 +409,17 @@ METHODS: dict[str, Method] = {
             steps_per="robot",
             demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
             min_spread=FLOOR_TRIAL,
+        ),
+        # ... and its pair without weight sharing, one policy per robot on the same data, base and floor: the
+        # Q2 question where the shared policy recovers most
+        Method(
+            "wo_ws_find_wwfr",
+            "CHORUS (w/o WS, finding base, wandering wrists, floor 0.01, retries)",
+            functools.partial(train_wo_ws, min_spread=FLOOR_TRIAL),
+            looks=True,
+            base=FIND_BASE,
+            min_spread=FLOOR_TRIAL,
+            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
         ),
         # CHORUS's own recipe (committed base, its sampler and steps) on those demonstrations with the floor:
         # would they, adopted as handover's next revision, move the canonical cells?
