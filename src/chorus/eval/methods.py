@@ -74,7 +74,7 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from chorus.errors import ChorusError, did_you_mean
 from chorus.runtime.deployment import DECENTRALIZED, Deployment
@@ -323,6 +323,22 @@ def _shared_trial(
                   steps_per=steps_per, weighting=weighting, state_noise=state_noise, base=base)  # fmt: skip
 
 
+def _find_eq_trial(name: str, label: str, **change: Any) -> Method:
+    """``chorus_find_eq`` (the finding base, w/o WS's exposure) with ``change`` on top (``_shared_trial``'s)."""
+    return _shared_trial(name, label, base=FIND_BASE, weighting="balanced", steps_per="robot", **change)
+
+
+def _wo_ws_trial(name: str, label: str, *, min_spread: float, base: str, demonstrators: Demonstrators) -> Method:
+    """w/o WS's recipe with one change of floor, base and data, each stated once for its key and training."""
+    train = functools.partial(train_wo_ws, min_spread=min_spread)
+    return Method(name, label, train, looks=True, base=base, min_spread=min_spread, demonstrators=demonstrators)
+
+
+#: the demonstrations of the wandering-wrist trials, and of the retry trials
+WANDER = Demonstrators(wrist_wander=WRIST_WANDER_TRIAL)
+WANDER_RETRY = Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL)
+
+
 def _centralized_deployment() -> Deployment:
     from chorus.baselines.centralized.deploy import CENTRALIZED
 
@@ -372,61 +388,42 @@ METHODS: dict[str, Method] = {
         # the same recipe from a base whose first plan goes toward its object: does finding it help a team?
         _shared_trial("chorus_find", "CHORUS (finding base)", base=FIND_BASE),
         # ... and with w/o WS's exposure: the base's YAM and the exposure's Kinova in one recipe
-        _shared_trial(
-            "chorus_find_eq",
-            "CHORUS (finding base, w/o WS's exposure)",
-            base=FIND_BASE,
-            weighting="balanced",
-            steps_per="robot",
-        ),
+        _find_eq_trial("chorus_find_eq", "CHORUS (finding base, w/o WS's exposure)"),
         # ... and its pair without weight sharing: the Q2 question on the finding base
         Method("wo_ws_find", "CHORUS (w/o WS, finding base)", train_wo_ws, looks=True, base=FIND_BASE),
         # chorus_find_eq on demonstrations whose wrists wander: may the wrist still mark the hold?
-        _shared_trial(
-            "chorus_find_eq_ww",
-            "CHORUS (finding base, w/o WS's exposure, wandering wrists)",
-            base=FIND_BASE,
-            weighting="balanced",
-            steps_per="robot",
-            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL),
+        _find_eq_trial(
+            "chorus_find_eq_ww", "CHORUS (finding base, w/o WS's exposure, wandering wrists)", demonstrators=WANDER
         ),
         # ... and with the floor of chorus_floor, under which the base dims that only jitter stay constant
-        _shared_trial(
+        _find_eq_trial(
             "chorus_find_eq_wwf",
             "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01)",
-            base=FIND_BASE,
-            weighting="balanced",
-            steps_per="robot",
-            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL),
+            demonstrators=WANDER,
             min_spread=FLOOR_TRIAL,
         ),
         # ... on demonstrations whose Kinova sometimes closes on air and grasps again: a close on air is final
-        _shared_trial(
+        _find_eq_trial(
             "chorus_find_eq_wwfr",
             "CHORUS (finding base, w/o WS's exposure, wandering wrists, floor 0.01, retries)",
-            base=FIND_BASE,
-            weighting="balanced",
-            steps_per="robot",
-            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
+            demonstrators=WANDER_RETRY,
             min_spread=FLOOR_TRIAL,
         ),
         # ... and its pair without weight sharing, one policy per robot on the same data, base and floor: the
         # Q2 question where the shared policy recovers most
-        Method(
+        _wo_ws_trial(
             "wo_ws_find_wwfr",
             "CHORUS (w/o WS, finding base, wandering wrists, floor 0.01, retries)",
-            functools.partial(train_wo_ws, min_spread=FLOOR_TRIAL),
-            looks=True,
-            base=FIND_BASE,
             min_spread=FLOOR_TRIAL,
-            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
+            base=FIND_BASE,
+            demonstrators=WANDER_RETRY,
         ),
         # CHORUS's own recipe (committed base, its sampler and steps) on those demonstrations with the floor:
         # would they, adopted as handover's next revision, move the canonical cells?
         _shared_trial(
             "chorus_wwfr",
             "CHORUS (wandering wrists, floor 0.01, retries)",
-            demonstrators=Demonstrators(wrist_wander=WRIST_WANDER_TRIAL, retry_share=RETRY_SHARE_TRIAL),
+            demonstrators=WANDER_RETRY,
             min_spread=FLOOR_TRIAL,
         ),
         Method(

@@ -229,14 +229,14 @@ def run_episode(
 
 def scripted_controllers(team: SimTeam, demonstrators: Demonstrators | None = None) -> dict[str, Controller]:
     """The task's scripted operators as controllers (they read privileged state, not the observation), varied
-    as ``demonstrators`` says (:class:`chorus.sim.teleop.Demonstrators`; default none of it):
+    as ``demonstrators`` says (:class:`chorus.sim.demonstrators.Demonstrators`; default none of it):
 
     - ``reach_noise`` > 0 (m, std per axis): while reaching, each operator's hand is sent off its own path by
       a slowly varying offset and the operator's own command is what gets recorded (DART-style noise
       injection, :class:`chorus.sim.teleop.ReachNoise`); a script names its reach phases in ``NOISY_PHASES``.
     - ``wrist_wander`` > 0 (rad): each operator's commanded orientation wanders by up to that much per axis
       (:class:`chorus.sim.teleop.WristWander`).
-    - ``retry_share`` > 0: in that share of episodes each script that can retry (one with ``MISSES``) closes
+    - ``retry_share`` > 0: in that share of episodes each robot of the task's ``retries`` closes
       its first grasp on air, feels it and grasps again (:class:`chorus.sim.teleop.MissedGrasp`).
 
     Each draws from a generator of its own, seeded from the episode's seed and the robot's name, so the scene

@@ -166,16 +166,16 @@ class Operator:
     _offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _last_t: float | None = None
     _seen: dict[str, float] = field(default_factory=dict)
-    #: while recording with reach noise (``scripted_controllers(..., reach_noise=)``): the noise, and the
+    #: while recording with reach noise (``Demonstrators.reach_noise``): the noise, and the
     #: phases it acts in (a script's ``NOISY_PHASES``)
     noise: ReachNoise | None = None
     noisy_phases: tuple[str, ...] = ("approach",)
     #: this tick's own command where the hand was sent elsewhere (reach noise); None when they agree
     label: np.ndarray | None = None
-    #: while recording with a wandering wrist (``scripted_controllers(..., wrist_wander=)``): turns every
+    #: while recording with a wandering wrist (``Demonstrators.wrist_wander``): turns every
     #: commanded orientation (not the arm held still on a driving base); the command is the recorded one
     wander: WristWander | None = None
-    #: while recording with retries (``scripted_controllers(..., retry_share=)``): whether this episode's first
+    #: while recording with retries (``Demonstrators.retry_share``): whether this episode's first
     #: grasp misses, for the scripts that can retry (``MissedGrasp``)
     retry: MissedGrasp | None = None
 
