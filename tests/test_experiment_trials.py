@@ -208,7 +208,12 @@ def test_wandering_wrists_collect_key_and_train_apart_from_the_protocols_data(tm
     assert r == {**c, "min_spread": FLOOR_TRIAL, "wrist_wander": WRIST_WANDER_TRIAL}
     retried = harness.ensure_data(s, "handover", METHODS["chorus_find_eq_wwfr"].demonstrators)
     assert retried.name == f"{wander}-retry0.4" and calls[-1] == (retried.name, 0.0, 0.02, 0.4)
-    assert [t for t in q1.tasks if q1.runs(t, "chorus_find_eq_wwfr")] == ["handover"]
+    # ... on tape_measure too, whose YAM and Kinova retry
+    assert {t for t in q1.tasks if q1.runs(t, "chorus_find_eq_wwfr")} == {"handover", "tape_measure"}
+    tape = harness.models_key(s, "tape_measure", "chorus_find_eq_wwfr", 0)
+    assert tape["retry_share"] == RETRY_SHARE_TRIAL and tape["min_spread"] == FLOOR_TRIAL
+    taped = harness.ensure_data(s, "tape_measure", METHODS["chorus_find_eq_wwfr"].demonstrators)
+    assert taped.name.endswith("-wander0.02-retry0.4") and calls[-1] == (taped.name, 0.0, 0.02, 0.4)
     # CHORUS's own recipe on those demonstrations: the canonical key with the floor and the demonstrators
     k = harness.models_key(s, "handover", "chorus_wwfr", 0)
     canonical = harness.models_key(s, "handover", "chorus", 0)

@@ -1,7 +1,7 @@
-"""Retry demonstrations: in a share of handover episodes the Kinova's first grasp closes on air, the operator
-feels the empty grip, opens and grasps again; the recording keeps what it meant (never a close on air), the
-scene stays the seed's, and bad requests (any demonstrator value out of range, a task that cannot retry) are
-refused before anything is written."""
+"""Retry demonstrations: in a share of episodes a demonstrator that can retry (handover's Kinova, tape_measure's
+YAM and Kinova) closes its first grasp on air, feels the empty grip, opens and grasps again; the recording keeps
+what it meant (never a close on air), the scene stays the seed's, and bad requests (any demonstrator value out
+of range, a task that cannot retry) are refused before anything is written."""
 
 from __future__ import annotations
 
@@ -16,10 +16,13 @@ from chorus.errors import ChorusError
 from chorus.sim.collect import collect
 from chorus.sim.demonstrators import Demonstrators
 from chorus.sim.tasks import TaskConfig, get_task
+from chorus.sim.tasks.basket_lift import BasketLift
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 from chorus.sim.teleop import MissedGrasp
 
 SHUT = MissedGrasp.EMPTY  # the measured gripper past which a closed grip holds nothing
+#: every demonstrator that can retry
+RETRYING = [("handover", "kinova"), ("tape_measure", "yam"), ("tape_measure", "kinova")]
 
 
 def rises(command: np.ndarray) -> int:
@@ -28,50 +31,70 @@ def rises(command: np.ndarray) -> int:
     return int(np.sum(closed[1:] & ~closed[:-1]) + closed[0])
 
 
-def episode(share: float, seed: int):
-    """(result, the Kinova's script, the scene's draws) of one recorded scripted handover."""
-    team = SimTeam(get_task("handover", TaskConfig((16, 16))), seed=seed)
+def scripts_of(controllers: dict) -> dict:
+    """robot -> its scripted operator (the object behind each controller)."""
+    return {
+        n: next(c.cell_contents for c in f.__closure__ if hasattr(c.cell_contents, "regrasp"))
+        for n, f in controllers.items()
+    }
+
+
+def episode(share: float, seed: int, task: str = "handover", only: str | None = None):
+    """(result, robot -> script, the scene: every body's starting place) of one recorded scripted episode;
+    ``only``: the one robot that may retry (its teammates' retries turned off, so that one retry fits the
+    task's horizon)."""
+    team = SimTeam(get_task(task, TaskConfig((16, 16))), seed=seed)
     try:
         ctl = scripted_controllers(team, Demonstrators(retry_share=share))
-        script = next(c.cell_contents for c in ctl["kinova"].__closure__ if hasattr(c.cell_contents, "MISSES"))
+        scripts = scripts_of(ctl)
+        for name, script in scripts.items():
+            if only is not None and name != only:
+                script.op.retry = None
+        scene = team.world.model.body_pos.copy()  # (bodies, 3)
         res = run_episode(team, ctl, record=True, stop_after_success_s=team.task.record_tail_s)
-        return res, script, (team.task.book_start, team.task.present_dx, team.task.kinova_start)
+        return res, scripts, scene
     finally:
         team.close()
 
 
 @pytest.fixture(scope="module")
 def retried():
-    return {seed: episode(1.0, seed) for seed in range(3)}
+    return {(task, robot): {seed: episode(1.0, seed, task, robot) for seed in range(3)} for task, robot in RETRYING}
 
 
-def test_a_retrying_kinova_closes_on_air_feels_it_and_grasps_again(retried) -> None:
-    kinds = set()
-    for seed, (res, script, _) in retried.items():
-        rec = res.recordings["kinova"]
-        shut = np.array(rec.states)[:, -1]  # (T,) the measured gripper
+@pytest.mark.parametrize(("task", "robot"), RETRYING)
+def test_a_retrying_robot_closes_on_air_feels_it_and_grasps_again(retried, task: str, robot: str) -> None:
+    kinds, succeeded = set(), 0
+    for seed, (res, scripts, _) in retried[task, robot].items():
+        script = scripts[robot]
+        shut = np.array(res.recordings[robot].states)[:, -1]  # (T,) the measured gripper
         held = np.flatnonzero(shut > 0.3)
-        # it shut on nothing (past the empty reading), opened again, and then closed on the book
+        # it shut on nothing (past the empty reading), opened again, and then closed on the object
         empty = np.flatnonzero(shut > SHUT)
         assert empty.size and held.size, seed
         reopened = np.flatnonzero(shut[empty[0] :] < 0.2)
         assert reopened.size, seed
-        assert (shut[empty[0] + reopened[0] :] > 0.3).any() and script.tries == 1, seed
-        assert res.score == 1.0 or seed == 2, seed  # the scripted retry succeeds (one seed's book may fall)
-        wide = script.first_wide  # (3,) where the first close was aimed, off the grasp point
+        after = shut[empty[0] + reopened[0] :]
+        assert ((after > 0.3) & (after < SHUT)).any() and script.regrasp.tries == 1, seed
+        succeeded += res.score == 1.0
+        wide = script.regrasp.first_wide  # (3,) where the first close was aimed, off the grasp point
         inside = [np.all((lo <= wide) & (wide <= hi)) for lo, hi in (np.array(b).T for b in script.MISSES)]
         kind = np.flatnonzero(inside).tolist()
         assert len(kind) == 1 and np.abs(wide).max() >= 0.035, (seed, wide)
         kinds.add(kind[0])
     assert len(kinds) >= 2  # the misses are of several kinds
+    # the scripted retry succeeds (one in three may not: a handover book may fall; a retry takes 4-5 s of
+    # tape_measure's 20, and a slow episode runs out of time)
+    assert succeeded >= 2
 
 
-def test_the_recording_keeps_what_the_operator_meant_never_the_close_on_air(retried) -> None:
-    for seed, (res, _, _) in retried.items():
-        rec = res.recordings["kinova"]
+@pytest.mark.parametrize(("task", "robot"), RETRYING)
+def test_the_recording_keeps_what_the_operator_meant_never_the_close_on_air(retried, task: str, robot: str) -> None:
+    for seed, (res, _, _) in retried[task, robot].items():
+        rec = res.recordings[robot]
         command = np.array(rec.actions)[:, -1]  # (T,) the recorded gripper command
         shut = np.array(rec.states)[:, -1]
-        assert rises(command) == 1, seed  # one close, on the book: the close on air is recorded as open
+        assert rises(command) == 1, seed  # one close, on the object: the close on air is recorded as open
         first_empty = int(np.flatnonzero(shut > SHUT)[0])
         assert command[first_empty] < 0.5, seed  # while the grip is shut on air the label says "open"
 
@@ -86,16 +109,30 @@ def test_a_share_only_decides_whether_an_episode_misses() -> None:
     assert 0.2 < share < 0.4 and all(y is not None for _, y in both)
 
 
-def test_retries_leave_the_scene_and_an_episode_that_does_not_miss_as_the_protocols() -> None:
-    plain, _, plain_scene = episode(0.0, 0)
-    never, never_script, never_scene = episode(1e-9, 0)  # the draw says no miss
-    missed, _, missed_scene = episode(1.0, 0)
-    assert plain_scene == never_scene == missed_scene
-    assert never_script.tries == 0 and not never_script.first_wide.any()
+@pytest.mark.parametrize("task", ["handover", "tape_measure"])
+def test_retries_leave_the_scene_and_an_episode_that_does_not_miss_as_the_protocols(task: str) -> None:
+    robot = "kinova"
+    plain, _, plain_scene = episode(0.0, 0, task)
+    never, never_scripts, never_scene = episode(1e-9, 0, task)  # the draw says no miss
+    missed, _, missed_scene = episode(1.0, 0, task, robot)
+    np.testing.assert_array_equal(plain_scene, never_scene)
+    np.testing.assert_array_equal(plain_scene, missed_scene)
+    for script in never_scripts.values():
+        assert script.regrasp.tries == 0 and not script.regrasp.first_wide.any()
     for name in plain.recordings:
         a, b = (np.array(r.recordings[name].actions) for r in (plain, never))
         np.testing.assert_array_equal(a, b)
-    assert len(missed.recordings["kinova"].actions) > len(plain.recordings["kinova"].actions)  # the retry takes time
+    assert len(missed.recordings[robot].actions) > len(plain.recordings[robot].actions)  # the retry takes time
+
+
+def test_a_task_that_names_a_retrying_robot_without_misses_is_refused(monkeypatch) -> None:
+    monkeypatch.setattr(BasketLift, "retries", ("kinova",))
+    team = SimTeam(get_task("basket_lift", TaskConfig((16, 16))), seed=0)
+    try:
+        with pytest.raises(ChorusError, match="no misses"):
+            scripted_controllers(team, Demonstrators(retry_share=0.5))
+    finally:
+        team.close()
 
 
 @pytest.mark.parametrize(
@@ -128,7 +165,7 @@ def test_a_task_without_a_retrying_demonstrator_is_refused_before_anything_is_wr
     out = str(tmp_path / "b")
     code = main(["sim", "collect", "basket_lift", "--episodes", "1", "--out", out, "--retry-share", "0.4"])
     err = capsys.readouterr().err
-    assert code != 0 and "handover's Kinova can" in err and "Traceback" not in err
+    assert code != 0 and "tape_measure's YAM and Kinova" in err and "Traceback" not in err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 

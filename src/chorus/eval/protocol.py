@@ -400,13 +400,13 @@ EXPERIMENTS: dict[str, Experiment] = {
             ),
             # the finding base with w/o WS's exposure, where the Kinova's share of the tuples is a third, its
             # pair without weight sharing on handover (Q2's models), and it on wandering-wrist handover demos
-            # (then with retries)
+            # (then with retries, on tape_measure too)
             only={
                 "chorus_find_eq": ("tape_measure", "handover"),
                 "wo_ws_find": ("handover",),
                 "chorus_find_eq_ww": ("handover",),
                 "chorus_find_eq_wwf": ("handover",),
-                "chorus_find_eq_wwfr": ("handover",),
+                "chorus_find_eq_wwfr": ("handover", "tape_measure"),
                 "chorus_wwfr": ("handover",),
             },
             goals=(

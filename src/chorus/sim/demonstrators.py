@@ -51,7 +51,8 @@ class Demonstrators:
     #: as a person's does, so that "the wrist exactly as commanded" cannot mark a grasp's hold (0: none)
     wrist_wander: float = 0.0
     #: the share of episodes in which a demonstrator that can retry (the task's ``retries``: handover's
-    #: Kinova) closes its first grasp on air, feels the empty grip, opens and grasps again (0: none)
+    #: Kinova, tape_measure's YAM and Kinova, each drawn apart) closes its first grasp on air, feels the
+    #: empty grip, opens and grasps again (0: none)
     retry_share: float = 0.0
 
     def check(self) -> Demonstrators:
@@ -67,7 +68,8 @@ class Demonstrators:
         self.check()
         if self.retry_share > 0 and not getattr(task, "retries", ()):
             raise ChorusError(f"task '{getattr(task, 'name', task)}': no demonstrator of it can miss a grasp and "
-                              "retry; collect it without a retry share (handover's Kinova can)")  # fmt: skip
+                              "retry; collect it without a retry share (handover's Kinova and tape_measure's "
+                              "YAM and Kinova can)")  # fmt: skip
         return self
 
     def key(self) -> dict[str, float]:

@@ -258,6 +258,9 @@ def scripted_controllers(team: SimTeam, demonstrators: Demonstrators | None = No
         if d.wrist_wander > 0:
             op.wander = WristWander(d.wrist_wander, np.random.default_rng([*own, 1]))
         if d.retry_share > 0 and name in team.task.retries:
+            if not getattr(script, "MISSES", ()):
+                raise ChorusError(f"task '{team.task.name}' names '{name}' among its retries, but its script has "
+                                  "no misses to aim its first grasp at (``MISSES``)")  # fmt: skip
             op.retry = MissedGrasp(d.retry_share, np.random.default_rng([*own, 2]))
 
         def act(t: float, _obs: dict[str, object]) -> np.ndarray:

@@ -103,6 +103,49 @@ class MissedGrasp:
         return lo + u * (hi - lo)
 
 
+#: A script's misses for ``MissedGrasp.draw``: per kind, per axis (world x, y, z) a (low, high) range, m.
+Misses = tuple[tuple[tuple[float, float], ...], ...]
+
+
+class Regrasp:
+    """A script's side of ``MissedGrasp``: this episode's miss (``begin``, when its reach starts), the
+    meant command recorded while it goes for the miss (``record``), and the felt empty grip that starts the
+    next try (``felt_empty``). Without ``op.retry`` (the protocol's demonstrations) it never misses and never
+    feels anything, and draws nothing."""
+
+    REOPEN_S = 0.4  # s the gripper opens, the hand still, before it rises for the next grasp
+
+    def __init__(self, op: Operator, misses: Misses, open_to: float) -> None:
+        self.op, self.misses, self.open_to = op, misses, open_to
+        self.wide = np.zeros(3)  # where the grasp is aimed off its point (a retry's miss; zero otherwise)
+        self.first_wide = np.zeros(3)  # this episode's miss, kept after the retry (what tests and probes read)
+        self.tries = 0  # closes on air felt and tried again
+
+    def begin(self) -> None:
+        """Draw this episode's miss (once, when the first reach starts)."""
+        wide = None if self.op.retry is None or not self.misses else self.op.retry.draw(self.misses)
+        self.wide = np.zeros(3) if wide is None else wide
+        self.first_wide = self.wide.copy()
+
+    def record(self, t: float, shift: np.ndarray) -> None:
+        """While going for the miss (call after ``op.action``), record what the operator meant: the hand
+        ``shift`` (m, world) back from where it is sent, the gripper open."""
+        if self.wide.any():
+            self.op.label = self.op.command(self.op.meant() - shift, self.open_to, t)
+
+    def felt_empty(self, t: float) -> bool:
+        """Whether a closed grip holds nothing (the gripper shut past ``MissedGrasp.EMPTY``) in an episode that
+        retries; then the gripper opens, the aim is back on the grasp point and the phase is "reopen"."""
+        op = self.op
+        if op.retry is None or op.world.controllers[op.robot].gripper(op.world.data) <= MissedGrasp.EMPTY:
+            return False
+        self.wide = np.zeros(3)
+        self.tries += 1
+        op.grip = self.open_to
+        op.set_phase("reopen", t)
+        return True
+
+
 def off(x: float, y: float, z: float) -> np.ndarray:
     """A world-frame offset (m) to add to a position."""
     return np.array([x, y, z], np.float64)
@@ -362,6 +405,15 @@ class GraspScript:
     HESITATE = 0.0
     HESITATE_Z = (0.03, 0.07)
     HESITATE_S = (0.4, 1.0)
+    #: Recording with retries (``Demonstrators.retry_share``, for a robot in the task's ``retries``): the
+    #: first close's miss off the grasp point (``Misses``; each leaves the fingers clear of the object), and
+    #: the phases that go for it. A script that can retry calls ``regrasp.felt_empty`` when its close has had
+    #: time, and ends its tick with ``act``. () for a script that never misses.
+    MISSES: Misses = ()
+    MISSING = ("approach", "align", "descend", "settle", "close")
+    #: m above the grasp point the hand rises to after a close on air before it aligns again: clear of the
+    #: object's top, and lower than an approach, so that a retry still fits the task's time
+    REGRASP_Z = 0.06
 
     def __init__(self, op: Operator) -> None:
         self.op = op
@@ -369,12 +421,23 @@ class GraspScript:
         self.hesitate: tuple[float, float] | None = None
         if self.HESITATE > 0 and op.rng.random() < self.HESITATE:  # no draw for scripts that never hesitate
             self.hesitate = (float(op.rng.uniform(*self.HESITATE_Z)), float(op.rng.uniform(*self.HESITATE_S)))
+        self.regrasp = Regrasp(op, self.MISSES, self.OPEN_TO)
 
     def grasp(self, t: float, target: np.ndarray) -> bool:
+        op = self.op
+        if op.phase == "wait" and t >= op.style.delay:
+            self.regrasp.begin()
+        elif op.phase == "reopen":  # felt empty: open, then straight up above the grasp point and align again
+            if op.elapsed(t) < Regrasp.REOPEN_S:
+                return False
+            up = target + off(0, 0, min(self.approach_z, self.REGRASP_Z))
+            op.aim(up, via_height=up[2])
+            op.set_phase("align", t)
+            return True
         return grasp_from_above(
-            self.op,
+            op,
             t,
-            target,
+            target + self.regrasp.wide,
             self.approach_z,
             open_to=self.OPEN_TO,
             rough=self.REACH_ERROR,
@@ -382,6 +445,13 @@ class GraspScript:
             descend_speed=self.DESCEND_SPEED,
             hesitate=self.hesitate,
         )
+
+    def act(self, t: float) -> np.ndarray:
+        """This tick's command (``op.action``), recorded as meant while the grasp goes for a miss."""
+        a = self.op.action(t)
+        if self.op.phase in self.MISSING:
+            self.regrasp.record(t, self.regrasp.wide)
+        return a
 
 
 def put_down(op: Operator, t: float, mate_lowered: bool, *, tol: float, retreat_up: float) -> bool:

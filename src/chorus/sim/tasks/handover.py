@@ -16,7 +16,7 @@ import numpy as np
 
 from chorus.sim.cue import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import GraspScript, MissedGrasp, Operator, off, random_style
+from chorus.sim.teleop import GraspScript, Operator, Regrasp, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 BOOK_HALF = (0.08, 0.017, 0.11)  # x (width), y (thickness), z (height), m
@@ -270,7 +270,6 @@ class _KinovaScript:
         ((0.0, 0.0), (0.07, 0.09), (0.0, 0.01)),  # short of the face: the far finger 2.5-4.5 cm off the book
     )
     MISSING = ("approach", "align", "descend", "settle", "close")  # the phases that go for a miss
-    REOPEN_S = 0.4  # s the gripper opens, the hand still, before it rises for the next grasp
     REACH_ERROR = 0.03
     OPEN_TO = 0.0
     DWELL = 0.6
@@ -282,25 +281,21 @@ class _KinovaScript:
         start_y = task.kinova_start[1]
         self.drive = start_y - 0.48  # the base stops 0.48 m from the table centre
         self.miss = np.zeros(3)  # the first reach's error, drawn when the reach starts
-        self.wide = np.zeros(3)  # where the grasp is aimed off its point (a retry's miss; zero otherwise)
-        self.first_wide = np.zeros(3)  # this episode's miss, kept after the retry (what tests and probes read)
-        self.tries = 0  # closes on air felt and tried again
+        self.regrasp = Regrasp(op, self.MISSES, self.OPEN_TO)
 
     def above(self) -> np.ndarray:
-        return self.task.grasp_point(self.world, "kinova") + off(0, 0, self.APPROACH_Z) + self.wide * (1, 1, 0)
+        wide = self.regrasp.wide
+        return self.task.grasp_point(self.world, "kinova") + off(0, 0, self.APPROACH_Z) + wide * (1, 1, 0)
 
     def action(self, t: float) -> np.ndarray:
         a = self._action(t)
-        op = self.op
-        if self.wide.any() and op.phase in self.MISSING:
-            # going for the miss: record what the operator meant, its grasp point with the gripper open
-            shift = self.wide * (1, 1, 0 if op.phase in ("approach", "align") else 1)
-            op.label = op.command(op.meant() - shift, self.OPEN_TO, t)
+        if self.op.phase in self.MISSING:  # the approach goes over the miss, the descent down to it
+            self.regrasp.record(t, self.regrasp.wide * (1, 1, 0 if self.op.phase in ("approach", "align") else 1))
         return a
 
     def _action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        target = task.grasp_point(w, "kinova") + self.wide
+        target = task.grasp_point(w, "kinova") + self.regrasp.wide
         if op.phase == "wait" and t >= op.style.delay:
             op.base = np.array([0.0, 0.0, 0.0])
             op.base[0] = self.drive  # odometry: forward along the robot's own x
@@ -311,9 +306,7 @@ class _KinovaScript:
             op.grip = self.OPEN_TO
             r = self.REACH_ERROR
             self.miss[:2] = np.clip(op.rng.normal(0.0, r / 2, 2), -r, r)
-            wide = None if op.retry is None else op.retry.draw(self.MISSES)
-            self.wide = np.zeros(3) if wide is None else wide
-            self.first_wide = self.wide.copy()
+            self.regrasp.begin()
             first = self.above() + self.miss
             op.aim(first, via_height=first[2])
             op.set_phase("approach", t)
@@ -338,15 +331,9 @@ class _KinovaScript:
                 op.grip = 1.0
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
-            empty = w.controllers["kinova"].gripper(w.data) > MissedGrasp.EMPTY  # nothing between the fingers
-            if empty and op.retry is not None:  # (the protocol's demonstrations keep revision 10's episodes)
-                self.wide = np.zeros(3)
-                self.tries += 1
-                op.grip = self.OPEN_TO
-                op.set_phase("reopen", t)
-            else:
+            if not self.regrasp.felt_empty(t):  # (the protocol's demonstrations never feel: revision 10's)
                 op.set_phase("hold", t)
-        elif op.phase == "reopen" and op.elapsed(t) >= self.REOPEN_S:
+        elif op.phase == "reopen" and op.elapsed(t) >= Regrasp.REOPEN_S:
             up = self.above()
             op.aim(up, via_height=up[2])  # straight up first: the fingers may be beside the book
             op.set_phase("align", t)

@@ -16,7 +16,7 @@ import numpy as np
 
 from chorus.sim.cue import Cue
 from chorus.sim.tasks.base import TABLE_Z, Task, register_task, table_xml
-from chorus.sim.teleop import GraspScript, Operator, off, random_style
+from chorus.sim.teleop import GraspScript, Operator, Regrasp, off, random_style
 from chorus.sim.world import RobotPlacement, SimWorld
 
 CASE_HALF = (0.035, 0.02, 0.035)  # x, y (thickness, across the YAM's fingers), z
@@ -138,6 +138,8 @@ class TapeMeasure(Task):
         return 0.0
 
     # ------------------------------------------------------------------------------------------- operators
+    retries: ClassVar[tuple[str, ...]] = ("yam", "kinova")
+
     def operators(self, world: SimWorld, rng: np.random.Generator) -> dict[str, object]:
         yam = _YamScript(self, world, Operator(world, "yam", random_style(rng, reacts=True), rng))
         kin = _KinovaScript(self, world, Operator(world, "kinova", random_style(rng, reacts=True), rng))
@@ -160,6 +162,15 @@ class _YamScript(GraspScript):
     DESCEND_SPEED = 0.08
     #: Above the grasp before the descent, m: at least 11 cm under the hold height.
     APPROACH_Z = (0.08, 0.12)
+    #: A retry's first close (world x along the case, y across it toward the tab's side, z up; m from the
+    #: grasp point, 3 cm under the case's top): above the top (the fingertips 1.6 cm under the hand's
+    #: point), past either end (the fingers 1.4 cm wide) or behind its back face (away from the blade).
+    MISSES = (
+        ((0.0, 0.0), (0.0, 0.0), (0.055, 0.07)),
+        ((0.065, 0.08), (0.0, 0.0), (0.0, 0.01)),
+        ((-0.08, -0.065), (0.0, 0.0), (0.0, 0.01)),
+        ((0.0, 0.0), (-0.09, -0.075), (0.0, 0.01)),
+    )
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world = task, world
@@ -171,27 +182,46 @@ class _YamScript(GraspScript):
         if self.grasp(t, grasp):
             pass
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
-            op.aim(op.goal + off(0, 0, HOLD_UP))
-            op.set_phase("lift", t)
+            if not self.regrasp.felt_empty(t):
+                op.aim(op.goal + off(0, 0, HOLD_UP))
+                op.set_phase("lift", t)
         elif op.phase == "lift" and op.at_goal():
             op.set_phase("hold", t)
-        return op.action(t)
+        return self.act(t)
 
 
 class _KinovaScript:
     """wait until the YAM holds the tape up -> approach above the tab -> descend -> close -> pull back
-    toward itself."""
+    toward itself.
+
+    Recording with retries (``Demonstrators.retry_share``), that share of episodes aims its first grasp at
+    one of ``MISSES`` and closes on air; it feels the empty grip, opens, rises above the tab and grasps
+    again."""
 
     PULL = 0.16
+    OPEN_TO = 0.0
+    #: A retry's first close (world x across the tab, the fingers' closing axis; y along the pull; z up; m
+    #: from the grasp point): above the tab (the fingertips 2 cm under the hand's point), past its end toward
+    #: the Kinova (the fingers 1.4 cm wide), or beside it with both fingers on one side (9 cm apart).
+    MISSES = (
+        ((0.0, 0.0), (0.0, 0.0), (0.045, 0.06)),
+        ((0.0, 0.0), (0.04, 0.06), (0.0, 0.01)),
+        ((0.075, 0.09), (0.0, 0.0), (0.0, 0.01)),
+        ((-0.09, -0.075), (0.0, 0.0), (0.0, 0.01)),
+    )
+    MISSING = ("approach", "descend", "close")
 
     def __init__(self, task: TapeMeasure, world: SimWorld, op: Operator) -> None:
         self.task, self.world, self.op = task, world, op
+        self.regrasp = Regrasp(op, self.MISSES, self.OPEN_TO)
 
     def action(self, t: float) -> np.ndarray:
         op, task, w = self.op, self.task, self.world
-        tab = task.tab_pos(w)
+        tab = task.tab_pos(w) + self.regrasp.wide
         if op.phase == "wait" and t >= op.style.delay and op.sees(task, "case_held_up", t):
-            op.grip = 0.0
+            self.regrasp.begin()
+            tab = task.tab_pos(w) + self.regrasp.wide
+            op.grip = self.OPEN_TO
             op.aim(tab + off(0, 0, 0.08), via_height=tab[2] + 0.08)
             op.set_phase("approach", t)
         elif op.phase == "approach":
@@ -206,7 +236,15 @@ class _KinovaScript:
                 op.grip = 1.0
                 op.set_phase("close", t)
         elif op.phase == "close" and op.elapsed(t) > 0.5 + op.style.pause:
-            op.style.speed = 0.06  # pull steadily against the spring
-            op.aim(op.goal + off(0, self.PULL, 0.0))
-            op.set_phase("pull", t)
-        return op.action(t)
+            if not self.regrasp.felt_empty(t):
+                op.style.speed = 0.06  # pull steadily against the spring
+                op.aim(op.goal + off(0, self.PULL, 0.0))
+                op.set_phase("pull", t)
+        elif op.phase == "reopen" and op.elapsed(t) >= Regrasp.REOPEN_S:
+            up = tab + off(0, 0, 0.08)
+            op.aim(up, via_height=up[2])  # straight up first: the fingers may be beside the tab
+            op.set_phase("approach", t)
+        a = op.action(t)
+        if op.phase in self.MISSING:
+            self.regrasp.record(t, self.regrasp.wide)
+        return a
