@@ -250,6 +250,11 @@ def test_a_trial_of_another_base_trains_from_it_whatever_the_harness_base(tmp_pa
         line = setup_line(exp)
         assert line.count(FIND_BASE) == 1 and f"({methods} on `{FIND_BASE}`)" in line, exp
     assert "finding base" not in setup_line("q3") and "`assets/pi05_tiny_base`" in setup_line("q3")
+    # and which methods train their steps per robot (w/o WS's exposure), so a reader counts their compute
+    per_robot = [get_method(m).label for m in get_experiment("q1").methods if get_method(m).steps_per == "robot"]
+    assert "CHORUS (finding base, w/o WS's exposure)" in per_robot and "CHORUS" not in per_robot
+    assert f"({', '.join(per_robot)}: 1200 per robot, times the team's size)" in setup_line("q1")
+    assert "per robot, times" not in setup_line("q3")
 
 
 # ------------------------------------------------------------------------------------------- harness

@@ -185,6 +185,11 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         f"- training: LoRA on `{s.budget.base}`"
         + "".join(f" ({', '.join(labels)} on `{b}`)" for b, labels in _own_bases(exp).items())
         + f", {s.budget.steps} steps per VLA policy"
+        + "".join(
+            f" ({', '.join(labels)}: {s.budget.steps} per robot, times the team's size)"
+            for labels in [[m.label for m in map(get_method, exp.methods) if m.steps_per == "robot"]]
+            if labels
+        )  # fmt: skip
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
             if "diffusion" in exp.methods
