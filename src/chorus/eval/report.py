@@ -172,6 +172,7 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
     (out / "summary.json").write_text(json.dumps([g.to_json() for g in gs], indent=2) + "\n")
     done = {(c.task, c.method) for c in res.cells}
     n_cells = len(experiment_cells(exp, s, selected=False))
+    per_robot = [m.label for m in map(get_method, exp.methods) if m.steps_per == "robot"]
     lines = [f"# {exp.name.upper()}: {exp.question}", ""]
     lines += ["## Goals", "", *_goal_table(gs), ""]
     lines += [
@@ -185,11 +186,7 @@ def write_report(exp: Experiment, s: HarnessSettings, base: EvalSettings) -> Pat
         f"- training: LoRA on `{s.budget.base}`"
         + "".join(f" ({', '.join(labels)} on `{b}`)" for b, labels in _own_bases(exp).items())
         + f", {s.budget.steps} steps per VLA policy"
-        + "".join(
-            f" ({', '.join(labels)}: {s.budget.steps} per robot, times the team's size)"
-            for labels in [[m.label for m in map(get_method, exp.methods) if m.steps_per == "robot"]]
-            if labels
-        )  # fmt: skip
+        + (f" ({', '.join(per_robot)}: {s.budget.steps} per robot, times the team's size)" if per_robot else "")
         + (
             f", {s.budget.diffusion_steps} diffusion steps per team (split over its robots)"
             if "diffusion" in exp.methods
