@@ -209,6 +209,24 @@ def test_grasp_report_counts_first_closes_that_came_before_their_cue() -> None:
     assert RobotGrasps("kinova_grasped", 0, closes).cue_line("kinova") is None  # no cue asked for, no line
 
 
+def test_follow_line_tells_a_hand_that_follows_its_target_from_one_that_closes_at_one_place() -> None:
+    """Targets spread over 20 cm in x and 10 cm in y. A hand that closes 3 cm past each target in x and
+    at one y whatever the scene reads slope 1 in x and 0 in y; an axis whose targets barely move says so
+    rather than give a slope; fewer than 3 closes give no line."""
+    from chorus.eval.probes import RobotGrasps
+
+    xs, ys = [-100.0, 0.0, 50.0, 100.0], [-50.0, 50.0, 0.0, 20.0]  # mm, the targets
+    rows = [
+        {"target_mm": [x, y, 300.0], "hand_minus_target_mm": [30.0, 40.0 - y, 5.0]} for x, y in zip(xs, ys, strict=True)
+    ]
+    rows.append({"target_mm": None, "hand_minus_target_mm": None})  # an episode that never closed
+    line = RobotGrasps("pulled", 0, rows=rows).follow_line("kinova")
+    assert line is not None and "slope x 1.00 (targets 74 mm sd), y 0.00 (targets 36 mm sd) over 4 closes" in line
+    still = [{"target_mm": [x, 7.0, 300.0], "hand_minus_target_mm": [0.0, 0.0, 0.0]} for x in xs]
+    assert "y n/a (targets within 0 mm sd)" in RobotGrasps("pulled", 0, rows=still).follow_line("kinova")
+    assert RobotGrasps("pulled", 0, rows=rows[:2]).follow_line("kinova") is None
+
+
 def test_close_cue_is_checked_against_the_tasks_cues_and_brings_its_prerequisite() -> None:
     """A cue that counts only after another (basket_lift's put-down after the carry) is timed from that
     one on; a cue without one is timed from the start; a robot the policy does not drive is refused."""
@@ -324,6 +342,7 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(
     assert all(f"{e} {n}/2" in events for e, n in got["events"].items())
     assert sum(r["grasped"] for r in rows) == got["robots"]["kinova"]["grasped"]
     assert all((r["first_close_s"] is None) == (r["hand_minus_target_mm"] is None) for r in rows)
+    assert all((r["first_close_s"] is None) == (r["target_mm"] is None) for r in rows)
     assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for
     assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "kinova", "arx_hold"]) == 2
     err = capsys.readouterr().err

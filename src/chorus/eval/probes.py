@@ -32,6 +32,8 @@ from chorus.runtime.settings import EvalSettings
 from chorus.sim.cue import Cue, CueWatch
 
 CLOSED = 0.75  # a gripper command above this (0 open .. 1 closed) counts as "closing"
+#: below this spread of its targets across scenes (sd, mm) an axis cannot say whether a hand follows them
+MIN_TARGET_SPREAD_MM = 5.0
 
 
 def checkpoints_of(arg: str | Path, robots: list[str]) -> str | dict[str, str]:
@@ -56,12 +58,35 @@ class RobotGrasps:
     closes: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, hand - target m) of first closes
     #: the cue this robot's first close should wait for (``--close-cue``)
     cue: str | None = None
-    #: per episode: scene, distractors, grasped, first close (s) and hand - target there (mm), when the cue
-    #: fired (s); None where it did not happen. The cue line and the JSON (``--out``) are read from these.
+    #: per episode: scene, distractors, grasped, first close (s), hand - target there (mm) and the target
+    #: itself (world, mm), when the cue fired (s); None where it did not happen. The cue and follow lines and
+    #: the JSON (``--out``) are read from these.
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {"event": self.event, "grasped": self.grasped, "cue": self.cue, "episodes": self.rows}
+
+    def follow_line(self, name: str) -> str | None:
+        """Across scenes, does the hand close where its target is? Per horizontal axis, the least-squares
+        slope of the hand's position at its first close on the target's: 1 where the hand follows the
+        target, 0 where it closes at one place whatever the scene. None below 3 closes with a target."""
+        rows = [r for r in self.rows if r.get("target_mm") is not None and r.get("hand_minus_target_mm") is not None]
+        if len(rows) < 3:
+            return None
+        target = np.array([r["target_mm"] for r in rows])  # (N, 3) mm, world
+        hand = target + np.array([r["hand_minus_target_mm"] for r in rows])  # (N, 3) mm
+        parts = []
+        for axis, name_ in ((0, "x"), (1, "y")):
+            spread = float(target[:, axis].std())
+            if spread < MIN_TARGET_SPREAD_MM:
+                parts.append(f"{name_} n/a (targets within {spread:.0f} mm sd)")
+                continue
+            slope = round(float(np.polyfit(target[:, axis], hand[:, axis], 1)[0]), 2) + 0.0  # no "-0.00"
+            parts.append(f"{name_} {slope:.2f} (targets {spread:.0f} mm sd)")
+        return (
+            f"{name}: hand at its first close against its target across scenes, slope {', '.join(parts)} over "
+            f"{len(rows)} closes (1: it closes where the target is; 0: at one place whatever the scene)"
+        )
 
     def cue_line(self, name: str) -> str | None:
         if self.cue is None:
@@ -106,6 +131,9 @@ class GraspReport:
             )
             if cue is not None:
                 out.append(cue)
+            follow = r.follow_line(name)
+            if follow is not None:
+                out.append(follow)
         if self.events:
             counts = ", ".join(f"{e} {n}/{self.episodes}" for e, n in sorted(self.events.items()))
             out.append(f"events: {counts}")
@@ -170,7 +198,7 @@ def grasps(
 
     with serve_checkpoints(ckpts, load) as connect:
         for i, (seed, distractors) in enumerate(settings.scenes()):
-            log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray]]] = {r: [] for r in robots}
+            log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray, np.ndarray]]] = {r: [] for r in robots}
             watch = CueWatch([cue] if cue is not None else [])  # when the close cue fires in this episode
 
             def sink(team, _views, t, log=log, watch=watch) -> None:
@@ -180,7 +208,8 @@ def grasps(
                     ee, _ = w.controllers[r].ee_world(w.data)
                     grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
                     base = w.data.xpos[w.controllers[r].base_body][:2].copy()
-                    log[r].append((t, ee - task.grasp_target(w, r), grip, base))
+                    target = task.grasp_target(w, r)
+                    log[r].append((t, ee - target, grip, base, target))
 
             torch.manual_seed(seed)  # the same policy noise for every checkpoint on this scene
             rep = run_rollout(task_name, connect, settings, seed=seed, distractors=distractors,
@@ -194,13 +223,15 @@ def grasps(
                 g = report.robots[r]
                 g.grasped += bool(rep.outcome.get(g.event))
                 fired = watch.fired.get(cue) if g.cue is not None else None
-                close = next(((t, off) for t, off, grip, _ in log[r] if grip > CLOSED), None)
+                at = next((entry for entry in log[r] if entry[2] > CLOSED), None)  # the first close's tick
+                close = None if at is None else (at[0], at[1])
                 g.rows.append({
                     "scene": seed,
                     "distractors": distractors,
                     "grasped": bool(rep.outcome.get(g.event)),
                     "first_close_s": None if close is None else float(close[0]),
                     "hand_minus_target_mm": None if close is None else [float(v) * 1000 for v in close[1]],
+                    "target_mm": None if at is None else [float(v) * 1000 for v in at[4]],
                     "cue_s": None if fired is None else float(fired),
                 })  # fmt: skip
                 if close is not None:
@@ -216,7 +247,7 @@ def trace_lines(log: dict[str, list]) -> list[str]:
     for m in np.arange(0.0, end + 1e-9, 0.5):
         cols = []
         for rows in log.values():
-            _, off, grip, base = min(rows, key=lambda row, m=m: abs(row[0] - m))
+            _, off, grip, base, _ = min(rows, key=lambda row, m=m: abs(row[0] - m))
             moved = (base - rows[0][3]) * 1000
             cols.append(
                 " ".join(f"{v:+5.0f}" for v in off * 1000) + f" {grip:4.2f} [{moved[0]:+4.0f} {moved[1]:+4.0f}]"
