@@ -227,6 +227,20 @@ def test_follow_line_tells_a_hand_that_follows_its_target_from_one_that_closes_a
     assert RobotGrasps("pulled", 0, rows=rows[:2]).follow_line("kinova") is None
 
 
+def test_held_line_counts_what_the_fingers_touched_after_each_first_close() -> None:
+    """Two closes on the case, one on the case and a teammate's finger together, one on nothing; an episode
+    without a close or that ended within the second does not count."""
+    from chorus.eval.probes import RobotGrasps
+
+    held = [["tape_case"], [], ["tape_case", "yam/finger_l"], ["tape_case"], None]
+    line = RobotGrasps("pulled", 0, rows=[{"held_after_close": h} for h in held]).held_line("kinova")
+    assert line == (
+        "kinova: 1 s after its first close both fingers touch tape_case 2, nothing 1, tape_case + yam/finger_l 1 "
+        "(of 4 closes)"
+    )
+    assert RobotGrasps("pulled", 0, rows=[{"held_after_close": None}]).held_line("kinova") is None
+
+
 def test_close_cue_is_checked_against_the_tasks_cues_and_brings_its_prerequisite() -> None:
     """A cue that counts only after another (basket_lift's put-down after the carry) is timed from that
     one on; a cue without one is timed from the start; a robot the policy does not drive is refused."""
@@ -343,6 +357,7 @@ def test_eval_grasps_times_first_closes_against_a_declared_cue(
     assert sum(r["grasped"] for r in rows) == got["robots"]["kinova"]["grasped"]
     assert all((r["first_close_s"] is None) == (r["hand_minus_target_mm"] is None) for r in rows)
     assert all((r["first_close_s"] is None) == (r["target_mm"] is None) for r in rows)
+    assert all(r["held_after_close"] is None for r in rows if r["first_close_s"] is None)
     assert not any("before its cue" in ln for ln in lines if ln.startswith("arx"))  # only the robot asked for
     assert main(["eval", "grasps", ckpt, "basket_lift", "--close-cue", "kinova", "arx_hold"]) == 2
     err = capsys.readouterr().err

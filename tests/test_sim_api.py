@@ -260,3 +260,27 @@ def test_the_yams_head_camera_sees_the_object_at_the_start(task: str, geom: str)
         finally:
             team.close()
     assert min(counts) >= 25, counts
+
+
+def test_held_names_what_both_fingers_touch_whatever_the_task_meant() -> None:
+    """A scripted tape episode: nothing is held before the robots close; the YAM's fingers end on the case,
+    the Kinova's on the tab it pulled out; a robot's own geoms never count."""
+    from chorus.sim.team import run_episode, scripted_controllers
+
+    team = SimTeam(get_task("tape_measure", TaskConfig((16, 16))), seed=0)
+    start: dict[str, list[str]] = {}
+
+    def on_tick(t: float, tm: SimTeam) -> None:
+        if not start:
+            start.update({r: tm.world.held(r) for r in ("yam", "kinova")})
+
+    try:
+        res = run_episode(team, scripted_controllers(team), on_tick=on_tick)
+        w = team.world
+        assert res.score == 1.0
+        assert start == {"yam": [], "kinova": []}
+        assert w.held("yam") == ["tape_case"] and w.held("kinova") == ["tape_tab"]
+        own = {mujoco.mj_id2name(w.model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in w.robot_geoms("kinova")}
+        assert not own & set(w.held("kinova"))
+    finally:
+        team.close()

@@ -34,6 +34,8 @@ from chorus.sim.cue import Cue, CueWatch
 CLOSED = 0.75  # a gripper command above this (0 open .. 1 closed) counts as "closing"
 #: below this spread of its targets across scenes (sd, mm) an axis cannot say whether a hand follows them
 MIN_TARGET_SPREAD_MM = 5.0
+#: what a hand has hold of is read this long after its first close (the fingers have shut by then)
+HELD_AFTER_S = 1.0
 
 
 def checkpoints_of(arg: str | Path, robots: list[str]) -> str | dict[str, str]:
@@ -59,8 +61,9 @@ class RobotGrasps:
     #: the cue this robot's first close should wait for (``--close-cue``)
     cue: str | None = None
     #: per episode: scene, distractors, grasped, first close (s), hand - target there (mm) and the target
-    #: itself (world, mm), when the cue fired (s); None where it did not happen. The cue and follow lines and
-    #: the JSON (``--out``) are read from these.
+    #: itself (world, mm), the geoms both fingers touch HELD_AFTER_S later (``World.held``), when the cue
+    #: fired (s); None where it did not happen. The cue, follow and held lines and the JSON (``--out``) are
+    #: read from these.
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
@@ -87,6 +90,19 @@ class RobotGrasps:
             f"{name}: hand at its first close against its target across scenes, slope {', '.join(parts)} over "
             f"{len(rows)} closes (1: it closes where the target is; 0: at one place whatever the scene)"
         )
+
+    def held_line(self, name: str) -> str | None:
+        """What the fingers had hold of ``HELD_AFTER_S`` after each first close: a count per geom (the
+        geoms a hand touched together joined by "+"), "nothing" where they touched no one thing."""
+        held = [r["held_after_close"] for r in self.rows if r.get("held_after_close") is not None]
+        if not held:
+            return None
+        counts: dict[str, int] = {}
+        for geoms in held:
+            key = " + ".join(geoms) if geoms else "nothing"
+            counts[key] = counts.get(key, 0) + 1
+        parts = ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+        return f"{name}: {HELD_AFTER_S:g} s after its first close both fingers touch {parts} (of {len(held)} closes)"
 
     def cue_line(self, name: str) -> str | None:
         if self.cue is None:
@@ -131,9 +147,9 @@ class GraspReport:
             )
             if cue is not None:
                 out.append(cue)
-            follow = r.follow_line(name)
-            if follow is not None:
-                out.append(follow)
+            for extra in (r.follow_line(name), r.held_line(name)):
+                if extra is not None:
+                    out.append(extra)
         if self.events:
             counts = ", ".join(f"{e} {n}/{self.episodes}" for e, n in sorted(self.events.items()))
             out.append(f"events: {counts}")
@@ -200,13 +216,20 @@ def grasps(
         for i, (seed, distractors) in enumerate(settings.scenes()):
             log: dict[str, list[tuple[float, np.ndarray, float, np.ndarray, np.ndarray]]] = {r: [] for r in robots}
             watch = CueWatch([cue] if cue is not None else [])  # when the close cue fires in this episode
+            closed_at: dict[str, float] = {}  # robot -> its first close (s)
+            held: dict[str, list[str]] = {}  # robot -> what its fingers touch HELD_AFTER_S after it
 
-            def sink(team, _views, t, log=log, watch=watch) -> None:
+            def sink(team, _views, t, log=log, watch=watch, closed_at=closed_at, held=held) -> None:
                 w, task = team.world, team.task
                 watch.update(task, w, t)
                 for r in robots:
                     ee, _ = w.controllers[r].ee_world(w.data)
                     grip = float(w.targets[r][3])  # the commanded gripper, 0 open .. 1 closed
+                    if grip > CLOSED:
+                        closed_at.setdefault(r, t)
+                    if r in closed_at and r not in held and t >= closed_at[r] + HELD_AFTER_S - 1e-9:
+                        with w.lock:
+                            held[r] = w.held(r)
                     base = w.data.xpos[w.controllers[r].base_body][:2].copy()
                     target = task.grasp_target(w, r)
                     log[r].append((t, ee - target, grip, base, target))
@@ -232,6 +255,7 @@ def grasps(
                     "first_close_s": None if close is None else float(close[0]),
                     "hand_minus_target_mm": None if close is None else [float(v) * 1000 for v in close[1]],
                     "target_mm": None if at is None else [float(v) * 1000 for v in at[4]],
+                    "held_after_close": held.get(r),  # None: no close, or the episode ended first
                     "cue_s": None if fired is None else float(fired),
                 })  # fmt: skip
                 if close is not None:

@@ -294,11 +294,38 @@ class SimWorld:
                         hits.append((a, b))
         return hits
 
+    def held(self, robot: str) -> list[str]:
+        """The geoms both of the robot's fingers touch right now, its own excluded (names, sorted; an
+        unnamed geom as ``geom<id>``): what its gripper has hold of, whatever the task meant it to hold."""
+        fingers = self.geom_id(f"{robot}/finger_l"), self.geom_id(f"{robot}/finger_r")
+        d = self.data
+        pairs = [(int(d.contact[i].geom1), int(d.contact[i].geom2)) for i in range(d.ncon)]
+        both = touched_by_both(pairs, fingers, self.robot_geoms(robot))
+        return sorted(mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}" for g in both)
+
     def grasping(self, robot: str, geoms: set[int]) -> bool:
         """Both of the robot's fingers touch one of ``geoms``, and the gripper is commanded closed."""
         left, right = self.geom_id(f"{robot}/finger_l"), self.geom_id(f"{robot}/finger_r")
         closed = self.targets[robot][3] > 0.5
         return closed and self.in_contact(left, geoms) and self.in_contact(right, geoms)
+
+
+def touched_by_both(contacts: list[tuple[int, int]], fingers: tuple[int, int], own: set[int]) -> set[int]:
+    """The geoms that each of ``fingers`` is in contact with (``contacts``: geom id pairs), ``own`` excluded.
+
+    >>> sorted(touched_by_both([(1, 7), (7, 2), (1, 9), (2, 4), (1, 4)], (1, 2), own={4}))
+    [7]
+    >>> touched_by_both([(7, 1), (2, 7), (1, 3)], (1, 2), own=set())
+    {7}
+    """
+    touched: tuple[set[int], set[int]] = (set(), set())
+    for a, b in contacts:
+        for k, f in enumerate(fingers):
+            if a == f:
+                touched[k].add(b)
+            elif b == f:
+                touched[k].add(a)
+    return (touched[0] & touched[1]) - own
 
 
 def yaw_facing(frm: tuple[float, float], to: tuple[float, float]) -> float:
