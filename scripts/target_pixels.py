@@ -20,18 +20,17 @@ import numpy as np
 
 from chorus.errors import ChorusError
 from chorus.sim.cue import CueWatch
+from chorus.sim.cues import changed_patches
 from chorus.sim.tasks import TaskConfig, get_task, tape_measure
 from chorus.sim.team import SimTeam, run_episode, scripted_controllers
 
-CLOSED = 0.75  # the commanded gripper (0 open .. 1 closed) above this counts as closing
+CLOSED = 0.75  # the commanded gripper (0 open .. 1 closed) above this counts as closing, as in chorus.eval.probes
 
 
 def count(seg: np.ndarray, geom: int, patch: int) -> tuple[int, int]:
     """(pixels showing ``geom``, patches with any of them) of one (H, W, 2) segmentation render."""
     mask = (seg[..., 0] == geom) & (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
-    h, w = mask.shape
-    patches = mask.reshape(h // patch, patch, w // patch, patch).any(axis=(1, 3))
-    return int(mask.sum()), int(patches.sum())
+    return int(mask.sum()), int(changed_patches(mask, patch, 0.0).sum())  # a patch with any of its pixels
 
 
 def main() -> None:
@@ -50,6 +49,8 @@ def main() -> None:
         help="tape_measure only, a design study: the tab's half sizes (m) instead of the task's TAB_HALF",
     )  # fmt: skip
     a = p.parse_args()
+    if a.size <= 0 or a.patch <= 0 or a.size % a.patch:
+        p.error(f"--size {a.size} must be a positive whole number of --patch {a.patch} px patches")
     try:
         task = get_task(a.task)
     except ChorusError as e:
